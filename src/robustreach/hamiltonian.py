@@ -1,0 +1,79 @@
+"""The one robust Hamiltonian shared by the grid solver, the neural solver, the controller and the filter.
+
+The game: control ``u`` in a box maximises, model uncertainty ``d1`` (box of half-widths ``D1``) and
+``d2`` (box of half-widths ``D2``) minimises ``<p, f1 + d1 + (f2 + d2) u>``. For a fixed ``u`` the
+minimising uncertainty is ``d1 = -D1 sign(p)``, ``d2_ij = -D2_ij sign(p_i u_j)``, which leaves, per
+control component ``j``, the concave piecewise-linear function ``u_j a_j - |u_j| s_j`` with
+``a_j = p . f2[:, j]`` and ``s_j = sum_i |p_i| D2_ij``. Its maximum over ``[lo_j, hi_j]`` (which holds 0)
+lies at ``lo_j``, ``0`` or ``hi_j``. Baselines are the same function with other bounds: mean dynamics
+(``D1 = D2 = 0``), conformal (constant bounds) and the partial game (``D2`` folded into ``D1``).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+
+class GameSolution(NamedTuple):
+    """Value of the Hamiltonian and the saddle strategies that attain it."""
+
+    H: Tensor   # (B,)
+    u: Tensor   # (B, m)
+    d1: Tensor  # (B, n)
+    d2: Tensor  # (B, n, m)
+
+
+def control_gains(p: Tensor, f2: Tensor, D2: Tensor) -> tuple[Tensor, Tensor]:
+    """``a_j = p . f2_j`` (the nominal gain of control ``j``) and ``s_j = sum_i |p_i| D2_ij``, each ``(B, m)``."""
+    a = torch.einsum("...n,...nm->...m", p, f2)
+    s = torch.einsum("...n,...nm->...m", p.abs(), D2)
+    return a, s
+
+
+def optimal_control(a: Tensor, s: Tensor, u_lo: Tensor, u_hi: Tensor) -> Tensor:
+    """The maximising control from the gains: ``u_hi`` if ``a - s > 0``, ``u_lo`` if ``a + s < 0``, else 0."""
+    zero = torch.zeros_like(a)
+    u_hi, u_lo = torch.broadcast_to(u_hi, a.shape), torch.broadcast_to(u_lo, a.shape)
+    return torch.where(a - s > 0, u_hi, torch.where(a + s < 0, u_lo, zero))
+
+
+def robust_hamiltonian(p: Tensor, f1: Tensor, f2: Tensor, D1: Tensor, D2: Tensor,
+                       u_lo: Tensor, u_hi: Tensor) -> GameSolution:
+    """Closed-form ``max_u min_{d1, d2} <p, f1 + d1 + (f2 + d2) u>`` and its saddle strategies.
+
+    Shapes: ``p, f1, D1: (..., n)``; ``f2, D2: (..., n, m)``; ``u_lo, u_hi: (m,)`` or broadcastable to
+    ``(..., m)``. Half-widths must be non-negative. Works on any device and dtype; differentiable in ``p``.
+    """
+    a, s = control_gains(p, f2, D2)
+    u = optimal_control(a, s, u_lo, u_hi)
+    H = (p * f1).sum(-1) - (p.abs() * D1).sum(-1) + (u * a - u.abs() * s).sum(-1)
+    d1 = -D1 * torch.sign(p)
+    d2 = -D2 * torch.sign(p.unsqueeze(-1) * u.unsqueeze(-2))
+    return GameSolution(H, u, d1, d2)
+
+
+def hamiltonian_value(p: Tensor, f1: Tensor, f2: Tensor, D1: Tensor, D2: Tensor,
+                      u_lo: Tensor, u_hi: Tensor) -> Tensor:
+    """Only ``H`` (no strategies): the lean path for solver inner loops."""
+    a, s = control_gains(p, f2, D2)
+    zero = torch.zeros_like(a)
+    # Best of the three candidate controls, per component; avoids building u, d1, d2.
+    best = torch.maximum(torch.maximum(u_hi * (a - s), u_lo * (a + s)), zero)
+    return (p * f1).sum(-1) - (p.abs() * D1).sum(-1) + best.sum(-1)
+
+
+def dynamics_magnitude(f1: Tensor, f2: Tensor, D1: Tensor, D2: Tensor, u_lo: Tensor, u_hi: Tensor) -> Tensor:
+    """``max |f_i|`` over the control box and both uncertainty boxes, per state component ``(..., n)``.
+
+    This is the exact maximum (the Lax-Friedrichs dissipation coefficient): for each sign ``s`` of the
+    component, ``s f1_i + D1_i + sum_j max over u_j in {lo_j, hi_j} of (s f2_ij u_j + D2_ij |u_j|)``.
+    """
+    def one_sign(sign: float) -> Tensor:
+        g = sign * f2
+        per_control = torch.maximum(g * u_hi.unsqueeze(-2) + D2 * u_hi.abs().unsqueeze(-2),
+                                    g * u_lo.unsqueeze(-2) + D2 * u_lo.abs().unsqueeze(-2))
+        return sign * f1 + D1 + per_control.sum(-1)
+
+    return torch.maximum(one_sign(1.0), one_sign(-1.0))

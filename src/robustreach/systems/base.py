@@ -1,0 +1,154 @@
+"""The control-affine system abstraction every stage of the pipeline shares."""
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+
+def _as_tuple(values: Sequence[float] | float, length: int | None = None) -> tuple[float, ...]:
+    if isinstance(values, (int, float)):
+        if length is None:
+            raise ValueError("a scalar bound needs a known dimension")
+        return (float(values),) * length
+    return tuple(float(v) for v in values)
+
+
+@dataclass(frozen=True)
+class ControlBox:
+    """The box ``[lo, hi]`` of admissible controls; it must contain 0 (the closed-form game needs it)."""
+
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "lo", _as_tuple(self.lo))
+        object.__setattr__(self, "hi", _as_tuple(self.hi))
+        if len(self.lo) != len(self.hi):
+            raise ValueError(f"control bounds differ in length: lo={self.lo}, hi={self.hi}")
+        for j, (a, b) in enumerate(zip(self.lo, self.hi)):
+            if not a <= 0.0 <= b:
+                raise ValueError(f"control box must contain 0: component {j} is [{a}, {b}]")
+
+    @property
+    def dim(self) -> int:
+        return len(self.lo)
+
+    def tensors(self, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> tuple[Tensor, Tensor]:
+        """``(lo, hi)`` as tensors of shape ``(m,)``."""
+        return (torch.tensor(self.lo, device=device, dtype=dtype), torch.tensor(self.hi, device=device, dtype=dtype))
+
+    def sample(self, count: int, generator: torch.Generator | None = None) -> Tensor:
+        """Uniform random controls, shape ``(count, m)``."""
+        lo, hi = self.tensors()
+        return lo + (hi - lo) * torch.rand(count, self.dim, generator=generator)
+
+    def clip(self, u: Tensor) -> Tensor:
+        lo, hi = self.tensors(u.device, u.dtype)
+        return torch.maximum(torch.minimum(u, hi), lo)
+
+
+@dataclass(frozen=True)
+class StateDomain:
+    """An axis-aligned state box; periodic dimensions wrap to ``[lo, hi)``."""
+
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    periodic: tuple[bool, ...] = field(default=())
+    names: tuple[str, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        lo, hi = _as_tuple(self.lo), _as_tuple(self.hi)
+        object.__setattr__(self, "lo", lo)
+        object.__setattr__(self, "hi", hi)
+        periodic = tuple(bool(p) for p in self.periodic) or (False,) * len(lo)
+        object.__setattr__(self, "periodic", periodic)
+        names = tuple(self.names) or tuple(f"x{i}" for i in range(len(lo)))
+        object.__setattr__(self, "names", names)
+        if not len(lo) == len(hi) == len(periodic) == len(names):
+            raise ValueError("domain lo, hi, periodic and names must have one entry per state dimension")
+        for i, (a, b) in enumerate(zip(lo, hi)):
+            if not b > a:
+                raise ValueError(f"domain dimension {i} ({names[i]}) is empty: [{a}, {b}]")
+
+    @property
+    def dim(self) -> int:
+        return len(self.lo)
+
+    def tensors(self, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> tuple[Tensor, Tensor]:
+        return (torch.tensor(self.lo, device=device, dtype=dtype), torch.tensor(self.hi, device=device, dtype=dtype))
+
+    def wrap(self, x: Tensor) -> Tensor:
+        """Map periodic coordinates into ``[lo, hi)``; other coordinates are left alone."""
+        if not any(self.periodic):
+            return x
+        lo, hi = self.tensors(x.device, x.dtype)
+        mask = torch.tensor(self.periodic, device=x.device)
+        wrapped = lo + torch.remainder(x - lo, hi - lo)
+        return torch.where(mask, wrapped, x)
+
+    def contains(self, x: Tensor) -> Tensor:
+        """Boolean ``(B,)``: inside the box in every non-periodic dimension."""
+        lo, hi = self.tensors(x.device, x.dtype)
+        mask = torch.tensor(self.periodic, device=x.device)
+        inside = (x >= lo) & (x <= hi)
+        return (inside | mask).all(dim=-1)
+
+    def sample(self, count: int, generator: torch.Generator | None = None) -> Tensor:
+        """Uniform random states, shape ``(count, n)``."""
+        lo, hi = self.tensors()
+        return lo + (hi - lo) * torch.rand(count, self.dim, generator=generator)
+
+
+class ControlAffineSystem(ABC):
+    """``xdot = f1(x) + f2(x) u`` with a control box, a state domain and a failure function.
+
+    Subclasses implement :meth:`f1`, :meth:`f2` and :meth:`failure` on batched tensors ``(B, n)``.
+    ``failure(x) < 0`` exactly on the failure set (a signed distance is best).
+    """
+
+    name: str = "system"
+    controls: ControlBox
+    domain: StateDomain
+
+    @property
+    def state_dim(self) -> int:
+        return self.domain.dim
+
+    @property
+    def control_dim(self) -> int:
+        return self.controls.dim
+
+    @abstractmethod
+    def f1(self, x: Tensor) -> Tensor:
+        """Drift, shape ``(B, n)``."""
+
+    @abstractmethod
+    def f2(self, x: Tensor) -> Tensor:
+        """Control matrix, shape ``(B, n, m)``."""
+
+    @abstractmethod
+    def failure(self, x: Tensor) -> Tensor:
+        """Failure function ``l(x)``, shape ``(B,)``; negative exactly on the failure set."""
+
+    def dynamics(self, x: Tensor, u: Tensor) -> Tensor:
+        """``f1(x) + f2(x) u``, shape ``(B, n)``."""
+        return self.f1(x) + torch.einsum("bnm,bm->bn", self.f2(x), u)
+
+    def step(self, x: Tensor, u: Tensor, dt: float, generator: torch.Generator | None = None) -> Tensor:
+        """One simulator step (forward Euler, as the authors' data collection); periodic dims wrapped."""
+        return self.domain.wrap(x + dt * self.dynamics(x, u))
+
+    def describe(self) -> dict:
+        """A JSON-able identity of the system, stored in checkpoints to catch mismatches."""
+        return {"name": self.name, "state_dim": self.state_dim, "control_dim": self.control_dim,
+                "controls": {"lo": list(self.controls.lo), "hi": list(self.controls.hi)},
+                "domain": {"lo": list(self.domain.lo), "hi": list(self.domain.hi),
+                           "periodic": list(self.domain.periodic), "names": list(self.domain.names)}}
+
+
+PI = math.pi

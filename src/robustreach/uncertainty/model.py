@@ -1,0 +1,94 @@
+"""Typed objects handed from the uncertainty stage to the solvers: nominal dynamics plus box half-widths."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from ..hamiltonian import GameSolution, dynamics_magnitude, robust_hamiltonian
+from ..systems.base import ControlAffineSystem, ControlBox, StateDomain
+
+
+@dataclass(frozen=True)
+class ModelFields:
+    """Nominal dynamics and uncertainty half-widths at a batch of states, in physical units.
+
+    ``f1, D1: (B, n)``; ``f2, D2: (B, n, m)``. The uncertain model is
+    ``xdot = f1 + d1 + (f2 + d2) u`` with ``|d1| <= D1``, ``|d2| <= D2`` elementwise.
+    """
+
+    f1: Tensor
+    f2: Tensor
+    D1: Tensor
+    D2: Tensor
+
+    def __post_init__(self) -> None:
+        if self.f1.shape != self.D1.shape or self.f2.shape != self.D2.shape:
+            raise ValueError(f"fields disagree in shape: f1 {tuple(self.f1.shape)}, D1 {tuple(self.D1.shape)}, "
+                             f"f2 {tuple(self.f2.shape)}, D2 {tuple(self.D2.shape)}")
+        if self.f2.shape[:-1] != self.f1.shape:
+            raise ValueError(f"f2 {tuple(self.f2.shape)} must be f1's shape {tuple(self.f1.shape)} plus a control axis")
+
+    def map(self, fn: Callable[[Tensor], Tensor]) -> "ModelFields":
+        """Apply ``fn`` to every field (``.to(device)``, indexing, reshaping)."""
+        return ModelFields(fn(self.f1), fn(self.f2), fn(self.D1), fn(self.D2))
+
+    def game(self, p: Tensor, controls: ControlBox) -> GameSolution:
+        """The robust Hamiltonian and saddle strategies at co-states ``p`` (same batch shape)."""
+        lo, hi = controls.tensors(p.device, p.dtype)
+        return robust_hamiltonian(p, self.f1, self.f2, self.D1, self.D2, lo, hi)
+
+    def magnitude(self, controls: ControlBox) -> Tensor:
+        """Per-component ``max |f_i|`` over controls and uncertainty (Lax-Friedrichs coefficients)."""
+        lo, hi = controls.tensors(self.f1.device, self.f1.dtype)
+        return dynamics_magnitude(self.f1, self.f2, self.D1, self.D2, lo, hi)
+
+
+FieldFunction = Callable[[Tensor], ModelFields]
+
+
+@dataclass
+class UncertainModel:
+    """``xdot = f1bar(x) + d1 + (f2bar(x) + d2) u`` with state-dependent boxes, ready for any solver.
+
+    ``fields(x)`` evaluates everything a solver needs at a batch of states ``(B, n)``. ``name`` says
+    where the bounds came from (``ours``, ``mean``, ``conformal``, ``partial``, ``truth``).
+    """
+
+    fields_fn: FieldFunction
+    controls: ControlBox
+    domain: StateDomain
+    name: str = "model"
+    info: dict | None = None
+
+    @property
+    def state_dim(self) -> int:
+        return self.domain.dim
+
+    @property
+    def control_dim(self) -> int:
+        return self.controls.dim
+
+    @torch.no_grad()
+    def fields(self, x: Tensor, chunk: int = 65536) -> ModelFields:
+        """Fields at states ``x`` (B, n), evaluated in chunks so large grids fit in memory."""
+        if x.ndim != 2 or x.shape[-1] != self.state_dim:
+            raise ValueError(f"states must have shape (B, {self.state_dim}), got {tuple(x.shape)}")
+        if x.shape[0] <= chunk:
+            return self.fields_fn(x)
+        parts = [self.fields_fn(x[i:i + chunk]) for i in range(0, x.shape[0], chunk)]
+        return ModelFields(*(torch.cat([getattr(p, k) for p in parts]) for k in ("f1", "f2", "D1", "D2")))
+
+    def with_fields(self, fields_fn: FieldFunction, name: str, info: dict | None = None) -> "UncertainModel":
+        return UncertainModel(fields_fn, self.controls, self.domain, name, info)
+
+
+def system_model(system: ControlAffineSystem, name: str = "truth") -> UncertainModel:
+    """The known dynamics of a system with zero uncertainty (ground truth, or an analytic nominal model)."""
+    def fields(x: Tensor) -> ModelFields:
+        f1, f2 = system.f1(x), system.f2(x)
+        return ModelFields(f1, f2, torch.zeros_like(f1), torch.zeros_like(f2))
+
+    return UncertainModel(fields, system.controls, system.domain, name, {"system": system.describe()})
