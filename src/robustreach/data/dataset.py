@@ -1,0 +1,103 @@
+"""The transition dataset ``(x_i, u_i, xdot_i)`` handed from data collection to model learning."""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+FORMAT = "robustreach-transitions-v1"
+
+
+class DataError(ValueError):
+    """Bad input data; the message names the file and, where it applies, the row."""
+
+
+@dataclass
+class TransitionDataset:
+    """Samples of a control-affine plant: states ``(N, n)``, controls ``(N, m)``, derivatives ``(N, n)``."""
+
+    states: np.ndarray
+    controls: np.ndarray
+    derivatives: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.states = np.asarray(self.states, dtype=np.float32)
+        self.controls = np.asarray(self.controls, dtype=np.float32)
+        self.derivatives = np.asarray(self.derivatives, dtype=np.float32)
+        self.validate(self.meta.get("source", "<memory>"))
+
+    def validate(self, source: str, min_samples: int = 1) -> None:
+        """Raise :class:`DataError` for wrong shapes, non-finite rows or too few samples."""
+        s, u, d = self.states, self.controls, self.derivatives
+        if s.ndim != 2 or u.ndim != 2 or d.ndim != 2:
+            raise DataError(f"{source}: states, controls and derivatives must be 2-D, got shapes "
+                            f"{s.shape}, {u.shape}, {d.shape}")
+        if not len(s) == len(u) == len(d):
+            raise DataError(f"{source}: {len(s)} states, {len(u)} controls and {len(d)} derivatives differ in count")
+        if s.shape != d.shape:
+            raise DataError(f"{source}: derivatives {d.shape} must match states {s.shape}")
+        if len(s) < min_samples:
+            raise DataError(f"{source}: {len(s)} samples, at least {min_samples} needed")
+        bad = ~(np.isfinite(s).all(1) & np.isfinite(u).all(1) & np.isfinite(d).all(1))
+        if bad.any():
+            rows = np.flatnonzero(bad)
+            raise DataError(f"{source}: non-finite (NaN/inf) values in row {rows[0]}"
+                            + (f" and {len(rows) - 1} more rows" if len(rows) > 1 else ""))
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+    @property
+    def state_dim(self) -> int:
+        return self.states.shape[1]
+
+    @property
+    def control_dim(self) -> int:
+        return self.controls.shape[1]
+
+    def subset(self, index: Sequence[int] | np.ndarray) -> "TransitionDataset":
+        index = np.asarray(index)
+        return TransitionDataset(self.states[index], self.controls[index], self.derivatives[index], dict(self.meta))
+
+    def split(self, fractions: Sequence[float], seed: int = 0) -> list["TransitionDataset"]:
+        """Seeded random split into parts of the given fractions (they must sum to 1)."""
+        if abs(sum(fractions) - 1.0) > 1e-6 or any(f < 0 for f in fractions):
+            raise ValueError(f"split fractions must be non-negative and sum to 1, got {list(fractions)}")
+        order = np.random.default_rng(seed).permutation(len(self))
+        bounds = np.round(np.cumsum([0.0, *fractions]) * len(self)).astype(int)
+        return [self.subset(order[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
+
+    def concat(self, other: "TransitionDataset") -> "TransitionDataset":
+        return TransitionDataset(np.concatenate([self.states, other.states]),
+                                 np.concatenate([self.controls, other.controls]),
+                                 np.concatenate([self.derivatives, other.derivatives]), dict(self.meta))
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, states=self.states, controls=self.controls, derivatives=self.derivatives,
+                 meta=json.dumps(self.meta), format=FORMAT)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "TransitionDataset":
+        """Load a dataset written by :meth:`save`."""
+        path = Path(path)
+        if not path.exists():
+            raise DataError(f"{path}: no such file")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if "format" not in z or str(z["format"]) != FORMAT:
+                    raise DataError(f"{path}: not a robustreach transition dataset (use `load_trajectories` "
+                                    "for your own trajectory files)")
+                meta = json.loads(str(z["meta"]))
+                meta["source"] = str(path)
+                return cls(z["states"], z["controls"], z["derivatives"], meta)
+        except DataError:
+            raise
+        except Exception as exc:  # zip/pickle errors from a truncated or foreign file
+            raise DataError(f"{path}: cannot read dataset ({exc})") from exc

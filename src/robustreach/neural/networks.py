@@ -1,0 +1,208 @@
+"""Value networks: input embedding, SIREN and plain MLP, and the exact-boundary-condition value form.
+
+Every network here can return its output together with the derivatives with respect to its inputs by
+propagating tangents forward through the layers (``forward_with_tangents``). For a handful of inputs
+(state dims + time) that is cheaper than asking autograd for input gradients with ``create_graph=True``
+and back-propagating through that graph a second time; the training step only needs one ordinary
+backward pass through the tangent computation. ``tests/test_neural.py`` checks the tangents against
+autograd.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import torch
+from torch import Tensor, nn
+
+from ..systems.base import StateDomain
+
+ACTIVATIONS = ("tanh", "relu", "softplus", "sine")
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Architecture of the value network (stored in checkpoints to rebuild it).
+
+    ``kind``: ``siren`` (sine activations, SIREN initialisation, ``first_omega`` on the first layer) or
+    ``mlp`` (``activation`` in tanh / relu / softplus, Xavier initialisation).
+    """
+
+    kind: str = "siren"
+    hidden: tuple[int, ...] = (128, 128, 128)
+    activation: str = "tanh"
+    first_omega: float = 30.0
+    hidden_omega: float = 30.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        if self.kind not in ("siren", "mlp"):
+            raise ValueError(f"network kind must be 'siren' or 'mlp', got {self.kind!r}")
+        if self.kind == "mlp" and self.activation not in ("tanh", "relu", "softplus"):
+            raise ValueError(f"mlp activation must be tanh, relu or softplus, got {self.activation!r}")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"hidden sizes must be positive, got {self.hidden}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+
+class InputEmbedding(nn.Module):
+    """Map ``(x, tau)`` to network features: periodic dims as ``(sin, cos)``, the rest and ``tau`` to [-1, 1].
+
+    Non-periodic dim ``i``: ``2 (x_i - lo_i) / (hi_i - lo_i) - 1``. Periodic dim: angle
+    ``2 pi (x_i - lo_i) / (hi_i - lo_i)`` as its sine and cosine, which makes the network exactly periodic.
+    Time: ``2 tau / horizon - 1``.
+    """
+
+    def __init__(self, domain: StateDomain, horizon: float) -> None:
+        super().__init__()
+        lo, hi = domain.tensors()
+        self.register_buffer("lo", lo, persistent=False)
+        self.register_buffer("width", hi - lo, persistent=False)
+        self.register_buffer("periodic", torch.tensor(domain.periodic), persistent=False)
+        self.horizon = float(horizon)
+        self.n = domain.dim
+        self.out_features = self.n + int(sum(domain.periodic)) + 1
+
+    def forward(self, x: Tensor, tau: Tensor) -> Tensor:
+        return self.forward_with_tangents(x, tau, tangents=False)[0]
+
+    def forward_with_tangents(self, x: Tensor, tau: Tensor, tangents: bool = True) -> tuple[Tensor, Tensor | None]:
+        """Features ``(B, F)`` and, if asked, their derivatives ``(n + 1, B, F)`` w.r.t. ``(x_1..x_n, tau)``."""
+        unit = (x - self.lo) / self.width  # (B, n) in [0, 1] inside the domain
+        feats, jac_cols = [], []  # jac_cols: for each feature, (input index, d feature / d input) pairs
+        for i in range(self.n):
+            if bool(self.periodic[i]):
+                angle = 2 * math.pi * unit[:, i]
+                scale = 2 * math.pi / self.width[i]
+                feats += [torch.sin(angle), torch.cos(angle)]
+                jac_cols += [(i, scale * torch.cos(angle)), (i, -scale * torch.sin(angle))]
+            else:
+                feats.append(2 * unit[:, i] - 1)
+                jac_cols.append((i, None if not tangents else torch.full_like(unit[:, i], 2.0) / self.width[i]))
+        feats.append(2 * tau / self.horizon - 1)
+        jac_cols.append((self.n, None))
+        h = torch.stack(feats, dim=-1)
+        if not tangents:
+            return h, None
+        dh = h.new_zeros(self.n + 1, *h.shape)
+        for f, (i, d) in enumerate(jac_cols):
+            dh[i, :, f] = d if d is not None else 2.0 / self.horizon
+        return h, dh
+
+
+class _Layers(nn.Module):
+    """A stack of linear layers with one activation, each optionally scaled by an ``omega`` (SIREN)."""
+
+    def __init__(self, sizes: list[int], act: str, omegas: list[float]) -> None:
+        super().__init__()
+        self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:]))
+        self.act = act
+        self.omegas = omegas  # per hidden layer; the output layer is plain linear
+
+    def _act(self, z: Tensor, omega: float) -> tuple[Tensor, Tensor]:
+        """Activation value and its derivative w.r.t. ``z``."""
+        if self.act == "sine":
+            wz = omega * z
+            return torch.sin(wz), omega * torch.cos(wz)
+        if self.act == "tanh":
+            t = torch.tanh(z)
+            return t, 1 - t * t
+        if self.act == "relu":
+            return torch.relu(z), (z > 0).to(z.dtype)
+        if self.act == "softplus":
+            return nn.functional.softplus(z), torch.sigmoid(z)
+        raise ValueError(f"unknown activation {self.act!r}")
+
+    def forward(self, h: Tensor) -> Tensor:
+        for k, lin in enumerate(self.linears[:-1]):
+            h = self._act(lin(h), self.omegas[k])[0]
+        return self.linears[-1](h)
+
+    def forward_with_tangents(self, h: Tensor, dh: Tensor) -> tuple[Tensor, Tensor]:
+        """Output ``(B, out)`` and its tangents ``(k, B, out)`` given input tangents ``dh: (k, B, in)``."""
+        k = dh.shape[0]
+        for j, lin in enumerate(self.linears[:-1]):
+            z = lin(h)
+            dz = dh @ lin.weight.T  # one batched matmul for all k directions
+            a, da = self._act(z, self.omegas[j])
+            h, dh = a, dz * da.unsqueeze(0)
+        last = self.linears[-1]
+        return last(h), dh @ last.weight.T if k else dh
+
+
+def _siren_init(layers: _Layers, first_omega: float, hidden_omega: float) -> None:
+    """SIREN initialisation (Sitzmann et al. 2020): first layer U(-1/in, 1/in), later U(+-sqrt(6/in)/omega)."""
+    with torch.no_grad():
+        for j, lin in enumerate(layers.linears):
+            fan_in = lin.weight.shape[1]
+            bound = 1.0 / fan_in if j == 0 else math.sqrt(6.0 / fan_in) / hidden_omega
+            lin.weight.uniform_(-bound, bound)
+            lin.bias.uniform_(-bound, bound)
+
+
+def build_layers(config: NetworkConfig, in_features: int) -> _Layers:
+    """The hidden stack ``in_features -> hidden... -> 1`` for a :class:`NetworkConfig`."""
+    sizes = [in_features, *config.hidden, 1]
+    if config.kind == "siren":
+        omegas = [config.first_omega] + [config.hidden_omega] * (len(config.hidden) - 1)
+        layers = _Layers(sizes, "sine", omegas)
+        _siren_init(layers, config.first_omega, config.hidden_omega)
+    else:
+        layers = _Layers(sizes, config.activation, [1.0] * len(config.hidden))
+        for lin in layers.linears:
+            nn.init.xavier_uniform_(lin.weight)
+            nn.init.zeros_(lin.bias)
+    return layers
+
+
+class ValueNetwork(nn.Module):
+    """``V(x, tau) = l(x) + (tau / T) * scale * NN(x, tau)``: the boundary condition ``V(x, 0) = l(x)`` is exact.
+
+    ``tau`` is time-to-go in ``[0, T]``. ``l(x)`` (and its gradient) are supplied by the caller, so the
+    network does not need to know the failure function; :meth:`value` and :meth:`value_and_derivatives`
+    take them as arguments. ``scale`` sets the size of the learnt correction (about the range of ``l``).
+    """
+
+    def __init__(self, config: NetworkConfig, domain: StateDomain, horizon: float, scale: float = 1.0) -> None:
+        super().__init__()
+        if horizon <= 0:
+            raise ValueError(f"horizon must be positive, got {horizon}")
+        self.config = config
+        self.domain = domain
+        self.horizon = float(horizon)
+        self.scale = float(scale)
+        self.embed = InputEmbedding(domain, horizon)
+        self.layers = build_layers(config, self.embed.out_features)
+
+    def correction(self, x: Tensor, tau: Tensor) -> Tensor:
+        """``NN(x, tau)``, shape ``(B,)``."""
+        return self.layers(self.embed(x, tau)).squeeze(-1)
+
+    def value(self, x: Tensor, tau: Tensor, l: Tensor) -> Tensor:
+        """``V(x, tau)`` from the precomputed failure values ``l = l(x)``, shape ``(B,)``."""
+        return l + (tau / self.horizon) * self.scale * self.correction(x, tau)
+
+    def value_and_derivatives(self, x: Tensor, tau: Tensor, l: Tensor, grad_l: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``V``, ``grad_x V`` ``(B, n)`` and ``dV/dtau`` ``(B,)`` by forward tangents (differentiable in the weights)."""
+        h, dh = self.embed.forward_with_tangents(x, tau)
+        out, dout = self.layers.forward_with_tangents(h, dh)
+        nn_val, dnn = out.squeeze(-1), dout.squeeze(-1)  # (B,), (n + 1, B)
+        w = self.scale / self.horizon
+        v = l + w * tau * nn_val
+        grad_x = grad_l + (w * tau).unsqueeze(-1) * dnn[:-1].T
+        dv_dtau = w * (nn_val + tau * dnn[-1])
+        return v, grad_x, dv_dtau
+
+
+def failure_with_gradient(failure: Callable[[Tensor], Tensor], x: Tensor) -> tuple[Tensor, Tensor]:
+    """``l(x)`` and ``grad l(x)`` by autograd (the failure function has no parameters; no graph is kept)."""
+    with torch.enable_grad():
+        xg = x.detach().requires_grad_(True)
+        l = failure(xg)
+        (g,) = torch.autograd.grad(l.sum(), xg)
+    return l.detach(), g.detach()
