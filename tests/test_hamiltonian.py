@@ -103,3 +103,13 @@ def test_batched_broadcasting_and_gradient_in_p():
     assert sol.H.shape == (B,) and sol.u.shape == (B, m) and sol.d1.shape == (B, n) and sol.d2.shape == (B, n, m)
     sol.H.sum().backward()
     assert torch.isfinite(p.grad).all()
+
+
+def test_numpy_and_torch_give_the_same_game():
+    p, f1, f2, D1, D2, lo, hi = random_problem(5, 3, 2)
+    args = [a[None] for a in (p, f1, f2, D1, D2)] + [lo, hi]
+    got_np = robust_hamiltonian(*args)
+    got_t = robust_hamiltonian(*[torch.tensor(a) for a in args])
+    for a, b in zip(got_np, got_t):
+        np.testing.assert_allclose(a, b.numpy(), atol=1e-12)
+    assert isinstance(got_np.H, np.ndarray)

@@ -10,10 +10,17 @@ lies at ``lo_j``, ``0`` or ``hi_j``. Baselines are the same function with other 
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
+
+
+def _xp(a: Any):
+    """The array namespace of ``a``: the same formulas serve torch (solvers) and numpy (the filter's
+    single-state fast path, where torch's per-op overhead would dominate)."""
+    return torch if isinstance(a, Tensor) else np
 
 
 class GameSolution(NamedTuple):
@@ -27,16 +34,18 @@ class GameSolution(NamedTuple):
 
 def control_gains(p: Tensor, f2: Tensor, D2: Tensor) -> tuple[Tensor, Tensor]:
     """``a_j = p . f2_j`` (the nominal gain of control ``j``) and ``s_j = sum_i |p_i| D2_ij``, each ``(B, m)``."""
-    a = torch.einsum("...n,...nm->...m", p, f2)
-    s = torch.einsum("...n,...nm->...m", p.abs(), D2)
+    xp = _xp(p)
+    a = (p[..., :, None] * f2).sum(-2)
+    s = (xp.abs(p)[..., :, None] * D2).sum(-2)
     return a, s
 
 
 def optimal_control(a: Tensor, s: Tensor, u_lo: Tensor, u_hi: Tensor) -> Tensor:
     """The maximising control from the gains: ``u_hi`` if ``a - s > 0``, ``u_lo`` if ``a + s < 0``, else 0."""
-    zero = torch.zeros_like(a)
-    u_hi, u_lo = torch.broadcast_to(u_hi, a.shape), torch.broadcast_to(u_lo, a.shape)
-    return torch.where(a - s > 0, u_hi, torch.where(a + s < 0, u_lo, zero))
+    xp = _xp(a)
+    zero = xp.zeros_like(a)
+    u_hi, u_lo = xp.broadcast_to(u_hi, a.shape), xp.broadcast_to(u_lo, a.shape)
+    return xp.where(a - s > 0, u_hi, xp.where(a + s < 0, u_lo, zero))
 
 
 def robust_hamiltonian(p: Tensor, f1: Tensor, f2: Tensor, D1: Tensor, D2: Tensor,
@@ -44,24 +53,26 @@ def robust_hamiltonian(p: Tensor, f1: Tensor, f2: Tensor, D1: Tensor, D2: Tensor
     """Closed-form ``max_u min_{d1, d2} <p, f1 + d1 + (f2 + d2) u>`` and its saddle strategies.
 
     Shapes: ``p, f1, D1: (..., n)``; ``f2, D2: (..., n, m)``; ``u_lo, u_hi: (m,)`` or broadcastable to
-    ``(..., m)``. Half-widths must be non-negative. Works on any device and dtype; differentiable in ``p``.
+    ``(..., m)``. Half-widths must be non-negative. Torch tensors on any device and dtype (differentiable
+    in ``p``), or numpy arrays (same formulas).
     """
+    xp = _xp(p)
     a, s = control_gains(p, f2, D2)
     u = optimal_control(a, s, u_lo, u_hi)
-    H = (p * f1).sum(-1) - (p.abs() * D1).sum(-1) + (u * a - u.abs() * s).sum(-1)
-    d1 = -D1 * torch.sign(p)
-    d2 = -D2 * torch.sign(p.unsqueeze(-1) * u.unsqueeze(-2))
+    H = (p * f1).sum(-1) - (xp.abs(p) * D1).sum(-1) + (u * a - xp.abs(u) * s).sum(-1)
+    d1 = -D1 * xp.sign(p)
+    d2 = -D2 * xp.sign(p[..., :, None] * u[..., None, :])
     return GameSolution(H, u, d1, d2)
 
 
 def hamiltonian_value(p: Tensor, f1: Tensor, f2: Tensor, D1: Tensor, D2: Tensor,
                       u_lo: Tensor, u_hi: Tensor) -> Tensor:
     """Only ``H`` (no strategies): the lean path for solver inner loops."""
+    xp = _xp(p)
     a, s = control_gains(p, f2, D2)
-    zero = torch.zeros_like(a)
     # Best of the three candidate controls, per component; avoids building u, d1, d2.
-    best = torch.maximum(torch.maximum(u_hi * (a - s), u_lo * (a + s)), zero)
-    return (p * f1).sum(-1) - (p.abs() * D1).sum(-1) + best.sum(-1)
+    best = xp.maximum(xp.maximum(u_hi * (a - s), u_lo * (a + s)), xp.zeros_like(a))
+    return (p * f1).sum(-1) - (xp.abs(p) * D1).sum(-1) + best.sum(-1)
 
 
 def dynamics_magnitude(f1: Tensor, f2: Tensor, D1: Tensor, D2: Tensor, u_lo: Tensor, u_hi: Tensor) -> Tensor:
@@ -70,10 +81,12 @@ def dynamics_magnitude(f1: Tensor, f2: Tensor, D1: Tensor, D2: Tensor, u_lo: Ten
     This is the exact maximum (the Lax-Friedrichs dissipation coefficient): for each sign ``s`` of the
     component, ``s f1_i + D1_i + sum_j max over u_j in {lo_j, hi_j} of (s f2_ij u_j + D2_ij |u_j|)``.
     """
+    xp = _xp(f1)
+
     def one_sign(sign: float) -> Tensor:
         g = sign * f2
-        per_control = torch.maximum(g * u_hi.unsqueeze(-2) + D2 * u_hi.abs().unsqueeze(-2),
-                                    g * u_lo.unsqueeze(-2) + D2 * u_lo.abs().unsqueeze(-2))
+        per_control = xp.maximum(g * u_hi[..., None, :] + D2 * xp.abs(u_hi)[..., None, :],
+                                 g * u_lo[..., None, :] + D2 * xp.abs(u_lo)[..., None, :])
         return sign * f1 + D1 + per_control.sum(-1)
 
-    return torch.maximum(one_sign(1.0), one_sign(-1.0))
+    return xp.maximum(one_sign(1.0), one_sign(-1.0))

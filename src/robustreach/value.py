@@ -3,12 +3,25 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from pathlib import Path
+from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from .systems.base import ControlBox, StateDomain
 from .uncertainty.model import ModelFields
+
+
+class PointQuery(NamedTuple):
+    """Everything a controller needs at a batch of states, as numpy arrays (float64)."""
+
+    value: np.ndarray     # (B,)
+    gradient: np.ndarray  # (B, n)
+    f1: np.ndarray        # (B, n)
+    f2: np.ndarray        # (B, n, m)
+    D1: np.ndarray        # (B, n)
+    D2: np.ndarray        # (B, n, m)
 
 
 class ValueFunction(ABC):
@@ -43,6 +56,18 @@ class ValueFunction(ABC):
     @abstractmethod
     def save(self, path: str | Path) -> Path:
         """Write a checkpoint that :func:`load_value` reads back."""
+
+    def query_np(self, x: np.ndarray) -> PointQuery:
+        """Value, gradient and model fields at states ``x (B, n)`` in one call, as numpy.
+
+        The filter's hot path. This default goes through the torch methods; a value function that can
+        answer in one pass (the grid: one interpolation of a stacked array) overrides it.
+        """
+        t = torch.as_tensor(np.asarray(x), dtype=torch.float32)
+        f = self.fields(t)
+        as_np = lambda a: a.detach().cpu().numpy().astype(np.float64)  # noqa: E731
+        return PointQuery(as_np(self.value(t)), as_np(self.gradient(t)), as_np(f.f1), as_np(f.f2),
+                          as_np(f.D1), as_np(f.D2))
 
     def safe_control(self, x: Tensor) -> Tensor:
         """The robust safety controller ``u*(x) = argmax_u min_d <grad V, f>``, shape ``(B, m)``."""
