@@ -1,0 +1,66 @@
+"""The ``robustreach`` console script: one subcommand per pipeline stage, each reading a YAML config.
+
+Every config value can be overridden on the command line as ``--section.key=value``; unknown keys and
+wrong types are rejected by jsonargparse with a message naming the key.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from jsonargparse import ActionConfigFile, ArgumentParser, Namespace
+
+from . import commands
+from .config import set_threads
+
+# name -> (help, {section: dataclass}, {flag: (type, default, help)}, handler)
+COMMANDS: dict[str, tuple[str, dict[str, type], dict[str, tuple[Any, Any, str]], Callable]] = commands.REGISTRY
+
+
+def build_parser() -> ArgumentParser:
+    parser = ArgumentParser(prog="robustreach", description=__doc__.splitlines()[0],
+                            epilog="Example: robustreach solve-grid --config configs/pendulum/truth.yaml --grid.shape=[101,101]")
+    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: all cores)")
+    sub = parser.add_subcommands(dest="command")
+    for name, (help_text, sections, flags, _) in COMMANDS.items():
+        p = ArgumentParser(prog=f"robustreach {name}", description=help_text)
+        p.add_argument("--config", action=ActionConfigFile, help="YAML config (see configs/)")
+        for section, cls in sections.items():
+            p.add_dataclass_arguments(cls, section)
+        for flag, (typ, default, flag_help) in flags.items():
+            p.add_argument(f"--{flag}", type=typ, default=default, help=flag_help)
+        sub.add_subcommand(name, p, help=help_text)
+    return parser
+
+
+def _to_plain(value: Any) -> Any:
+    if is_dataclass(value):
+        return asdict(value)
+    if isinstance(value, Namespace):
+        return {k: _to_plain(v) for k, v in vars(value).items() if k != "config"}
+    if isinstance(value, (list, tuple)):
+        return [_to_plain(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    cfg = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    set_threads(cfg.threads or None)
+    name = cfg.command
+    init = parser.instantiate_classes(cfg)
+    section_cfg = init[name]
+    _, sections, flags, handler = COMMANDS[name]
+    kwargs = {key: section_cfg[key] for key in (*sections, *(f.replace("-", "_") for f in flags))}
+    kwargs["resolved_config"] = json.loads(json.dumps(_to_plain(cfg[name]), default=str))
+    handler(**kwargs)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
