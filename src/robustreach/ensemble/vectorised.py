@@ -100,7 +100,7 @@ class ControlAffineEnsembleNet(nn.Module):
                     lin.weight.copy_(w[slice_].T)
                     lin.bias.copy_(b[slice_, 0])
                 layers += [lin, act_cls()]
-            out = nn.Linear(head_w.shape[1], head_w.shape[2], dtype=head_w.dtype, device=head_w.device)
+            out = nn.Linear(head_w.shape[0], head_w.shape[1], dtype=head_w.dtype, device=head_w.device)
             with torch.no_grad():
                 out.weight.copy_(head_w.T)
                 out.bias.copy_(head_b[0])
