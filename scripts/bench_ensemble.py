@@ -34,12 +34,14 @@ def parse() -> argparse.Namespace:
     p.add_argument("--repeats", type=int, default=1, help="timed runs per size (median reported)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (CPU)")
     p.add_argument("--accelerator", default="cpu", help="Lightning accelerator: cpu, gpu, auto")
+    p.add_argument("--precision", default="32-true",
+                   help="Lightning precision, e.g. bf16-mixed (uses AMX/AVX512-BF16 matmuls on recent Xeons)")
     return p.parse_args()
 
 
 def fit_seconds(members: int, datamodule: TransitionDataModule, args: argparse.Namespace, epochs: int) -> float:
     model = EnsembleModule(2, 1, num_members=members, hidden=args.hidden, periodic_inputs=(0,))
-    trainer = pl.Trainer(max_epochs=epochs, accelerator=args.accelerator, devices=1, logger=False,
+    trainer = pl.Trainer(max_epochs=epochs, accelerator=args.accelerator, devices=1, precision=args.precision, logger=False,
                          enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
                          num_sanity_val_steps=0)
     start = time.perf_counter()

@@ -22,6 +22,13 @@ class EnsembleLike(Protocol):
     def std(self, x: Tensor) -> tuple[Tensor, Tensor]: ...  # sigma1 (B, n), sigma2 (B, n, m)
 
 
+def _moments(ensemble: EnsembleLike, x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Mean and std of the members in one pass when the ensemble offers it (EnsembleModule.moments)."""
+    if hasattr(ensemble, "moments"):
+        return ensemble.moments(x)
+    return (*ensemble.nominal(x), *ensemble.std(x))
+
+
 def ensemble_bounds(ensemble: EnsembleLike, controls: ControlBox, domain: StateDomain,
                     alpha: float = 3.0, gamma: float = 3.0) -> UncertainModel:
     """Ours: ``D1 = alpha * std_k NN1^k``, ``D2 = gamma * std_k NN2^k`` (state-dependent)."""
@@ -29,8 +36,7 @@ def ensemble_bounds(ensemble: EnsembleLike, controls: ControlBox, domain: StateD
         raise ValueError(f"alpha and gamma must be non-negative, got alpha={alpha}, gamma={gamma}")
 
     def fields(x: Tensor) -> ModelFields:
-        f1, f2 = ensemble.nominal(x)
-        s1, s2 = ensemble.std(x)
+        f1, f2, s1, s2 = _moments(ensemble, x)
         return ModelFields(f1, f2, alpha * s1, gamma * s2)
 
     return UncertainModel(fields, controls, domain, "ours", {"alpha": alpha, "gamma": gamma})
