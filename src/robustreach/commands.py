@@ -77,3 +77,84 @@ def coverage(system: SystemConfig, model: BoundsConfig, data: str, resolved_conf
     from .uncertainty import build_uncertain_model, coverage_report
 
     print(coverage_report(build_uncertain_model(system.build(), model), TransitionDataset.load(data)))
+
+
+# -------------------------------------------------------------------------------------------- solve-grid
+@dataclass
+class GridConfig:
+    """The grid solve: nodes per dimension, horizon (None: until convergence), saved snapshots, device.
+
+    ``accuracy`` (``low | medium | high | very_high``), when set, picks ``solver.upwind`` and
+    ``solver.integrator`` from the preset of that name."""
+
+    shape: list[int] = field(default_factory=lambda: [201, 201])
+    accuracy: str | None = None
+    horizon: float | None = 0.7
+    save_times: int | None = None
+    device: str = "cpu"
+    progress: bool = True
+
+
+def _solver_settings_type():
+    from .grid.settings import SolverSettings
+    return SolverSettings
+
+
+@command("solve-grid", "Solve the robust reachability problem on a grid and write a value-function .npz.",
+         {"system": SystemConfig, "model": BoundsConfig, "grid": GridConfig, "solver": _solver_settings_type()},
+         {"out": (str, "results/pendulum/truth_grid.npz", "value-function checkpoint to write (.npz)")})
+def solve_grid(system: SystemConfig, model: BoundsConfig, grid: GridConfig, solver, out: str,
+               resolved_config: dict) -> None:
+    from .grid import Grid, GridValue, solve_brt
+    from .uncertainty import build_uncertain_model
+
+    plant = system.build()
+    uncertain = build_uncertain_model(plant, model)
+    g = Grid.from_domain(plant.domain, grid.shape)
+    if grid.accuracy:
+        from .grid.settings import PRESETS
+        if grid.accuracy not in PRESETS:
+            raise ValueError(f"grid.accuracy: unknown preset {grid.accuracy!r}; known: {list(PRESETS)}")
+        solver = solver.replace(**PRESETS[grid.accuracy])
+    solution = solve_brt(uncertain, plant.failure, g, solver, grid.horizon, save_times=grid.save_times,
+                         device=grid.device, progress=grid.progress)
+    value = GridValue.from_solution(solution, g, plant.describe(), plant.controls, plant.domain, resolved_config)
+    path = value.save(out)
+    stop = "converged" if solution.converged else ("did not converge" if solution.converged is False else "horizon reached")
+    print(f"{uncertain.name}: {solution.steps} steps to time-to-go {solution.stop_time:.3f} s ({stop}), "
+          f"{solution.wall_time:.2f} s; safe share {(solution.value > 0).float().mean():.1%}; wrote {path}")
+
+
+# --------------------------------------------------------------------------------------------- fit-value
+def _value_config_type():
+    from .neural.config import ValueTrainingConfig
+    return ValueTrainingConfig
+
+
+@command("fit-value", "Train the DeepReach-style neural value function and write a .ckpt checkpoint.",
+         {"system": SystemConfig, "model": BoundsConfig, "value": _value_config_type(), "trainer": TrainerConfig,
+          "logger": LoggerConfig},
+         {"horizon": (float, 0.7, "time horizon [s]"),
+          "reference": (str | None, None, "grid .npz of the same problem, for validation metrics"),
+          "out": (str, "results/pendulum/robust_neural.ckpt", "value-function checkpoint to write"),
+          "resume": (str | None, None, "Lightning training checkpoint to resume from"),
+          "certify": (int, 0, "after training, certify with this many sampled safe states (0: skip)")})
+def fit_value_command(system: SystemConfig, model: BoundsConfig, value, trainer: TrainerConfig,
+                      logger: LoggerConfig, horizon: float, reference: str | None, out: str, resume: str | None,
+                      certify: int, resolved_config: dict) -> None:
+    from .neural.fit import fit_value
+    from .uncertainty import build_uncertain_model
+
+    plant = system.build()
+    uncertain = build_uncertain_model(plant, model)
+    kwargs = trainer_kwargs(trainer, logger, "value")
+    kwargs["enable_checkpointing"] = True
+    neural = fit_value(uncertain, plant, horizon, value, reference=reference, trainer_kwargs=kwargs,
+                       ckpt_path=resume, system=plant.describe())
+    if certify:
+        from .neural.certify import certify_value
+        result = certify_value(neural, n_samples=certify, plant=plant)
+        print(result)
+    path = neural.save(out)
+    history = neural.info.get("history") or []
+    print(f"wrote {path}" + (f"; last validation: {history[-1]}" if history else ""))

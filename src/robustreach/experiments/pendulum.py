@@ -1,0 +1,165 @@
+"""The paper's pendulum study: ground truth, ours, the three baselines, the neural solver, the ablation over M."""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..config import SystemConfig
+from ..data import RolloutConfig, collect_rollouts
+from ..ensemble.config import EnsembleConfig
+from ..evaluate.metrics import false_safe_share, safe_set_recovered
+from ..grid import Grid, SolverSettings, solve_brt
+from ..neural.config import ValueTrainingConfig
+from ..systems import ControlAffineSystem
+from ..uncertainty import BoundsConfig, build_uncertain_model, coverage_report
+from ..uncertainty.model import UncertainModel
+
+METHODS = ("ours", "mean", "conformal", "partial")
+LABELS = {"truth": "ground truth", "ours": "ours", "mean": "B1 mean dynamics", "conformal": "B2 conformal",
+          "partial": "B3 partial game", "ours_neural": "ours (neural)"}
+
+
+@dataclass
+class PendulumStudyConfig:
+    """Everything the pendulum reproduction runs (defaults: the paper's setting).
+
+    Args:
+        system: the plant (the authors' constants by default).
+        train_samples: M, the ensemble's training samples; a further quarter of M is collected for validation.
+        collection: how rollouts are collected (``num_samples`` is set from ``train_samples``).
+        ensemble: the 5-member control-affine ensemble.
+        alpha, gamma: bound multiples of the ensemble std.
+        horizon: seconds.
+        grid_shape: grid of every grid solve (ground truth included).
+        accuracy: grid solver preset (``very_high`` = WENO5 + TVD-RK3).
+        conformal_samples, coverage: baseline 2's calibration states and level.
+        neural: also solve ours with the neural solver.
+        value: the neural solver's training config.
+        ablation_sizes, ablation_seeds: the ablation over M (each size trained with every seed).
+        seed: the main run's seed.
+    """
+
+    system: SystemConfig = field(default_factory=SystemConfig)
+    train_samples: int = 300
+    collection: RolloutConfig = field(default_factory=RolloutConfig)
+    ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
+    alpha: float = 3.0
+    gamma: float = 3.0
+    horizon: float = 0.7
+    grid_shape: list[int] = field(default_factory=lambda: [201, 201])
+    accuracy: str = "very_high"
+    conformal_samples: int = 5000
+    coverage: float = 0.95
+    neural: bool = True
+    value: ValueTrainingConfig = field(default_factory=ValueTrainingConfig)
+    ablation_sizes: list[int] = field(default_factory=lambda: [100, 200, 300, 500, 1000, 2000])
+    ablation_seeds: int = 3
+    seed: int = 0
+
+    def quick(self) -> "PendulumStudyConfig":
+        """The reduced run (`--quick`): coarser grid, fewer M, one seed, a short neural fit."""
+        return replace(self, grid_shape=[101, 101], ablation_sizes=[100, 300, 1000], ablation_seeds=1,
+                       value=replace(self.value, steps=min(self.value.steps, 1500), batch_points=4096,
+                                     pool_size=100_000, table_resolution=101, validation_interval=500))
+
+
+def train_ensemble(system: ControlAffineSystem, cfg: PendulumStudyConfig, samples: int, seed: int):
+    """Collect ``samples`` training (+25% validation) transitions and fit the ensemble, quietly."""
+    from ..ensemble import fit_ensemble
+
+    collection = replace(cfg.collection, num_samples=int(round(samples * 1.25)), seed=seed)
+    data = collect_rollouts(system, collection)
+    module_kwargs = {**cfg.ensemble.module_kwargs(), "seed": seed}
+    trainer = dict(max_epochs=cfg.ensemble.max_epochs, logger=False, enable_checkpointing=False,
+                   enable_progress_bar=False, enable_model_summary=False, accelerator="cpu", devices=1)
+    module, _ = fit_ensemble(data, module_kwargs, trainer, {"fractions": [0.8, 0.2, 0.0], "seed": seed,
+                                                             "batch_size": 256})
+    return module.eval(), data
+
+
+def method_model(system: ControlAffineSystem, kind: str, ensemble, cfg: PendulumStudyConfig, seed: int) -> UncertainModel:
+    bounds = BoundsConfig(kind=kind, ensemble=None, alpha=cfg.alpha, gamma=cfg.gamma, coverage=cfg.coverage,
+                          calibration_samples=cfg.conformal_samples, seed=seed)
+    return build_uncertain_model(system, bounds, ensemble)
+
+
+def grid_value(model: UncertainModel, system: ControlAffineSystem, grid: Grid, cfg: PendulumStudyConfig,
+               progress: bool = False) -> np.ndarray:
+    """``V(x, 0)`` on the grid for one uncertain model."""
+    solution = solve_brt(model, system.failure, grid, SolverSettings.preset(cfg.accuracy), cfg.horizon,
+                         device="cpu", progress=progress)
+    return solution.value.cpu().numpy()
+
+
+def set_metrics(value: np.ndarray, truth_safe: np.ndarray) -> dict:
+    safe = value > 0
+    fs = false_safe_share(safe, truth_safe)
+    return {"recovered": float(safe_set_recovered(safe, truth_safe)), "false_safe": float(fs),
+            "contained": bool(fs == 0.0), "safe_share": float(safe.mean())}
+
+
+def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> dict:
+    """Run the study and write ``metrics.json``, ``safe_sets.png`` and ``ablation.png`` into ``out``."""
+    from ..evaluate.plots import plot_ablation, plot_safe_sets
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    system = cfg.system.build()
+    grid = Grid.from_domain(system.domain, cfg.grid_shape)
+    truth = build_uncertain_model(system, BoundsConfig(kind="truth"))
+    values = {"truth": grid_value(truth, system, grid, cfg)}
+    truth_safe = values["truth"] > 0
+    log(f"ground truth: {truth_safe.mean():.1%} of the grid is safe")
+
+    ensemble, data = train_ensemble(system, cfg, cfg.train_samples, cfg.seed)
+    metrics: dict = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "methods": {}}
+    heldout = collect_rollouts(system, replace(cfg.collection, num_samples=5000, seed=cfg.seed + 10_000))
+    for kind in METHODS:
+        model = method_model(system, kind, ensemble, cfg, cfg.seed)
+        values[kind] = grid_value(model, system, grid, cfg)
+        metrics["methods"][kind] = set_metrics(values[kind], truth_safe)
+        metrics["methods"][kind]["bounds_coverage"] = coverage_report(model, heldout).per_component
+        log(f"{LABELS[kind]:>20}: {json.dumps(metrics['methods'][kind])}")
+    if cfg.neural:
+        from ..neural.fit import fit_value
+        model = method_model(system, "ours", ensemble, cfg, cfg.seed)
+        reference = {"axes": grid.axes_np(), "periodic": list(grid.periodic), "value": values["ours"]}
+        neural = fit_value(model, system, cfg.horizon, cfg.value, reference=reference, system=system.describe())
+        neural.save(out / "robust_neural.ckpt")
+        points = grid.points()
+        values["ours_neural"] = neural.value(points).detach().numpy().reshape(grid.shape)
+        m = set_metrics(values["ours_neural"], truth_safe)
+        m["iou_vs_grid"] = float(((values["ours_neural"] > 0) & (values["ours"] > 0)).sum()
+                                 / max(1, ((values["ours_neural"] > 0) | (values["ours"] > 0)).sum()))
+        metrics["methods"]["ours_neural"] = m
+        log(f"{LABELS['ours_neural']:>20}: {json.dumps(m)}")
+    fig = plot_safe_sets(grid.axes_np(), {LABELS[k]: v for k, v in values.items() if k != "truth"},
+                         truth=values["truth"], names=system.domain.names,
+                         title=f"Pendulum safe sets, M = {cfg.train_samples}, {cfg.horizon} s")
+    fig.savefig(out / "safe_sets.png", dpi=150, bbox_inches="tight")
+
+    rows = []
+    for samples in cfg.ablation_sizes:
+        for seed in range(cfg.ablation_seeds):
+            ens, _ = (ensemble, None) if (samples == cfg.train_samples and seed == cfg.seed) else \
+                train_ensemble(system, cfg, samples, seed)
+            row = {"M": samples, "seed": seed}
+            for kind in METHODS:
+                v = values[kind] if ens is ensemble else grid_value(method_model(system, kind, ens, cfg, seed), system, grid, cfg)
+                row[kind] = set_metrics(v, truth_safe)
+            rows.append(row)
+            log(f"ablation M={samples} seed={seed}: " + ", ".join(
+                f"{k} {row[k]['recovered']:.3f}/{row[k]['false_safe']:.3f}" for k in METHODS))
+    metrics["ablation"] = rows
+    fig = plot_ablation(rows, METHODS, LABELS)
+    fig.savefig(out / "ablation.png", dpi=150, bbox_inches="tight")
+    metrics["wall_time_s"] = time.perf_counter() - started
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    log(f"wrote {out / 'metrics.json'} in {metrics['wall_time_s']:.0f} s")
+    return metrics
