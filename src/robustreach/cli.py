@@ -25,15 +25,31 @@ def build_parser() -> ArgumentParser:
                             epilog="Example: robustreach solve-grid --config configs/pendulum/truth.yaml --grid.shape=[101,101]")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: all cores)")
     sub = parser.add_subcommands(dest="command")
-    for name, (help_text, sections, flags, _) in COMMANDS.items():
-        p = ArgumentParser(prog=f"robustreach {name}", description=help_text)
-        p.add_argument("--config", action=ActionConfigFile, help="YAML config (see configs/)")
-        for section, cls in sections.items():
-            p.add_dataclass_arguments(cls, section)
-        for flag, (typ, default, flag_help) in flags.items():
-            p.add_argument(f"--{flag}", type=typ, default=default, help=flag_help)
-        sub.add_subcommand(name, p, help=help_text)
+    groups: dict[str, list[str]] = {}
+    for name in COMMANDS:  # "reproduce pendulum" is the subcommand "pendulum" of "reproduce"
+        head, _, tail = name.partition(" ")
+        groups.setdefault(head, []).append(tail)
+    for head, tails in groups.items():
+        if tails == [""]:
+            sub.add_subcommand(head, _command_parser(head), help=COMMANDS[head][0])
+            continue
+        group = ArgumentParser(prog=f"robustreach {head}")
+        sub.add_subcommand(head, group, help=f"{head}: " + ", ".join(tails))  # parents before children
+        nested = group.add_subcommands(dest="target")
+        for tail in tails:
+            nested.add_subcommand(tail, _command_parser(f"{head} {tail}"), help=COMMANDS[f"{head} {tail}"][0])
     return parser
+
+
+def _command_parser(name: str) -> ArgumentParser:
+    help_text, sections, flags, _ = COMMANDS[name]
+    p = ArgumentParser(prog=f"robustreach {name}", description=help_text)
+    p.add_argument("--config", action=ActionConfigFile, help="YAML config (see configs/)")
+    for section, cls in sections.items():
+        p.add_dataclass_arguments(cls, section)
+    for flag, (typ, default, flag_help) in flags.items():
+        p.add_argument(f"--{flag}", type=typ, default=default, help=flag_help)
+    return p
 
 
 def _to_plain(value: Any) -> Any:
@@ -52,12 +68,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     cfg = parser.parse_args(sys.argv[1:] if argv is None else argv)
     set_threads(cfg.threads or None)
-    name = cfg.command
+    name, key = cfg.command, cfg.command
     init = parser.instantiate_classes(cfg)
-    section_cfg = init[name]
-    _, sections, flags, handler = COMMANDS[name]
-    kwargs = {key: section_cfg[key] for key in (*sections, *(f.replace("-", "_") for f in flags))}
-    kwargs["resolved_config"] = json.loads(json.dumps(_to_plain(cfg[name]), default=str))
+    section_cfg, raw = init[name], cfg[name]
+    if name not in COMMANDS:  # a group such as "reproduce"
+        target = section_cfg["target"]
+        section_cfg, raw, key = section_cfg[target], raw[target], f"{name} {target}"
+    _, sections, flags, handler = COMMANDS[key]
+    kwargs = {k: section_cfg[k] for k in (*sections, *(f.replace("-", "_") for f in flags))}
+    kwargs["resolved_config"] = json.loads(json.dumps(_to_plain(raw), default=str))
     handler(**kwargs)
     return 0
 

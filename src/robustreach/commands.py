@@ -158,3 +158,19 @@ def fit_value_command(system: SystemConfig, model: BoundsConfig, value, trainer:
     path = neural.save(out)
     history = neural.info.get("history") or []
     print(f"wrote {path}" + (f"; last validation: {history[-1]}" if history else ""))
+
+
+# --------------------------------------------------------------------------------------------- reproduce
+def _pendulum_study_type():
+    from .experiments.pendulum import PendulumStudyConfig
+    return PendulumStudyConfig
+
+
+@command("reproduce pendulum", "Reproduce the paper's pendulum study: safe sets, baselines, ablation over M.",
+         {"study": _pendulum_study_type()},
+         {"out": (str, "results/pendulum", "output directory"),
+          "quick": (bool, False, "reduced run: coarser grid, M in {100, 300, 1000}, one seed")})
+def reproduce_pendulum(study, out: str, quick: bool, resolved_config: dict) -> None:
+    from .experiments.pendulum import run_pendulum_study
+
+    run_pendulum_study(study.quick() if quick else study, out)

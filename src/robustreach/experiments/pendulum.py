@@ -12,7 +12,7 @@ import torch
 from ..config import SystemConfig
 from ..data import RolloutConfig, collect_rollouts
 from ..ensemble.config import EnsembleConfig
-from ..evaluate.metrics import false_safe_share, safe_set_recovered
+from ..evaluate.metrics import false_safe, iou, safe_set_recovered
 from ..grid import Grid, SolverSettings, solve_brt
 from ..neural.config import ValueTrainingConfig
 from ..systems import ControlAffineSystem
@@ -98,7 +98,7 @@ def grid_value(model: UncertainModel, system: ControlAffineSystem, grid: Grid, c
 
 def set_metrics(value: np.ndarray, truth_safe: np.ndarray) -> dict:
     safe = value > 0
-    fs = false_safe_share(safe, truth_safe)
+    fs = false_safe(safe, truth_safe)
     return {"recovered": float(safe_set_recovered(safe, truth_safe)), "false_safe": float(fs),
             "contained": bool(fs == 0.0), "safe_share": float(safe.mean())}
 
