@@ -43,9 +43,8 @@ def control_gains(p: Tensor, f2: Tensor, D2: Tensor) -> tuple[Tensor, Tensor]:
 def optimal_control(a: Tensor, s: Tensor, u_lo: Tensor, u_hi: Tensor) -> Tensor:
     """The maximising control from the gains: ``u_hi`` if ``a - s > 0``, ``u_lo`` if ``a + s < 0``, else 0."""
     xp = _xp(a)
-    zero = xp.zeros_like(a)
-    u_hi, u_lo = xp.broadcast_to(u_hi, a.shape), xp.broadcast_to(u_lo, a.shape)
-    return xp.where(a - s > 0, u_hi, xp.where(a + s < 0, u_lo, zero))
+    # ``where`` broadcasts the (m,) bounds itself; explicit broadcast_to costs the filter's hot path.
+    return xp.where(a - s > 0, u_hi, xp.where(a + s < 0, u_lo, xp.zeros_like(a)))
 
 
 def robust_hamiltonian(p: Tensor, f1: Tensor, f2: Tensor, D1: Tensor, D2: Tensor,

@@ -1,6 +1,7 @@
 """The control-affine system abstraction every stage of the pipeline shares."""
 from __future__ import annotations
 
+import dataclasses
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -148,7 +149,14 @@ class ControlAffineSystem(ABC):
         return {"name": self.name, "state_dim": self.state_dim, "control_dim": self.control_dim,
                 "controls": {"lo": list(self.controls.lo), "hi": list(self.controls.hi)},
                 "domain": {"lo": list(self.domain.lo), "hi": list(self.domain.hi),
-                           "periodic": list(self.domain.periodic), "names": list(self.domain.names)}}
+                           "periodic": list(self.domain.periodic), "names": list(self.domain.names)},
+                "params": self.params()}
+
+    def params(self) -> dict:
+        """The constructor constants (``make_system(name, **params)`` rebuilds the system)."""
+        if dataclasses.is_dataclass(self):
+            return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}
+        return {}
 
 
 PI = math.pi

@@ -48,9 +48,3 @@ class InvertedPendulum(ControlAffineSystem):
     def failure(self, x: Tensor) -> Tensor:
         theta = self.domain.wrap(x)[..., 0]
         return self.failure_angle - theta.abs()
-
-    def describe(self) -> dict:
-        d = super().describe()
-        d["params"] = {"mass": self.mass, "length": self.length, "friction": self.friction,
-                       "gravity": self.gravity, "max_torque": self.max_torque, "failure_angle": self.failure_angle}
-        return d
