@@ -48,7 +48,10 @@ def _command_parser(name: str) -> ArgumentParser:
     for section, cls in sections.items():
         p.add_dataclass_arguments(cls, section)
     for flag, (typ, default, flag_help) in flags.items():
-        p.add_argument(f"--{flag}", type=typ, default=default, help=flag_help)
+        if typ is bool:  # a switch: `--quick` alone means true, `--quick=false` is also accepted
+            p.add_argument(f"--{flag}", type=bool, nargs="?", const=True, default=default, help=flag_help)
+        else:
+            p.add_argument(f"--{flag}", type=typ, default=default, help=flag_help)
     return p
 
 

@@ -75,6 +75,17 @@ def trainer_kwargs(cfg: TrainerConfig, logger_cfg: LoggerConfig, run_name: str) 
                 deterministic=cfg.deterministic, logger=make_logger(logger_cfg, run_name), enable_model_summary=False)
 
 
+def quiet_lightning() -> None:
+    """Silence Lightning's per-fit banners (GPU/TPU availability, tips) in loops of many small fits."""
+    import logging
+    import warnings
+
+    for name in ("lightning.pytorch", "lightning.fabric", "pytorch_lightning"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", message=r".*LeafSpec.*")
+    warnings.filterwarnings("ignore", message=r".*does not have many workers.*")
+
+
 def set_threads(threads: int | None = None) -> int:
     """Use every core for intra-op work (2 here) and one inter-op thread; returns the count."""
     n = threads or int(os.environ.get("ROBUSTREACH_THREADS", 0)) or (os.cpu_count() or 1)

@@ -5,7 +5,7 @@
 from .metrics import SetComparison, compare_sets, false_safe, iou, safe_set_recovered
 from .rollouts import RolloutResult, rollout, worst_case_rollout
 
-_PLOTS = ("plot_safe_sets", "plot_rollouts")
+_PLOTS = ("plot_safe_sets", "plot_rollouts", "plot_ablation")
 
 
 def __getattr__(name: str):

@@ -181,3 +181,40 @@ def plot_rollouts(result: RolloutResult, ax: Axes | None = None, dims: tuple[int
 
 
 __all__ = ["plot_safe_sets", "plot_rollouts", "slice_index"]
+
+
+def plot_ablation(rows: Sequence[Mapping[str, Any]], methods: Sequence[str], labels: Mapping[str, str] | None = None,
+                  recovered_for: Sequence[str] | None = None, false_safe_for: Sequence[str] = ("mean",)) -> Figure:
+    """Percent safe set recovered over the number of training samples M (mean and min-max band over seeds),
+    beside the false-safe share of the methods in ``false_safe_for``.
+
+    rows: one mapping per (M, seed) with ``"M"`` and, per method, ``{"recovered": r, "false_safe": f}``.
+    """
+    labels = labels or {}
+    recovered_for = list(recovered_for or [m for m in methods if m not in false_safe_for])
+    sizes = sorted({int(r["M"]) for r in rows})
+    fig = Figure(figsize=(10, 4))
+    ax_r, ax_f = fig.subplots(1, 2)
+
+    def band(ax: Axes, method: str, key: str, color: str) -> None:
+        per_m = [np.array([r[method][key] for r in rows if int(r["M"]) == m]) * 100 for m in sizes]
+        mean = np.array([v.mean() for v in per_m])
+        ax.plot(sizes, mean, "o-", color=color, label=labels.get(method, method))
+        ax.fill_between(sizes, [v.min() for v in per_m], [v.max() for v in per_m], color=color, alpha=0.2)
+
+    for i, m in enumerate(recovered_for):
+        band(ax_r, m, "recovered", _COLORS[i % len(_COLORS)])
+    for i, m in enumerate(false_safe_for):
+        band(ax_f, m, "false_safe", _COLORS[(i + len(recovered_for)) % len(_COLORS)])
+    seeds = max(sum(1 for r in rows if int(r["M"]) == m) for m in sizes)
+    for ax, what in ((ax_r, "safe set recovered [%]"), (ax_f, "false-safe share of the set [%]")):
+        ax.set_xscale("log")
+        ax.set_xticks(sizes, [str(s) for s in sizes])
+        ax.set_xlabel("training samples M")
+        ax.set_ylabel(what)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    ax_r.set_title(f"recovered (mean, min-max over {seeds} seed{'s' if seeds > 1 else ''})")
+    ax_f.set_title("false safe (outside the ground truth)")
+    fig.tight_layout()
+    return fig

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..config import SystemConfig
+from ..config import SystemConfig, quiet_lightning
 from ..data import RolloutConfig, collect_rollouts
 from ..ensemble.config import EnsembleConfig
 from ..evaluate.metrics import false_safe, iou, safe_set_recovered
@@ -107,6 +107,7 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
     """Run the study and write ``metrics.json``, ``safe_sets.png`` and ``ablation.png`` into ``out``."""
     from ..evaluate.plots import plot_ablation, plot_safe_sets
 
+    quiet_lightning()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
