@@ -1,0 +1,67 @@
+"""Lax-Friedrichs numerical Hamiltonians (global and local) for the time-to-go formulation.
+
+With time-to-go ``tau`` the value obeys ``dV/dtau = H(x, grad V)`` (backward in real time), so the
+monotone Lax-Friedrichs flux is ``Hhat = H(x, (p- + p+) / 2) + sum_i alpha_i (p+_i - p-_i) / 2``: the
+dissipation enters with a plus sign (a minus sign is anti-diffusive and blows up; see the tests).
+``alpha_i`` bounds ``|dH/dp_i|``; for the robust game that is ``max |f_i|`` over controls and
+uncertainty (``ModelFields.magnitude``), which does not depend on ``p``, so it is computed once.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+DISSIPATIONS = ("global", "local")
+
+
+def global_alpha(magnitude: Tensor) -> Tensor:
+    """Global LF: one coefficient per dimension, the max of ``|f_i|`` over the grid. ``(N, n) -> (n,)``."""
+    return magnitude.amax(dim=0)
+
+
+def local_alpha(magnitude: Tensor, shape: Sequence[int], periodic: Sequence[bool]) -> Tensor:
+    """Local LF: ``alpha_i`` at a node is the max of ``|f_i|`` over the node and its two neighbours along
+    axis ``i`` (the nodes the axis-``i`` stencil couples), wrapped on periodic axes, clamped at edges.
+
+    The neighbourhood max (rather than the pointwise value) keeps the flux monotone where ``|f_i|``
+    changes quickly between nodes. ``(N, n) -> (n, *shape)``.
+    """
+    n = len(shape)
+    field = magnitude.T.reshape(n, *shape)
+    out = []
+    for i in range(n):
+        a, axis = field[i], i
+        if periodic[i]:
+            lo, hi = torch.roll(a, 1, axis), torch.roll(a, -1, axis)
+        else:
+            lo = torch.cat([a.narrow(axis, 0, 1), a.narrow(axis, 0, a.shape[axis] - 1)], axis)
+            hi = torch.cat([a.narrow(axis, 1, a.shape[axis] - 1), a.narrow(axis, a.shape[axis] - 1, 1)], axis)
+        out.append(torch.maximum(a, torch.maximum(lo, hi)))
+    return torch.stack(out)
+
+
+def dissipation_coefficients(magnitude: Tensor, shape: Sequence[int], periodic: Sequence[bool],
+                             kind: str) -> Tensor:
+    """``alpha`` broadcastable to ``(n, *shape)`` for ``kind`` = ``global`` or ``local``."""
+    if kind == "global":
+        return global_alpha(magnitude).reshape(-1, *([1] * len(shape)))
+    if kind == "local":
+        return local_alpha(magnitude, shape, periodic)
+    raise ValueError(f"unknown dissipation {kind!r}; known: {DISSIPATIONS}")
+
+
+def lax_friedrichs(hamiltonian_avg: Tensor, p_minus: Tensor, p_plus: Tensor, alpha: Tensor) -> Tensor:
+    """``Hhat = H(p_avg) + sum_i alpha_i (p+_i - p-_i) / 2`` (time-to-go sign); ``p``: ``(n, *shape)``."""
+    return hamiltonian_avg + 0.5 * (alpha * (p_plus - p_minus)).sum(0)
+
+
+def cfl_time_step(alpha: Tensor, spacing: Sequence[float], cfl: float) -> float:
+    """The largest stable step ``cfl / max_x sum_i alpha_i(x) / dx_i``."""
+    inv = torch.tensor([1.0 / h for h in spacing], dtype=alpha.dtype, device=alpha.device)
+    rate = (alpha * inv.reshape(-1, *([1] * (alpha.ndim - 1)))).sum(0).max()
+    rate = float(rate)
+    if rate <= 0:
+        raise ValueError("the dynamics vanish on the whole grid (alpha = 0): nothing moves, no CFL step")
+    return cfl / rate
