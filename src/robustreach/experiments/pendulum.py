@@ -13,7 +13,9 @@ from ..config import SystemConfig, quiet_lightning
 from ..data import RolloutConfig, collect_rollouts
 from ..ensemble.config import EnsembleConfig
 from ..evaluate.metrics import false_safe, iou, safe_set_recovered
-from ..grid import Grid, SolverSettings, solve_brt
+from ..evaluate.rollouts import rollout
+from ..filter import SafetyFilter
+from ..grid import Grid, GridValue, SolverSettings, solve_brt
 from ..neural.config import ValueTrainingConfig
 from ..systems import ControlAffineSystem
 from ..uncertainty import BoundsConfig, build_uncertain_model, coverage_report
@@ -89,11 +91,24 @@ def method_model(system: ControlAffineSystem, kind: str, ensemble, cfg: Pendulum
 
 
 def grid_value(model: UncertainModel, system: ControlAffineSystem, grid: Grid, cfg: PendulumStudyConfig,
-               progress: bool = False) -> np.ndarray:
-    """``V(x, 0)`` on the grid for one uncertain model."""
+               progress: bool = False) -> GridValue:
+    """The grid value function (``V(x, 0)`` and the model's fields) for one uncertain model."""
     solution = solve_brt(model, system.failure, grid, SolverSettings.preset(cfg.accuracy), cfg.horizon,
                          device="cpu", progress=progress)
-    return solution.value.cpu().numpy()
+    return GridValue.from_solution(solution, grid, system.describe(), system.controls, system.domain,
+                                   {"bounds": model.name, "horizon": cfg.horizon})
+
+
+def closed_loop_failures(value: GridValue, system: ControlAffineSystem, cfg: PendulumStudyConfig,
+                         starts: int = 2000, seed: int = 0) -> dict:
+    """The true plant under the method's own safety controller from ``starts`` states inside its safe set."""
+    safe = value.value_grid > 0
+    if not safe.any():
+        return {"starts": 0, "failures": 0, "failure_rate": None}
+    x = system.domain.sample(50 * starts, torch.Generator().manual_seed(seed))
+    x = x[torch.as_tensor(value.value_np(x.numpy())) > 0][:starts]
+    result = rollout(system, SafetyFilter(value), x, dt=0.005, horizon=cfg.horizon, integrator="rk4")
+    return {"starts": int(len(x)), "failures": int(result.failed.sum()), "failure_rate": result.failure_rate}
 
 
 def set_metrics(value: np.ndarray, truth_safe: np.ndarray) -> dict:
@@ -114,7 +129,7 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
     system = cfg.system.build()
     grid = Grid.from_domain(system.domain, cfg.grid_shape)
     truth = build_uncertain_model(system, BoundsConfig(kind="truth"))
-    values = {"truth": grid_value(truth, system, grid, cfg)}
+    values = {"truth": grid_value(truth, system, grid, cfg).value_grid}
     truth_safe = values["truth"] > 0
     log(f"ground truth: {truth_safe.mean():.1%} of the grid is safe")
 
@@ -123,9 +138,11 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
     heldout = collect_rollouts(system, replace(cfg.collection, num_samples=5000, seed=cfg.seed + 10_000))
     for kind in METHODS:
         model = method_model(system, kind, ensemble, cfg, cfg.seed)
-        values[kind] = grid_value(model, system, grid, cfg)
+        solved = grid_value(model, system, grid, cfg)
+        values[kind] = solved.value_grid
         metrics["methods"][kind] = set_metrics(values[kind], truth_safe)
         metrics["methods"][kind]["bounds_coverage"] = coverage_report(model, heldout).per_component
+        metrics["methods"][kind]["closed_loop"] = closed_loop_failures(solved, system, cfg, seed=cfg.seed)
         log(f"{LABELS[kind]:>20}: {json.dumps(metrics['methods'][kind])}")
     if cfg.neural:
         from ..neural.fit import fit_value
@@ -152,8 +169,14 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
                 train_ensemble(system, cfg, samples, seed)
             row = {"M": samples, "seed": seed}
             for kind in METHODS:
-                v = values[kind] if ens is ensemble else grid_value(method_model(system, kind, ens, cfg, seed), system, grid, cfg)
-                row[kind] = set_metrics(v, truth_safe)
+                if ens is ensemble:
+                    row[kind] = {k: metrics["methods"][kind][k] for k in ("recovered", "false_safe", "contained",
+                                                                           "safe_share", "closed_loop")}
+                    continue
+                solved = grid_value(method_model(system, kind, ens, cfg, seed), system, grid, cfg)
+                row[kind] = set_metrics(solved.value_grid, truth_safe)
+                if kind in ("ours", "mean"):
+                    row[kind]["closed_loop"] = closed_loop_failures(solved, system, cfg, starts=500, seed=seed)
             rows.append(row)
             log(f"ablation M={samples} seed={seed}: " + ", ".join(
                 f"{k} {row[k]['recovered']:.3f}/{row[k]['false_safe']:.3f}" for k in METHODS))
