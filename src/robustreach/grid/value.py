@@ -17,7 +17,7 @@ import json
 import math
 import zipfile
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch
@@ -25,7 +25,7 @@ from torch import Tensor
 
 from ..systems.base import ControlBox, StateDomain
 from ..uncertainty.model import ModelFields
-from ..value import ValueFunction
+from ..value import PointQuery, ValueFunction
 from .grid import Grid
 from .interpolation import OUTSIDE_MODES, Interpolator, central_gradient
 from .solver import GridSolution
@@ -33,17 +33,6 @@ from .solver import GridSolution
 FORMAT = "robustreach-grid-v1"
 _REQUIRED = ("format", "value", "periodic", "horizon", "f1", "f2", "D1", "D2", "controls_lo", "controls_hi",
              "domain_lo", "domain_hi", "system", "config")
-
-
-class GridQuery(NamedTuple):
-    """Everything at a batch of states from one interpolation (numpy)."""
-
-    value: np.ndarray     # (B,)
-    gradient: np.ndarray  # (B, n)
-    f1: np.ndarray        # (B, n)
-    f2: np.ndarray        # (B, n, m)
-    D1: np.ndarray        # (B, n)
-    D2: np.ndarray        # (B, n, m)
 
 
 _FIELDS = ("f1", "f2", "D1", "D2")
@@ -141,13 +130,13 @@ class GridValue(ValueFunction):
         out = self._interp.interpolate(self._grad_table, x, self.outside)
         return out[0] if single else out
 
-    def query_np(self, x) -> GridQuery:
+    def query_np(self, x) -> PointQuery:
         """Value, gradient and all four fields from a single gather (batched; a single state gets B = 1)."""
         x, _ = self._states(x)
         rows = self._interp.interpolate(self._table, x, self.outside)
         b, n, m = rows.shape[0], self.grid.ndim, self.control_dim
         get = lambda k: rows[:, slice(*self._slices[k])]  # noqa: E731
-        return GridQuery(rows[:, 0], rows[:, 1:1 + n], get("f1"), get("f2").reshape(b, n, m), get("D1"),
+        return PointQuery(rows[:, 0], rows[:, 1:1 + n], get("f1"), get("f2").reshape(b, n, m), get("D1"),
                          get("D2").reshape(b, n, m))
 
     def fields_np(self, x) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
