@@ -1,16 +1,17 @@
 """Value networks: input embedding, SIREN and plain MLP, and the exact-boundary-condition value form.
 
-Every network here can return its output together with the derivatives with respect to its inputs by
-propagating tangents forward through the layers (``forward_with_tangents``). For a handful of inputs
-(state dims + time) that is cheaper than asking autograd for input gradients with ``create_graph=True``
-and back-propagating through that graph a second time; the training step only needs one ordinary
-backward pass through the tangent computation. ``tests/test_neural.py`` checks the tangents against
-autograd.
+Every network here can return its scalar output together with its gradient with respect to its inputs
+(``forward_with_input_gradient``): the input gradient is back-propagated by hand, one matmul a layer,
+and the embedding's Jacobian (``InputEmbedding.forward_with_tangents``) maps it to ``(x, tau)``. The
+result is an ordinary differentiable function of the weights, so a training step needs a single
+backward pass instead of autograd's ``create_graph=True`` double backward, and ``torch.compile`` can
+fuse it (measured: 116 vs 137 ms a step eager at 8192 points, 24 ms compiled at 4096, one thread).
+``tests/test_neural.py`` checks these derivatives against autograd.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Callable
 
 import torch
@@ -18,7 +19,6 @@ from torch import Tensor, nn
 
 from ..systems.base import StateDomain
 
-ACTIVATIONS = ("tanh", "relu", "softplus", "sine")
 
 
 @dataclass(frozen=True)
@@ -32,7 +32,7 @@ class NetworkConfig:
     kind: str = "siren"
     hidden: tuple[int, ...] = (128, 128, 128)
     activation: str = "tanh"
-    first_omega: float = 30.0
+    first_omega: float = 10.0
     hidden_omega: float = 30.0
 
     def __post_init__(self) -> None:
@@ -63,7 +63,7 @@ class InputEmbedding(nn.Module):
         lo, hi = domain.tensors()
         self.register_buffer("lo", lo, persistent=False)
         self.register_buffer("width", hi - lo, persistent=False)
-        self.register_buffer("periodic", torch.tensor(domain.periodic), persistent=False)
+        self.periodic = tuple(domain.periodic)
         self.horizon = float(horizon)
         self.n = domain.dim
         self.out_features = self.n + int(sum(domain.periodic)) + 1
@@ -76,22 +76,22 @@ class InputEmbedding(nn.Module):
         unit = (x - self.lo) / self.width  # (B, n) in [0, 1] inside the domain
         feats, jac_cols = [], []  # jac_cols: for each feature, (input index, d feature / d input) pairs
         for i in range(self.n):
-            if bool(self.periodic[i]):
+            if self.periodic[i]:
                 angle = 2 * math.pi * unit[:, i]
                 scale = 2 * math.pi / self.width[i]
                 feats += [torch.sin(angle), torch.cos(angle)]
                 jac_cols += [(i, scale * torch.cos(angle)), (i, -scale * torch.sin(angle))]
             else:
                 feats.append(2 * unit[:, i] - 1)
-                jac_cols.append((i, None if not tangents else torch.full_like(unit[:, i], 2.0) / self.width[i]))
+                jac_cols.append((i, 2.0 / self.width[i]))
         feats.append(2 * tau / self.horizon - 1)
-        jac_cols.append((self.n, None))
+        jac_cols.append((self.n, 2.0 / self.horizon))
         h = torch.stack(feats, dim=-1)
         if not tangents:
             return h, None
         dh = h.new_zeros(self.n + 1, *h.shape)
         for f, (i, d) in enumerate(jac_cols):
-            dh[i, :, f] = d if d is not None else 2.0 / self.horizon
+            dh[i, :, f] = d
         return h, dh
 
 
@@ -103,6 +103,23 @@ class _Layers(nn.Module):
         self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:]))
         self.act = act
         self.omegas = omegas  # per hidden layer; the output layer is plain linear
+        # Hidden-to-hidden matmuls may run in bfloat16 (AMX CPUs, GPUs); the input layer, whose
+        # pre-activations are scaled by a large omega, and the output layer stay in float32.
+        self.hidden_dtype: torch.dtype | None = None
+
+    def _linear(self, j: int, h: Tensor) -> Tensor:
+        lin = self.linears[j]
+        if self.hidden_dtype is None or j == 0 or j == len(self.linears) - 1:
+            return lin(h)
+        dt = self.hidden_dtype
+        return nn.functional.linear(h.to(dt), lin.weight.to(dt), lin.bias.to(dt)).to(h.dtype)
+
+    def _back(self, j: int, g: Tensor) -> Tensor:
+        """``g @ W_j``: the input-gradient step through linear layer ``j``."""
+        w = self.linears[j].weight
+        if self.hidden_dtype is None or j == 0:
+            return g @ w
+        return (g.to(self.hidden_dtype) @ w.to(self.hidden_dtype)).to(g.dtype)
 
     def _act(self, z: Tensor, omega: float) -> tuple[Tensor, Tensor]:
         """Activation value and its derivative w.r.t. ``z``."""
@@ -123,16 +140,22 @@ class _Layers(nn.Module):
             h = self._act(lin(h), self.omegas[k])[0]
         return self.linears[-1](h)
 
-    def forward_with_tangents(self, h: Tensor, dh: Tensor) -> tuple[Tensor, Tensor]:
-        """Output ``(B, out)`` and its tangents ``(k, B, out)`` given input tangents ``dh: (k, B, in)``."""
-        k = dh.shape[0]
-        for j, lin in enumerate(self.linears[:-1]):
-            z = lin(h)
-            dz = dh @ lin.weight.T  # one batched matmul for all k directions
-            a, da = self._act(z, self.omegas[j])
-            h, dh = a, dz * da.unsqueeze(0)
+    def forward_with_input_gradient(self, h: Tensor) -> tuple[Tensor, Tensor]:
+        """Scalar output ``(B,)`` and its gradient w.r.t. the input features ``(B, in)``.
+
+        The input gradient is back-propagated by hand (one matmul a layer), so the result stays an
+        ordinary differentiable function of the weights: the training step needs one backward pass.
+        """
+        slopes = []
+        for j in range(len(self.linears) - 1):
+            h, da = self._act(self._linear(j, h), self.omegas[j])
+            slopes.append(da)
         last = self.linears[-1]
-        return last(h), dh @ last.weight.T if k else dh
+        out = last(h).squeeze(-1)
+        g = last.weight.expand(h.shape[0], -1)  # d out / d h_L, (B, H_L)
+        for j in range(len(slopes) - 1, -1, -1):
+            g = self._back(j, g * slopes[j])
+        return out, g
 
 
 def _siren_init(layers: _Layers, first_omega: float, hidden_omega: float) -> None:
@@ -183,15 +206,21 @@ class ValueNetwork(nn.Module):
         """``NN(x, tau)``, shape ``(B,)``."""
         return self.layers(self.embed(x, tau)).squeeze(-1)
 
-    def value(self, x: Tensor, tau: Tensor, l: Tensor) -> Tensor:
-        """``V(x, tau)`` from the precomputed failure values ``l = l(x)``, shape ``(B,)``."""
-        return l + (tau / self.horizon) * self.scale * self.correction(x, tau)
+    def value(self, x: Tensor, tau: Tensor, l: Tensor, clamp: bool = True) -> Tensor:
+        """``V(x, tau)`` from the precomputed failure values ``l = l(x)``, shape ``(B,)``.
+
+        ``clamp``: return ``min(V, l)``. The true value never exceeds ``l`` (the state has not failed
+        yet), so clamping can only move the network closer to it, pointwise; training uses the raw form,
+        whose residual term ``l - V`` already penalises ``V > l`` and keeps a gradient there.
+        """
+        v = l + (tau / self.horizon) * self.scale * self.correction(x, tau)
+        return torch.minimum(v, l) if clamp else v
 
     def value_and_derivatives(self, x: Tensor, tau: Tensor, l: Tensor, grad_l: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``V``, ``grad_x V`` ``(B, n)`` and ``dV/dtau`` ``(B,)`` by forward tangents (differentiable in the weights)."""
         h, dh = self.embed.forward_with_tangents(x, tau)
-        out, dout = self.layers.forward_with_tangents(h, dh)
-        nn_val, dnn = out.squeeze(-1), dout.squeeze(-1)  # (B,), (n + 1, B)
+        nn_val, gh = self.layers.forward_with_input_gradient(h)
+        dnn = torch.einsum("kbf,bf->kb", dh, gh)  # d NN / d (x, tau), (n + 1, B)
         w = self.scale / self.horizon
         v = l + w * tau * nn_val
         grad_x = grad_l + (w * tau).unsqueeze(-1) * dnn[:-1].T

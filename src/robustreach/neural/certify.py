@@ -1,0 +1,183 @@
+"""Certification of a learnt safe set by worst-case rollouts and a scenario-optimisation bound.
+
+Following Lin & Bansal (2023, "Generating formal safety assurances for high-dimensional reachability"):
+states the value calls safe (``V > delta``) are sampled uniformly and simulated over the horizon with
+the value's robust safety controller ``u*(x)`` against the worst-case uncertainty within the model's
+bounds, ``d1 = -D1 sign(p)``, ``d2 = -D2 sign(p u*)`` at the value's gradient ``p`` (the minimising
+player of the same game); optionally also on a true plant. A state fails if ``l(x(t)) < 0`` at some
+step.
+
+Two stages keep the bound honest: a tuning sample (half uniform over ``{V > delta}``, half from the
+thin shell just above ``delta``, where failures concentrate) raises ``delta`` to the largest value among its
+failing states (so ``{V > delta}`` holds none of them); a fresh verification sample from
+``{V > delta}`` then gives ``k`` failures out of ``N``. With ``k`` failures, the violation level
+``epsilon`` is the smallest ``eps`` with ``P(Binomial(N, eps) <= k) <= 1 - beta``, i.e. the
+Clopper-Pearson upper bound ``epsilon = BetaInv(beta; k + 1, N - k)``; for ``k = 0`` this is
+``1 - (1 - beta)^(1/N)``, the solution of ``(1 - eps)^N = 1 - beta``. With confidence ``beta``, a
+uniformly drawn state of ``{V > delta}`` is unsafe (under the simulated model) with probability at most
+``epsilon``. If verification finds more than ``max_failures`` failures, ``delta`` is raised again and
+a fresh verification sample is drawn (at most ``max_rounds`` times).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import Tensor
+
+from ..systems.base import ControlAffineSystem
+from ..uncertainty.model import UncertainModel
+from .value import NeuralValue
+
+
+@dataclass(frozen=True)
+class CertificationConfig:
+    """Sample sizes, confidence, integration step and the allowed failures of the verification sample."""
+
+    tune_samples: int = 10_000
+    tune_band: float = 0.05     # half the tuning sample lies in the thin shell delta < V < delta + band
+    samples: int = 10_000
+    beta: float = 1 - 1e-6
+    max_failures: int = 0
+    max_rounds: int = 5
+    dt: float = 0.005
+    time_varying: bool = True   # controller uses grad V(x, T - t) (finite horizon) instead of grad V(x, T)
+    batch: int = 20_000
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class CertificationResult:
+    """The certified level and its scenario bound (``epsilon`` at confidence ``beta``)."""
+
+    delta: float
+    epsilon: float
+    beta: float
+    samples: int
+    failures: int
+    tune_failures: int
+    rounds: int
+    left_domain: int
+    on_plant: bool
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def violation_bound(samples: int, failures: int, beta: float) -> float:
+    """Upper bound ``epsilon`` on the violation probability from ``failures`` of ``samples`` at confidence ``beta``."""
+    if samples <= 0:
+        return 1.0
+    if failures >= samples:
+        return 1.0
+    from scipy import stats  # imported here: loading a checkpoint should not pay for scipy
+
+    return float(stats.beta.ppf(beta, failures + 1, samples - failures))
+
+
+def sample_safe_states(value: NeuralValue, count: int, level: float, generator: torch.Generator,
+                       batch: int = 20_000, max_draws: int = 200, upper: float = float("inf")) -> tuple[Tensor, Tensor]:
+    """``count`` uniform states with ``level < V < upper`` (rejection sampling) and their values."""
+    xs, vs, have = [], [], 0
+    for _ in range(max_draws):
+        x = value.domain.sample(batch, generator=generator)
+        v = value.value(x)
+        keep = (v > level) & (v < upper)
+        xs.append(x[keep])
+        vs.append(v[keep])
+        have += int(keep.sum())
+        if have >= count:
+            break
+    if have == 0:
+        return value.domain.sample(0, generator=generator), torch.zeros(0)
+    return torch.cat(xs)[:count], torch.cat(vs)[:count]
+
+
+def _rk4(x: Tensor, rate, dt: float) -> Tensor:
+    k1 = rate(x)
+    k2 = rate(x + 0.5 * dt * k1)
+    k3 = rate(x + 0.5 * dt * k2)
+    k4 = rate(x + dt * k3)
+    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def rollout_failures(value: NeuralValue, x0: Tensor, model: UncertainModel | None = None,
+                     plant: ControlAffineSystem | None = None, dt: float = 0.005,
+                     time_varying: bool = True) -> tuple[Tensor, Tensor]:
+    """Simulate ``x0`` over the horizon under the safety controller; ``(failed, left_domain)`` booleans ``(B,)``.
+
+    Without ``plant``: the uncertain ``model`` (default: the value's own tabulated fields) with the
+    worst-case ``d1, d2`` at the value's gradient. With ``plant``: the plant's own dynamics. Controls and
+    uncertainty are held over each RK4 step (a sampled-data controller).
+    """
+    model = model or value.as_uncertain_model()
+    steps = max(1, int(round(value.horizon / dt)))
+    dt = value.horizon / steps
+    x = x0.clone()
+    failed = value.failure(x) < 0
+    left = torch.zeros_like(failed)
+    lo, hi = value.domain.tensors()
+    free = ~torch.tensor(value.domain.periodic)
+    for k in range(steps):
+        tau = value.horizon - k * dt if time_varying else value.horizon
+        _, p = value.value_and_gradient(x, tau)
+        u = value.fields(x).game(p, value.controls).u
+        if plant is not None:
+            rate = lambda z, u=u: plant.dynamics(z, u)  # noqa: E731
+        else:
+            f = model.fields(x)
+            d1 = -f.D1 * torch.sign(p)
+            d2 = -f.D2 * torch.sign(p.unsqueeze(-1) * u.unsqueeze(-2))
+            drift, gain = f.f1 + d1, f.f2 + d2
+            rate = lambda z, drift=drift, gain=gain, u=u: drift + torch.einsum("bnm,bm->bn", gain, u)  # noqa: E731
+        x = value.domain.wrap(_rk4(x, rate, dt))
+        failed |= value.failure(x) < 0
+        left |= (((x < lo) | (x > hi)) & free).any(-1)
+    return failed, left
+
+
+def certify(value: NeuralValue, model: UncertainModel | None = None, plant: ControlAffineSystem | None = None,
+            config: CertificationConfig | None = None) -> CertificationResult:
+    """Raise the level until sampled safe states survive worst-case rollouts; return the level and its bound.
+
+    The value is not changed; set ``value.level = result.delta`` to use the certified set ``{V > delta}``.
+    With ``plant``, a state fails if it fails under the uncertain model *or* on the plant.
+    """
+    cfg = config or CertificationConfig()
+    gen = torch.Generator().manual_seed(cfg.seed)
+
+    def fails(x: Tensor) -> tuple[Tensor, Tensor]:
+        out, left = [], []
+        for i in range(0, x.shape[0], cfg.batch):
+            xb = x[i:i + cfg.batch]
+            f, lft = rollout_failures(value, xb, model, None, cfg.dt, cfg.time_varying)
+            if plant is not None:
+                fp, lp = rollout_failures(value, xb, model, plant, cfg.dt, cfg.time_varying)
+                f, lft = f | fp, lft | lp
+            out.append(f)
+            left.append(lft)
+        return (torch.cat(out), torch.cat(left)) if out else (torch.zeros(0, dtype=torch.bool),) * 2
+
+    delta = float(value.level)
+    # Tuning may sample as it likes (it is not part of the bound): half near the boundary, where
+    # the failures are, half uniform over the safe set.
+    xs, vs = sample_safe_states(value, cfg.tune_samples - cfg.tune_samples // 2, delta, gen, cfg.batch)
+    xb, vb = sample_safe_states(value, cfg.tune_samples // 2, delta, gen, cfg.batch, upper=delta + cfg.tune_band)
+    x, v = torch.cat([xs, xb]), torch.cat([vs, vb])
+    failed, _ = fails(x)
+    tune_failures = int(failed.sum())
+    if tune_failures:
+        delta = max(delta, float(v[failed].max()))
+
+    rounds = 0
+    while True:
+        rounds += 1
+        x, v = sample_safe_states(value, cfg.samples, delta, gen, cfg.batch)
+        failed, left = fails(x)
+        n, k, left_count = x.shape[0], int(failed.sum()), int(left.sum())
+        if k <= cfg.max_failures or rounds >= cfg.max_rounds:
+            break  # the reported (n, k) always belong to the returned delta
+        delta = max(delta, float(v[failed].max()))
+    return CertificationResult(delta=delta, epsilon=violation_bound(n, k, cfg.beta), beta=cfg.beta, samples=n,
+                               failures=k, tune_failures=tune_failures, rounds=rounds, left_domain=left_count,
+                               on_plant=plant is not None)

@@ -1,0 +1,83 @@
+"""The one configuration object of a neural value fit (flat, so a YAML file maps onto it directly)."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from .networks import NetworkConfig
+
+
+@dataclass
+class ValueTrainingConfig:
+    """Everything that defines a DeepReach-style fit of the robust value function.
+
+    Defaults are the measured best on the robust pendulum (2-core CPU): SIREN 3 x 128 with
+    ``first_omega = 10`` (DeepReach's 30 reached IoU 0.92 where 10 reached 0.98 after 1500 steps),
+    4096 points a step, Adam 1e-3 with a cosine decay over the second half, curriculum over 20%.
+
+    Network: ``network`` is ``siren`` or ``mlp``; ``hidden`` the hidden widths; ``activation`` the MLP's
+    (tanh / relu / softplus); ``first_omega`` / ``hidden_omega`` the SIREN frequencies; ``output_scale``
+    the size of the learnt correction in ``V = l + (tau / T) * output_scale * NN``.
+    Optimisation: ``steps`` iterations of ``batch_points`` collocation points, Adam at ``lr``, cosine decay
+    to ``lr * lr_final_ratio`` over the last ``lr_decay_fraction`` of the steps, ``loss`` ``l1`` or ``l2``.
+    Curriculum: the largest time-to-go sampled grows linearly from 0 to the horizon over the first
+    ``curriculum_fraction`` of the steps (0 = the whole horizon from the start).
+    Points: a pool of ``pool_size`` states with precomputed model fields, redrawn every
+    ``pool_resample_every`` steps (0 = never); ``sampling`` ``uniform``, ``residual`` (a
+    ``residual_fraction`` of each batch from the highest-residual of ``residual_candidates`` pairs scored
+    every ``residual_refresh_every`` steps, keeping the top ``residual_keep`` share) or ``level`` (the
+    same, scoring closeness to the zero level set ``-|V|`` instead of the residual).
+    Validation: every ``validation_interval`` steps against the reference, if one is given, with a
+    level-set picture every ``figure_interval`` validations (0 = only at the end).
+    Checkpoint: the model fields are tabulated at ``table_resolution`` nodes a dim.
+    Speed: ``compile`` wraps the loss (network, input gradient, Hamiltonian, residual) in ``torch.compile``
+    (fuses the elementwise work; ~2-15 s to compile once a process); ``bf16_hidden`` runs the hidden
+    128-wide matmuls in bfloat16 (fast on CPUs with AMX and on GPUs) while the input layer, the
+    Hamiltonian and the residual stay in float32.
+    """
+
+    network: str = "siren"
+    hidden: tuple[int, ...] = (128, 128, 128)
+    activation: str = "tanh"
+    first_omega: float = 10.0
+    hidden_omega: float = 30.0
+    output_scale: float = 1.0
+    steps: int = 3000
+    batch_points: int = 4096
+    lr: float = 1e-3
+    lr_final_ratio: float = 0.05
+    lr_decay_fraction: float = 0.5
+    loss: str = "l1"
+    curriculum_fraction: float = 0.2
+    pool_size: int = 200_000
+    pool_resample_every: int = 0
+    sampling: str = "uniform"
+    residual_fraction: float = 0.25
+    residual_candidates: int = 65536
+    residual_keep: float = 0.1
+    residual_refresh_every: int = 100
+    validation_interval: int = 500
+    figure_interval: int = 0
+    table_resolution: int = 201
+    compile: bool = False
+    bf16_hidden: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        self.hidden = tuple(int(h) for h in self.hidden)
+        if self.sampling not in ("uniform", "residual", "level"):
+            raise ValueError(f"sampling must be 'uniform', 'residual' or 'level', got {self.sampling!r}")
+        if self.loss not in ("l1", "l2"):
+            raise ValueError(f"loss must be 'l1' or 'l2', got {self.loss!r}")
+        if self.steps < 1 or self.batch_points < 1:
+            raise ValueError("steps and batch_points must be positive")
+        if not 0.0 <= self.curriculum_fraction <= 1.0:
+            raise ValueError(f"curriculum_fraction must be in [0, 1], got {self.curriculum_fraction}")
+        self.network_config()  # validate the architecture early
+
+    def network_config(self) -> NetworkConfig:
+        return NetworkConfig(self.network, self.hidden, self.activation, self.first_omega, self.hidden_omega)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d

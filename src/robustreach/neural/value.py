@@ -1,0 +1,222 @@
+"""``NeuralValue``: a trained value network as a :class:`~robustreach.value.ValueFunction`, in one ``.ckpt`` file.
+
+The file is ``torch.save`` of a plain dict (tensors, numbers, strings; readable with
+``torch.load(weights_only=True)``) tagged ``format: robustreach-neural-v1``. It holds the network config
+and weights, the system description, controls, domain, horizon, certified level, and the uncertain
+model's fields as a :class:`~robustreach.neural.table.StateTable` (multilinear interpolation on a grid
+over the dims the fields depend on; 201 nodes a dim by default), so a filter needs nothing else. The
+failure function is stored as the registered system that defines it (rebuilt with
+:func:`robustreach.systems.make_system` and checked at save time) or, failing that, as a table too.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from torch import Tensor
+
+from ..systems.base import ControlAffineSystem, ControlBox, StateDomain
+from ..uncertainty.model import ModelFields, UncertainModel
+from ..value import ValueFunction
+from .networks import NetworkConfig, ValueNetwork
+from .table import StateTable
+
+FORMAT = "robustreach-neural-v1"
+
+
+class CheckpointError(ValueError):
+    """A file is not a readable ``robustreach-neural-v1`` checkpoint."""
+
+
+class MissingCheckpointError(CheckpointError, FileNotFoundError):
+    """No file at the checkpoint path (both a ``ValueError`` and a ``FileNotFoundError``)."""
+
+
+def _pack_fields(f: ModelFields) -> Tensor:
+    b = f.f1.shape[0]
+    return torch.cat([f.f1, f.f2.reshape(b, -1), f.D1, f.D2.reshape(b, -1)], dim=-1)
+
+
+def _unpack_fields(c: Tensor, n: int, m: int) -> ModelFields:
+    b = c.shape[0]
+    f1, f2, D1, D2 = torch.split(c, [n, n * m, n, n * m], dim=-1)
+    # Interpolated half-widths of non-negative tables stay non-negative; clamp guards round-off only.
+    return ModelFields(f1, f2.reshape(b, n, m), D1.clamp_min(0), D2.reshape(b, n, m).clamp_min(0))
+
+
+def failure_owner(failure: Any) -> ControlAffineSystem | None:
+    """The system whose ``failure`` this is (a system, or its bound ``failure`` method), else ``None``."""
+    if isinstance(failure, ControlAffineSystem):
+        return failure
+    owner = getattr(failure, "__self__", None)
+    return owner if isinstance(owner, ControlAffineSystem) else None
+
+
+def failure_function(failure: Any) -> Callable[[Tensor], Tensor]:
+    """Accept a system or a callable ``l(x)``; return the callable."""
+    return failure.failure if isinstance(failure, ControlAffineSystem) else failure
+
+
+def _rebuild_system_failure(desc: dict) -> Callable[[Tensor], Tensor]:
+    from ..systems import make_system
+    return make_system(desc["name"], **desc.get("params", {})).failure
+
+
+def _failure_spec(failure: Any, domain: StateDomain, generator: torch.Generator, resolution: int) -> dict:
+    """How the checkpoint stores ``l``: as the registered system (if it rebuilds identically) or as a table."""
+    fn = failure_function(failure)
+    owner = failure_owner(failure)
+    if owner is not None:
+        desc = owner.describe()
+        try:
+            rebuilt = _rebuild_system_failure(desc)
+            x = domain.sample(2048, generator=generator)
+            if torch.allclose(rebuilt(x), fn(x), atol=1e-6, rtol=0):
+                return {"kind": "system", "system": desc}
+        except (ValueError, TypeError, KeyError):
+            pass
+    table = StateTable.tabulate(lambda x: fn(x).unsqueeze(-1), domain, generator, resolution)
+    return {"kind": "table", "table": table.state_dict()}
+
+
+def _failure_from_spec(spec: dict) -> Callable[[Tensor], Tensor]:
+    if spec["kind"] == "system":
+        return _rebuild_system_failure(spec["system"])
+    table = StateTable.from_state_dict(spec["table"])
+    return lambda x: table(x).squeeze(-1)
+
+
+class NeuralValue(ValueFunction):
+    """``V(x) = V_net(x, tau = T)``, its autograd gradient, and the tabulated uncertain model's fields.
+
+    ``value(x, tau)`` and ``gradient(x, tau)`` also accept a time-to-go (default: the full horizon ``T``,
+    the start of the horizon, where the safe set is defined). Inputs are batched ``(B, n)``.
+    """
+
+    def __init__(self, net: ValueNetwork, failure_spec: dict, fields_table: StateTable, controls: ControlBox,
+                 domain: StateDomain, system: dict, level: float = 0.0, info: dict | None = None) -> None:
+        self.net = net.eval()
+        for p in self.net.parameters():
+            p.requires_grad_(False)
+        self.failure_spec = failure_spec
+        self.failure = _failure_from_spec(failure_spec)
+        self.fields_table = fields_table
+        self.controls, self.domain, self.system = controls, domain, dict(system)
+        self.level = float(level)
+        self.info = dict(info or {})
+
+    @property
+    def horizon(self) -> float:
+        return self.net.horizon
+
+    # ---- construction ----------------------------------------------------------------------------
+    @classmethod
+    def from_model(cls, net: ValueNetwork, model: UncertainModel, failure: Any, system: dict | None = None,
+                   table_resolution: int = 201, seed: int = 0, info: dict | None = None) -> "NeuralValue":
+        """Package a trained network with the uncertain model's fields (tabulated) and the failure function."""
+        gen = torch.Generator().manual_seed(seed)
+        table = StateTable.tabulate(lambda x: _pack_fields(model.fields(x)), model.domain, gen, table_resolution)
+        spec = _failure_spec(failure, model.domain, gen, table_resolution)
+        owner = failure_owner(failure)
+        if system is None:
+            system = owner.describe() if owner is not None else dict((model.info or {}).get("system", {}))
+        info = {"model_name": model.name, **(info or {})}
+        return cls(net, spec, table, model.controls, model.domain, system, 0.0, info)
+
+    # ---- ValueFunction ---------------------------------------------------------------------------
+    def _prepare(self, x: Tensor, tau: float | Tensor | None) -> tuple[Tensor, Tensor]:
+        x = torch.as_tensor(x, dtype=torch.float32)
+        if x.ndim != 2 or x.shape[-1] != self.state_dim:
+            raise ValueError(f"states must have shape (B, {self.state_dim}), got {tuple(x.shape)}")
+        t = torch.as_tensor(self.horizon if tau is None else tau, dtype=torch.float32)
+        return x, torch.broadcast_to(t, x.shape[:1]).contiguous()
+
+    def _value(self, x: Tensor, tau: Tensor) -> Tensor:
+        return self.net.value(x, tau, self.failure(x))
+
+    def value(self, x: Tensor, tau: float | Tensor | None = None, chunk: int = 65536) -> Tensor:
+        x, t = self._prepare(x, tau)
+        with torch.no_grad():
+            return torch.cat([self._value(x[i:i + chunk], t[i:i + chunk]) for i in range(0, x.shape[0], chunk)]) \
+                if x.shape[0] else x.new_zeros(0)
+
+    def value_and_gradient(self, x: Tensor, tau: float | Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``V`` ``(B,)`` and ``grad_x V`` ``(B, n)`` by autograd in one pass."""
+        x, t = self._prepare(x, tau)
+        with torch.enable_grad():
+            xg = x.detach().requires_grad_(True)
+            v = self._value(xg, t)
+            (g,) = torch.autograd.grad(v.sum(), xg)
+        return v.detach(), g.detach()
+
+    def gradient(self, x: Tensor, tau: float | Tensor | None = None) -> Tensor:
+        return self.value_and_gradient(x, tau)[1]
+
+    def fields(self, x: Tensor) -> ModelFields:
+        x = torch.as_tensor(x, dtype=torch.float32)
+        return _unpack_fields(self.fields_table(x), self.state_dim, self.controls.dim)
+
+    def as_uncertain_model(self) -> UncertainModel:
+        """The stored (tabulated) uncertain model, for rollouts and certification."""
+        return UncertainModel(self.fields, self.controls, self.domain, self.info.get("model_name", "tabulated"),
+                              {"system": self.system})
+
+    # ---- checkpoint ------------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        return {
+            "format": FORMAT,
+            "network": {"config": self.net.config.to_dict(), "state_dict": self.net.state_dict(),
+                        "horizon": self.net.horizon, "scale": self.net.scale},
+            "system": self.system,
+            "controls": {"lo": list(self.controls.lo), "hi": list(self.controls.hi)},
+            "domain": {"lo": list(self.domain.lo), "hi": list(self.domain.hi),
+                       "periodic": list(self.domain.periodic), "names": list(self.domain.names)},
+            "horizon": self.horizon,
+            "level": self.level,
+            "failure": self.failure_spec,
+            "fields": {"kind": "table", "table": self.fields_table.state_dict(),
+                       "state_dim": self.state_dim, "control_dim": self.controls.dim},
+            "info": self.info,
+        }
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(self.to_dict(), tmp)
+        tmp.replace(path)  # never leave a half-written checkpoint under the real name
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "NeuralValue":
+        path = Path(path)
+        if not path.is_file():
+            raise MissingCheckpointError(f"{path}: no neural value checkpoint there")
+        try:
+            d = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:  # noqa: BLE001 - truncated, foreign or pickled-object files alike
+            raise CheckpointError(f"{path}: not a readable {FORMAT} checkpoint ({type(err).__name__}: {err})") from err
+        if not isinstance(d, dict) or d.get("format") != FORMAT:
+            found = d.get("format") if isinstance(d, dict) else type(d).__name__
+            raise CheckpointError(f"{path}: not a {FORMAT} checkpoint (format tag {found!r}); "
+                                  "a Lightning training checkpoint is not a value checkpoint")
+        try:
+            return cls.from_dict(d)
+        except (KeyError, TypeError, RuntimeError, ValueError) as err:
+            raise CheckpointError(f"{path}: damaged {FORMAT} checkpoint ({type(err).__name__}: {err})") from err
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NeuralValue":
+        dom = d["domain"]
+        domain = StateDomain(tuple(dom["lo"]), tuple(dom["hi"]), tuple(dom["periodic"]), tuple(dom["names"]))
+        controls = ControlBox(tuple(d["controls"]["lo"]), tuple(d["controls"]["hi"]))
+        netd = d["network"]
+        cfg = NetworkConfig(**{**netd["config"], "hidden": tuple(netd["config"]["hidden"])})
+        net = ValueNetwork(cfg, domain, netd["horizon"], netd["scale"])
+        net.load_state_dict(netd["state_dict"])
+        if not math.isclose(float(d["horizon"]), net.horizon):
+            raise ValueError("horizon disagrees with the network's")
+        table = StateTable.from_state_dict(d["fields"]["table"])
+        return cls(net, d["failure"], table, controls, domain, d["system"], float(d["level"]), d.get("info"))
