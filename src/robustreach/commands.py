@@ -148,13 +148,21 @@ def fit_value_command(system: SystemConfig, model: BoundsConfig, value, trainer:
     plant = system.build()
     uncertain = build_uncertain_model(plant, model)
     kwargs = trainer_kwargs(trainer, logger, "value")
-    kwargs["enable_checkpointing"] = True
+    # The step-driven loader never ends an epoch, so training checkpoints are written every N steps
+    # (into trainer.default_root_dir/checkpoints); `--resume` takes one of them.
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    every = max(1, min(value.validation_interval, value.steps))
+    kwargs.update(enable_checkpointing=True, callbacks=[ModelCheckpoint(
+        dirpath=Path(trainer.default_root_dir) / "checkpoints", every_n_train_steps=every, save_last=True)])
     neural = fit_value(uncertain, plant, horizon, value, reference=reference, trainer_kwargs=kwargs,
                        ckpt_path=resume, system=plant.describe())
     if certify:
-        from .neural.certify import certify_value
-        result = certify_value(neural, n_samples=certify, plant=plant)
+        from .neural.certify import CertificationConfig, certify as certify_value
+        result = certify_value(neural, plant=plant if model.kind != "truth" else None,
+                               config=CertificationConfig(samples=certify, tune_samples=certify))
+        neural.level = result.delta
         print(result)
+    neural.info["config"] = resolved_config
     path = neural.save(out)
     history = neural.info.get("history") or []
     print(f"wrote {path}" + (f"; last validation: {history[-1]}" if history else ""))

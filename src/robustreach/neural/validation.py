@@ -100,15 +100,16 @@ def safe_set_metrics(net_value: np.ndarray, ref_value: np.ndarray, level: float 
     ``recovered``: |N & G| / |G|; ``value_mse``: mean squared value difference over all points.
     Empty sets give 0 shares (and IoU 1 when both are empty).
     """
+    from ..evaluate.metrics import false_safe, iou
+
     net_value, ref_value = np.asarray(net_value, np.float64).reshape(-1), np.asarray(ref_value, np.float64).reshape(-1)
     if net_value.shape != ref_value.shape:
         raise ValueError(f"value arrays differ in size: {net_value.shape} vs {ref_value.shape}")
     n, g = net_value > level, ref_value > 0
-    inter, union = float(np.sum(n & g)), float(np.sum(n | g))
     return {
-        "iou": inter / union if union else 1.0,
-        "false_safe": float(np.sum(n & ~g)) / float(np.sum(n)) if n.any() else 0.0,
-        "recovered": inter / float(np.sum(g)) if g.any() else 0.0,
+        "iou": iou(n, g),
+        "false_safe": false_safe(n, g),
+        "recovered": float(np.sum(n & g)) / float(np.sum(g)) if g.any() else 0.0,
         "value_mse": float(np.mean((net_value - ref_value) ** 2)),
     }
 
