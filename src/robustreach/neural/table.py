@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import Callable
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -109,6 +110,20 @@ class StateTable:
                 weight = weight * (fracs[d] if up else 1 - fracs[d])
             out = out + weight.unsqueeze(-1) * flat[index].to(x.dtype)
         return out
+
+    def lookup_np(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`__call__` in numpy (float64) through the grid's interpolator: the filter's fast path."""
+        if not self.dims:
+            return np.broadcast_to(self.values.double().numpy().reshape(1, -1), (x.shape[0], self.values.shape[-1]))
+        if getattr(self, "_np", None) is None:
+            from ..grid.grid import Grid
+            from ..grid.interpolation import Interpolator
+            lo = [float(a[0]) for a in self.axes]
+            hi = [float(a[0] + (a[1] - a[0]) * len(a)) if p else float(a[-1]) for a, p in zip(self.axes, self.periodic)]
+            grid = Grid(lo, hi, [len(a) for a in self.axes], self.periodic)
+            self._np = (Interpolator(grid), self.values.double().numpy().reshape(-1, self.values.shape[-1]))
+        interp, flat = self._np
+        return interp.interpolate(flat, np.ascontiguousarray(x[:, self.dims], dtype=np.float64), outside="clip")
 
     def state_dict(self) -> dict:
         return {"dims": self.dims, "axes": [a.clone() for a in self.axes], "periodic": self.periodic,

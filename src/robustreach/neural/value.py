@@ -14,13 +14,14 @@ import math
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from ..systems.base import ControlAffineSystem, ControlBox, StateDomain
 from ..uncertainty.model import ModelFields, UncertainModel
-from ..value import ValueFunction
-from .networks import NetworkConfig, ValueNetwork
+from ..value import PointQuery, ValueFunction
+from .networks import NetworkConfig, ValueNetwork, failure_with_gradient
 from .table import StateTable
 
 FORMAT = "robustreach-neural-v1"
@@ -153,6 +154,20 @@ class NeuralValue(ValueFunction):
 
     def gradient(self, x: Tensor, tau: float | Tensor | None = None) -> Tensor:
         return self.value_and_gradient(x, tau)[1]
+
+    def query_np(self, x) -> PointQuery:
+        """Value, gradient and fields in one pass for the filter's hot path: the network's own forward
+        tangents give ``grad V`` without building an autograd graph (the clamp ``min(V, l)`` included)."""
+        xt, t = self._prepare(torch.as_tensor(np.asarray(x, dtype=np.float32)), None)
+        l, grad_l = failure_with_gradient(self.failure, xt)
+        with torch.no_grad():
+            v, g, _ = self.net.value_and_derivatives(xt, t, l, grad_l)
+            clamped = v > l
+            v, g = torch.where(clamped, l, v), torch.where(clamped[:, None], grad_l, g)
+        c = self.fields_table.lookup_np(np.asarray(x, dtype=np.float64).reshape(-1, self.state_dim))
+        f = _unpack_fields(torch.from_numpy(np.ascontiguousarray(c)), self.state_dim, self.controls.dim)
+        return PointQuery(v.numpy().astype(np.float64), g.numpy().astype(np.float64),
+                          f.f1.numpy(), f.f2.numpy(), f.D1.numpy(), f.D2.numpy())
 
     def fields(self, x: Tensor) -> ModelFields:
         x = torch.as_tensor(x, dtype=torch.float32)
