@@ -66,7 +66,7 @@ class PendulumStudyConfig:
     def quick(self) -> "PendulumStudyConfig":
         """The reduced run (`--quick`): coarser grid, fewer M, one seed, a short neural fit."""
         return replace(self, grid_shape=[101, 101], ablation_sizes=[100, 300, 1000], ablation_seeds=1,
-                       value=replace(self.value, steps=min(self.value.steps, 1500), batch_points=4096,
+                       value=replace(self.value, steps=min(self.value.steps, 1000), batch_points=4096,
                                      pool_size=100_000, table_resolution=101, validation_interval=500))
 
 
@@ -135,10 +135,12 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
 
     ensemble, data = train_ensemble(system, cfg, cfg.train_samples, cfg.seed)
     metrics: dict = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "methods": {}}
+    solved_values: dict[str, GridValue] = {}
     heldout = collect_rollouts(system, replace(cfg.collection, num_samples=5000, seed=cfg.seed + 10_000))
     for kind in METHODS:
         model = method_model(system, kind, ensemble, cfg, cfg.seed)
         solved = grid_value(model, system, grid, cfg)
+        solved_values[kind] = solved
         values[kind] = solved.value_grid
         metrics["methods"][kind] = set_metrics(values[kind], truth_safe)
         metrics["methods"][kind]["bounds_coverage"] = coverage_report(model, heldout).per_component
@@ -147,14 +149,14 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
     if cfg.neural:
         from ..neural.fit import fit_value
         model = method_model(system, "ours", ensemble, cfg, cfg.seed)
-        reference = {"axes": grid.axes_np(), "periodic": list(grid.periodic), "value": values["ours"]}
-        neural = fit_value(model, system, cfg.horizon, cfg.value, reference=reference, system=system.describe())
+        neural = fit_value(model, system, cfg.horizon, cfg.value, reference=solved_values["ours"],
+                           system=system.describe())
         neural.save(out / "robust_neural.ckpt")
         points = grid.points()
         values["ours_neural"] = neural.value(points).detach().numpy().reshape(grid.shape)
         m = set_metrics(values["ours_neural"], truth_safe)
-        m["iou_vs_grid"] = float(((values["ours_neural"] > 0) & (values["ours"] > 0)).sum()
-                                 / max(1, ((values["ours_neural"] > 0) | (values["ours"] > 0)).sum()))
+        m["iou_vs_grid"] = iou(values["ours_neural"] > 0, values["ours"] > 0)
+        m["train_time_s"] = neural.info.get("train_time_s")
         metrics["methods"]["ours_neural"] = m
         log(f"{LABELS['ours_neural']:>20}: {json.dumps(m)}")
     fig = plot_safe_sets(grid.axes_np(), {LABELS[k]: v for k, v in values.items() if k != "truth"},
