@@ -195,7 +195,8 @@ class ValueModule(L.LightningModule):
         n_val = len(self.history)
         last = self.global_step >= self.config.steps
         fig_every = self.config.figure_interval
-        if self.global_rank == 0 and self.reference.dim >= 2 and (last or (fig_every and n_val % fig_every == 0)):
+        if self.global_rank == 0 and self.reference.dim >= 2 and self.logger is not None \
+                and (last or (fig_every and n_val % fig_every == 0)):
             self.log_figure(net_value, metrics)
 
     def on_train_end(self) -> None:
@@ -205,7 +206,8 @@ class ValueModule(L.LightningModule):
         net_value = self.value_on_reference()
         metrics = safe_set_metrics(net_value, self.reference.value)
         self.history.append({"step": int(self.global_step), "train_time_s": self.train_time, **metrics})
-        if self.global_rank == 0 and self.reference.dim >= 2:
+        # Figures go only where the user asked for logs: no logger, no files in the working directory.
+        if self.global_rank == 0 and self.reference.dim >= 2 and self.logger is not None:
             self.log_figure(net_value, metrics)
 
     def log_figure(self, net_value: np.ndarray, metrics: dict) -> None:
