@@ -182,3 +182,18 @@ def reproduce_pendulum(study, out: str, quick: bool, resolved_config: dict) -> N
     from .experiments.pendulum import run_pendulum_study
 
     run_pendulum_study(study.quick() if quick else study, out)
+
+
+def _turtlebot_study_type():
+    from .experiments.turtlebot import TurtleBotStudyConfig
+    return TurtleBotStudyConfig
+
+
+@command("reproduce turtlebot", "Reproduce the paper's TurtleBot study on the simulated payload vehicle.",
+         {"study": _turtlebot_study_type()},
+         {"out": (str, "results/turtlebot", "output directory"),
+          "quick": (bool, False, "reduced run: smaller nets, fewer steps, coarser grids")})
+def reproduce_turtlebot(study, out: str, quick: bool, resolved_config: dict) -> None:
+    from .experiments.turtlebot import run_turtlebot_study
+
+    run_turtlebot_study(study.quick() if quick else study, out)

@@ -1,0 +1,139 @@
+"""Wall time and peak memory of the TurtleBot study's two 4-D solves: the neural robust safe set (main
+path) and the coarse grid cross-check, and their agreement (IoU of the safe sets on the grid nodes).
+
+Each solve runs in its own process, so its peak resident memory (``resource.getrusage``: the whole
+process, torch's C++ allocations included, which ``tracemalloc`` does not see) is its own. The ensemble
+comes from a study run (``results/turtlebot/ensemble.ckpt``) or is trained first (not timed here).
+The 1-minute load average before and after each stage is printed: the CPU may be shared.
+
+    python scripts/bench_turtlebot.py --ensemble results/turtlebot/ensemble.ckpt
+    python scripts/bench_turtlebot.py --quick --threads 2 --json bench.json
+
+Targets (issue 7): the neural set in under 20 minutes on 2 cores, IoU >= 0.95 with the grid.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+
+def parse(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--ensemble", help="ensemble checkpoint of a study run (default: train one first)")
+    p.add_argument("--quick", action="store_true", help="the --quick study config (small nets, coarse grid)")
+    p.add_argument("--steps", type=int, help="neural training steps (default: the config's)")
+    p.add_argument("--grid", help="4-D grid shape, e.g. 31,31,24,11 (default: the config's)")
+    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    p.add_argument("--json", help="also write the results here")
+    p.add_argument("--stage", choices=["grid", "neural"], help=argparse.SUPPRESS)  # child processes
+    p.add_argument("--work", help=argparse.SUPPRESS)
+    return p.parse_args(argv)
+
+
+def study_config(args):
+    from robustreach.experiments.turtlebot import TurtleBotStudyConfig
+
+    cfg = TurtleBotStudyConfig()
+    cfg = cfg.quick() if args.quick else cfg
+    if args.steps:
+        cfg = replace(cfg, value=replace(cfg.value, steps=args.steps))
+    if args.grid:
+        cfg = replace(cfg, grid_shape=[int(v) for v in args.grid.split(",")])
+    return cfg
+
+
+def peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+
+
+def child(args) -> None:
+    """One stage in this process; prints one JSON line."""
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from robustreach.ensemble import load_ensemble
+    from robustreach.experiments.turtlebot import GridSolve, fit_neural, solve_on_grid
+    from robustreach.grid import Grid
+    from robustreach.uncertainty import BoundsConfig, build_uncertain_model
+
+    cfg = study_config(args)
+    vehicle = cfg.system.build()
+    ensemble = load_ensemble(args.ensemble)
+    model = build_uncertain_model(vehicle, BoundsConfig(kind="ours", ensemble=None, alpha=cfg.alpha, gamma=cfg.gamma),
+                                  ensemble)
+    grid = Grid.from_domain(vehicle.domain, cfg.grid_shape)
+    work = Path(args.work)
+    base_rss, load0 = peak_rss_mib(), os.getloadavg()[0]
+    start = time.perf_counter()
+    if args.stage == "grid":
+        solve = solve_on_grid(model, vehicle.failure, grid, vehicle.describe(), cfg)
+        wall = time.perf_counter() - start
+        np.save(work / "grid_nodes.npy", solve.nodes)
+        row = {"stage": "grid", "grid_shape": list(grid.shape), **solve.check}
+    else:
+        nodes = np.load(work / "grid_nodes.npy")
+        reference = GridSolve(None, nodes, {})
+        neural = fit_neural(model, vehicle, cfg, reference, grid)
+        wall = time.perf_counter() - start
+        safe = neural.value(grid.points()).numpy() > 0
+        ref = nodes > 0
+        row = {"stage": "neural", "steps": neural.info.get("steps"), "batch_points": cfg.value.batch_points,
+               "train_time_s": neural.info.get("train_time_s"),
+               "iou_vs_grid": float((safe & ref).sum() / max(1, (safe | ref).sum())),
+               "false_safe_vs_grid": float((safe & ~ref).sum() / max(1, safe.sum())),
+               "history": neural.info.get("history")}
+    row.update({"wall_s": wall, "peak_rss_mib": peak_rss_mib(), "rss_before_mib": base_rss,
+                "load_before": load0, "load_after": os.getloadavg()[0], "threads": args.threads})
+    print("RESULT " + json.dumps(row), flush=True)
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    if args.stage:
+        child(args)
+        return 0
+    with tempfile.TemporaryDirectory() as work:
+        ensemble = args.ensemble
+        if ensemble is None:
+            from robustreach.experiments.turtlebot import collect_trajectories, train_ensemble
+
+            cfg = study_config(args)
+            print("training the ensemble (not timed) ...", flush=True)
+            module, trainer = train_ensemble(collect_trajectories(cfg.system.build(), cfg.data), cfg)
+            ensemble = str(Path(work) / "ensemble.ckpt")
+            trainer.save_checkpoint(ensemble)
+        rows = []
+        for stage in ("grid", "neural"):
+            cmd = [sys.executable, __file__, "--stage", stage, "--work", work, "--ensemble", ensemble,
+                   "--threads", str(args.threads)] + (["--quick"] if args.quick else []) + \
+                  (["--steps", str(args.steps)] if args.steps else []) + (["--grid", args.grid] if args.grid else [])
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+            if proc.returncode or not lines:
+                print(proc.stdout[-3000:], proc.stderr[-3000:], file=sys.stderr)
+                raise SystemExit(f"stage {stage} failed (exit {proc.returncode})")
+            row = json.loads(lines[-1][len("RESULT "):])
+            rows.append(row)
+            shown = {k: v for k, v in row.items() if k != "history"}
+            print(json.dumps(shown), flush=True)
+    grid_row, neural_row = rows
+    verdict = {"neural_wall_min": neural_row["wall_s"] / 60, "neural_under_20_min": neural_row["wall_s"] < 1200,
+               "iou": neural_row["iou_vs_grid"], "iou_at_least_0.95": neural_row["iou_vs_grid"] >= 0.95,
+               "grid_wall_s": grid_row["wall_s"]}
+    print(json.dumps(verdict))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"grid": grid_row, "neural": neural_row, "verdict": verdict}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
