@@ -313,7 +313,7 @@ def solve_on_grid(model: UncertainModel, failure: Callable[[Tensor], Tensor], gr
              "steps": sol.steps, "wall_time_s": sol.wall_time, "compile_time_s": sol.compile_time,
              "grid_shape": list(grid.shape)}
     value = GridValue(sol.value, grid, sol.fields, system, model.controls, model.domain,
-                      {"model": model.name, "accuracy": cfg.accuracy}, horizon=cfg.horizon)
+                      {"model": model.name, "accuracy": cfg.accuracy, "check": check}, horizon=cfg.horizon)
     return GridSolve(value, sol.value.cpu().numpy(), check)
 
 
@@ -335,6 +335,14 @@ def certify_neural(neural, cfg: TurtleBotStudyConfig) -> dict:
                                                         time_varying=False, max_rounds=3, seed=cfg.seed))
     neural.level = result.delta
     return result.to_dict()
+
+
+def _load_solve(path: Path) -> GridSolve:
+    """A grid solve written by :func:`run_turtlebot_study` (its convergence check rides in the config)."""
+    from ..grid.value import GridValue
+
+    value = GridValue.load(path)
+    return GridSolve(value, value.value_grid, dict(value.config.get("check", {}), resumed=True))
 
 
 def _neural_iou(neural, grid: Grid, nodes: np.ndarray) -> float:
@@ -535,10 +543,15 @@ def make_figures(values: dict[str, ValueFunction], vehicle: ControlAffineSystem,
                              "positive mean value) outside ours, 0.3 m apart; ours: the nearest state inside ours"}
 
 
-def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print) -> dict:
+def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print, resume: bool = False) -> dict:
     """Run the study; write ``metrics.json``, ``safe_sets.png``, ``rollouts.png``, ``filtering.png``, the
     ensemble (``ensemble.ckpt``) and the value checkpoints (``robust_neural.ckpt`` and the grid values
-    ``ours_grid.npz``, ``mean_grid.npz``, ``truth_grid.npz``, ``dubins_grid.npz``) into ``out``."""
+    ``ours_grid.npz``, ``mean_grid.npz``, ``truth_grid.npz``, ``dubins_grid.npz``) into ``out``.
+
+    ``resume``: reuse the ensemble, grid values and neural value an interrupted run of the same config
+    left in ``out`` (their stage times are then missing from ``wall_times_s``; data are re-recorded,
+    which is deterministic and takes seconds).
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
@@ -556,10 +569,15 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print) -
     log(f"data: {len(data)} samples from {data.meta['trajectories']} runs; omega 1/50/99% quantiles "
         f"{np.round(omega_q, 2).tolist()}")
     t = lap("data_s", t)
-    ensemble, trainer = train_ensemble(data, cfg)
-    trainer.save_checkpoint(out / "ensemble.ckpt")
-    t = lap("ensemble_s", t)
-    log(f"ensemble: {cfg.ensemble.num_members} x {cfg.ensemble.hidden} trained in {times['ensemble_s']:.0f} s")
+    if resume and (out / "ensemble.ckpt").exists():
+        from ..ensemble import load_ensemble
+        ensemble = load_ensemble(out / "ensemble.ckpt")
+        log(f"ensemble: resumed from {out / 'ensemble.ckpt'}")
+    else:
+        ensemble, trainer = train_ensemble(data, cfg)
+        trainer.save_checkpoint(out / "ensemble.ckpt")
+        t = lap("ensemble_s", t)
+        log(f"ensemble: {cfg.ensemble.num_members} x {cfg.ensemble.hidden} trained in {times['ensemble_s']:.0f} s")
 
     bounds = dict(ensemble=None, alpha=cfg.alpha, gamma=cfg.gamma)
     ours_model = build_uncertain_model(vehicle, BoundsConfig(kind="ours", **bounds), ensemble)
@@ -567,16 +585,17 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print) -
     grid = Grid.from_domain(vehicle.domain, cfg.grid_shape)
     desc = vehicle.describe()
     solves: dict[str, GridSolve] = {}
-    for name, model in (("ours_grid", ours_model), ("mean", mean_model)) + \
+    for name, model in (("ours_grid", ours_model), ("mean", mean_model), ("dubins", None)) + \
             ((("truth", system_model(vehicle)),) if cfg.truth else ()):
-        solves[name] = solve_on_grid(model, vehicle.failure, grid, desc, cfg)
+        path = out / f"{name.removesuffix('_grid')}_grid.npz"
+        if resume and path.exists():
+            solves[name] = _load_solve(path)
+            log(f"{LABELS[name]}: resumed from {path}")
+            continue
+        solves[name] = solve_dubins(cfg) if name == "dubins" else solve_on_grid(model, vehicle.failure, grid, desc, cfg)
+        solves[name].value.save(path)
         t = lap(f"grid_{name}_s", t)
         log(f"{LABELS[name]}: {json.dumps(solves[name].check)}")
-    solves["dubins"] = solve_dubins(cfg)
-    t = lap("grid_dubins_s", t)
-    log(f"{LABELS['dubins']}: {json.dumps(solves['dubins'].check)}")
-    for name, solve in solves.items():
-        solve.value.save(out / f"{name.removesuffix('_grid')}_grid.npz")
 
     values: dict[str, ValueFunction] = {"mean": solves["mean"].value, "ours_grid": solves["ours_grid"].value,
                                         "dubins": LiftedValue(solves["dubins"].value, vehicle.domain)}
@@ -587,16 +606,22 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print) -
                               "omega_quantiles_1_50_99": omega_q},
                      "convergence": {k: s.check for k, s in solves.items()}}
     if cfg.neural:
-        neural = fit_neural(ours_model, vehicle, cfg, solves["ours_grid"], grid)
-        t = lap("neural_s", t)
-        metrics["neural"] = {"train_time_s": neural.info.get("train_time_s"), "steps": neural.info.get("steps"),
-                             "history": neural.info.get("history")}
-        if cfg.certify:
-            metrics["neural"]["iou_before_certification"] = _neural_iou(neural, grid, solves["ours_grid"].nodes)
-            metrics["certification"] = certify_neural(neural, cfg)
-            t = lap("certify_s", t)
-            log(f"certified level {neural.level:.4f}: {json.dumps(metrics['certification'])}")
-        neural.save(out / "robust_neural.ckpt")
+        path = out / "robust_neural.ckpt"
+        if resume and path.exists():
+            from ..neural.value import NeuralValue
+            neural = NeuralValue.load(path)
+            log(f"neural value: resumed from {path}")
+        else:
+            neural = fit_neural(ours_model, vehicle, cfg, solves["ours_grid"], grid)
+            t = lap("neural_s", t)
+            neural.info["iou_before_certification"] = _neural_iou(neural, grid, solves["ours_grid"].nodes)
+            if cfg.certify:
+                neural.info["certification"] = certify_neural(neural, cfg)
+                t = lap("certify_s", t)
+                log(f"certified level {neural.level:.4f}: {json.dumps(neural.info['certification'])}")
+            neural.save(path)
+        metrics["neural"] = {k: neural.info.get(k) for k in ("train_time_s", "steps", "iou_before_certification",
+                                                             "certification", "history")}
         values["ours"] = neural
     else:
         values["ours"] = values["ours_grid"]
