@@ -71,10 +71,13 @@ class TransitionDataset:
         bounds = np.round(np.cumsum([0.0, *fractions]) * len(self)).astype(int)
         return [self.subset(order[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
 
-    def concat(self, other: "TransitionDataset") -> "TransitionDataset":
-        return TransitionDataset(np.concatenate([self.states, other.states]),
-                                 np.concatenate([self.controls, other.controls]),
-                                 np.concatenate([self.derivatives, other.derivatives]), dict(self.meta))
+    @classmethod
+    def concatenate(cls, parts: Sequence["TransitionDataset"]) -> "TransitionDataset":
+        """One dataset from several (the first part's metadata is kept)."""
+        if not parts:
+            raise ValueError("nothing to concatenate")
+        return cls(np.concatenate([p.states for p in parts]), np.concatenate([p.controls for p in parts]),
+                   np.concatenate([p.derivatives for p in parts]), dict(parts[0].meta))
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)

@@ -70,9 +70,7 @@ def collect_rollouts(system: ControlAffineSystem, config: RolloutConfig) -> Tran
         part = _transitions(system, S, U, A, config, gen)
         parts.append(part)
         collected += len(part)
-    data = parts[0]
-    for p in parts[1:]:
-        data = data.concat(p)
+    data = TransitionDataset.concatenate(parts)
     # A random subset over all rollouts, so M samples are not just the first few trajectories.
     pick = torch.randperm(len(data), generator=gen)[: config.num_samples].numpy()
     data = data.subset(np.sort(pick))
@@ -103,7 +101,4 @@ def _transitions(system: ControlAffineSystem, S: torch.Tensor, U: torch.Tensor, 
                                                    periodic=system.domain.periodic, domain=system.domain))
     if not parts:
         raise RuntimeError("no rollout stayed inside the domain for 3 steps; shorten dt or enlarge the domain")
-    out = parts[0]
-    for p in parts[1:]:
-        out = out.concat(p)
-    return out
+    return TransitionDataset.concatenate(parts)

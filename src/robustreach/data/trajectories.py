@@ -145,9 +145,7 @@ def load_trajectories(config: TrajectoryFileConfig, domain: StateDomain | None =
         periodic = domain.periodic if domain is not None else ()
         parts = [finite_difference_transitions(t[a:b], S[a:b], U[a:b], periodic, domain, str(path), a)
                  for a, b in zip(starts, ends)]
-        data = parts[0]
-        for p in parts[1:]:
-            data = data.concat(p)
+        data = TransitionDataset.concatenate(parts)
     if len(data) < config.min_samples:
         raise DataError(f"{path}: {len(data)} transitions, at least {config.min_samples} needed")
     data.meta.update({"source": str(path), "columns": {"states": config.states, "controls": config.controls}})

@@ -217,9 +217,7 @@ def collect_trajectories(system: ControlAffineSystem, cfg: TurtleBotDataConfig) 
                                                        periodic=system.domain.periodic, domain=system.domain))
     if not parts:
         raise RuntimeError("no run stayed inside the arena for 3 samples; shorten dt or start further inside")
-    data = parts[0]
-    for p in parts[1:]:
-        data = data.concat(p)
+    data = TransitionDataset.concatenate(parts)
     data.meta.update({"system": system.describe(), "source": "simulation", "trajectories": len(parts),
                       "collection": asdict(cfg)})
     return data
