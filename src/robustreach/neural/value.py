@@ -7,6 +7,10 @@ model's fields as a :class:`~robustreach.neural.table.StateTable` (multilinear i
 over the dims the fields depend on; 201 nodes a dim by default), so a filter needs nothing else. The
 failure function is stored as the registered system that defines it (rebuilt with
 :func:`robustreach.systems.make_system` and checked at save time) or, failing that, as a table too.
+
+:meth:`NeuralValue.query_np`, the filter's hot path, runs in numpy (float64): the network through
+:class:`~robustreach.neural.numpy_forward.NumpyValueNetwork` and the failure through the system's
+``failure_np``; torch's per-op dispatch would otherwise dominate a one-state query.
 """
 from __future__ import annotations
 
@@ -22,9 +26,16 @@ from ..systems.base import ControlAffineSystem, ControlBox, StateDomain
 from ..uncertainty.model import ModelFields, UncertainModel
 from ..value import PointQuery, ValueFunction
 from .networks import NetworkConfig, ValueNetwork, failure_with_gradient
+from .numpy_forward import NumpyValueNetwork
 from .table import StateTable
 
 FORMAT = "robustreach-neural-v1"
+
+# query_np's numpy path takes batches up to this size. Below it torch's per-op dispatch dominates; above
+# it numpy's float64 sin/cos (about 10x slower an element than float32 SIMD) do, and torch is faster
+# (measured on the pendulum's 3 x 128 SIREN, one thread: 0.11x torch's time at 1 state, 0.7x at 32, 1.8x
+# at 128). Large batches therefore keep the torch path and its results.
+NUMPY_MAX_BATCH = 32
 
 
 class CheckpointError(ValueError):
@@ -40,11 +51,23 @@ def _pack_fields(f: ModelFields) -> Tensor:
     return torch.cat([f.f1, f.f2.reshape(b, -1), f.D1, f.D2.reshape(b, -1)], dim=-1)
 
 
+def _field_sizes(n: int, m: int) -> list[int]:
+    """Widths of ``f1, f2, D1, D2`` in a packed row (the one layout both unpackers read)."""
+    return [n, n * m, n, n * m]
+
+
 def _unpack_fields(c: Tensor, n: int, m: int) -> ModelFields:
     b = c.shape[0]
-    f1, f2, D1, D2 = torch.split(c, [n, n * m, n, n * m], dim=-1)
+    f1, f2, D1, D2 = torch.split(c, _field_sizes(n, m), dim=-1)
     # Interpolated half-widths of non-negative tables stay non-negative; clamp guards round-off only.
     return ModelFields(f1, f2.reshape(b, n, m), D1.clamp_min(0), D2.reshape(b, n, m).clamp_min(0))
+
+
+def _unpack_fields_np(c: np.ndarray, n: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_unpack_fields` for a numpy array (no torch round trip on the filter's path)."""
+    b, (s1, s2, s3, _) = c.shape[0], _field_sizes(n, m)
+    f1, f2, D1, D2 = c[:, :s1], c[:, s1:s1 + s2], c[:, s1 + s2:s1 + s2 + s3], c[:, s1 + s2 + s3:]
+    return f1, f2.reshape(b, n, m), np.maximum(D1, 0.0), np.maximum(D2.reshape(b, n, m), 0.0)
 
 
 def failure_owner(failure: Any) -> ControlAffineSystem | None:
@@ -94,6 +117,12 @@ class NeuralValue(ValueFunction):
 
     ``value(x, tau)`` and ``gradient(x, tau)`` also accept a time-to-go (default: the full horizon ``T``,
     the start of the horizon, where the safe set is defined). Inputs are batched ``(B, n)``.
+
+    ``net`` is frozen: it is put in eval mode without gradients, and :meth:`query_np` evaluates a numpy
+    snapshot of its weights, taken on first use. The snapshot is retaken if ``net`` is replaced or its
+    parameters are modified in place (``load_state_dict``, ``copy_``: their version counters move); a
+    parameter swapped for a new tensor object inside ``net`` is not noticed, so build a new
+    ``NeuralValue`` for new weights.
     """
 
     def __init__(self, net: ValueNetwork, failure_spec: dict, fields_table: StateTable, controls: ControlBox,
@@ -103,6 +132,10 @@ class NeuralValue(ValueFunction):
             p.requires_grad_(False)
         self.failure_spec = failure_spec
         self.failure = _failure_from_spec(failure_spec)
+        owner = failure_owner(self.failure)  # a rebuilt system has a graph-free l and grad l; a table has not
+        self._failure_np: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = \
+            owner.failure_np if owner is not None else None
+        self._np_cache: tuple[ValueNetwork, Any, list[Tensor], list[int], NumpyValueNetwork | None] | None = None
         self.fields_table = fields_table
         self.controls, self.domain, self.system = controls, domain, dict(system)
         self.level = float(level)
@@ -155,19 +188,71 @@ class NeuralValue(ValueFunction):
     def gradient(self, x: Tensor, tau: float | Tensor | None = None) -> Tensor:
         return self.value_and_gradient(x, tau)[1]
 
-    def query_np(self, x) -> PointQuery:
-        """Value, gradient and fields in one pass for the filter's hot path: the network's own forward
-        tangents give ``grad V`` without building an autograd graph (the clamp ``min(V, l)`` included)."""
-        xt, t = self._prepare(torch.as_tensor(np.asarray(x, dtype=np.float32)), None)
+    def numpy_network(self) -> NumpyValueNetwork | None:
+        """The numpy mirror of :attr:`net` (``None`` if it has none), taken on first use and retaken
+        whenever ``net`` was replaced, its parameters changed in place or its hidden dtype was set since."""
+        net, cache = self.net, self._np_cache
+        hidden_dtype = net.layers.hidden_dtype
+        if (cache is not None and cache[0] is net and cache[1] is hidden_dtype
+                and [p._version for p in cache[2]] == cache[3]):
+            return cache[4]
+        params = list(net.parameters())
+        mirror = NumpyValueNetwork.from_network(net)
+        self._np_cache = (net, hidden_dtype, params, [p._version for p in params], mirror)
+        return mirror
+
+    def query_np(self, x: np.ndarray) -> PointQuery:
+        """Value, gradient and fields at states ``x`` ``(B, n)`` in one pass, for the filter's hot path.
+
+        Batches of up to :data:`NUMPY_MAX_BATCH` states go through numpy in float64
+        (:meth:`query_np_numpy`) when the network has a numpy mirror; others through torch
+        (:meth:`query_np_torch`, float32). Both return ``min(V, l)`` and its gradient at ``tau = T``;
+        they agree to float32 rounding.
+        """
+        xs = self._states_np(x)
+        if xs.shape[0] <= NUMPY_MAX_BATCH and self.numpy_network() is not None:
+            return self.query_np_numpy(xs)
+        return self.query_np_torch(xs)
+
+    def query_np_numpy(self, x: np.ndarray) -> PointQuery:
+        """:meth:`query_np` in numpy float64 at any batch size: the network's numpy mirror and the system's
+        closed-form ``failure_np`` (a tabulated failure goes through autograd, as in :meth:`query_np_torch`).
+
+        Raises ``ValueError`` if the network has no numpy mirror (:meth:`numpy_network` is ``None``).
+        """
+        xs = self._states_np(x)
+        mirror = self.numpy_network()
+        if mirror is None:
+            raise ValueError("this network has no numpy mirror (e.g. bfloat16 hidden layers); use query_np_torch")
+        if self._failure_np is not None:
+            l, grad_l = self._failure_np(xs)
+        else:
+            lt, gt = failure_with_gradient(self.failure, torch.as_tensor(xs, dtype=torch.float32))
+            l, grad_l = lt.double().numpy(), gt.double().numpy()
+        v, g = mirror.value_and_gradient(xs, np.full(xs.shape[0], self.horizon), l, grad_l)
+        return PointQuery(v, g, *self._fields_np(xs))
+
+    def query_np_torch(self, x: np.ndarray) -> PointQuery:
+        """:meth:`query_np` through the torch network's own forward tangents and the autograd failure
+        (float32, no autograd graph of the network): the path for large batches and unmirrored networks."""
+        xs = self._states_np(x)
+        xt, t = self._prepare(torch.as_tensor(xs, dtype=torch.float32), None)
         l, grad_l = failure_with_gradient(self.failure, xt)
         with torch.no_grad():
             v, g, _ = self.net.value_and_derivatives(xt, t, l, grad_l)
             clamped = v > l
             v, g = torch.where(clamped, l, v), torch.where(clamped[:, None], grad_l, g)
-        c = self.fields_table.lookup_np(np.asarray(x, dtype=np.float64).reshape(-1, self.state_dim))
-        f = _unpack_fields(torch.from_numpy(np.ascontiguousarray(c)), self.state_dim, self.controls.dim)
-        return PointQuery(v.numpy().astype(np.float64), g.numpy().astype(np.float64),
-                          f.f1.numpy(), f.f2.numpy(), f.D1.numpy(), f.D2.numpy())
+        return PointQuery(v.numpy().astype(np.float64), g.numpy().astype(np.float64), *self._fields_np(xs))
+
+    def _states_np(self, x: np.ndarray) -> np.ndarray:
+        xs = np.asarray(x, dtype=np.float64)
+        if xs.ndim != 2 or xs.shape[-1] != self.state_dim:
+            raise ValueError(f"states must have shape (B, {self.state_dim}), got {tuple(xs.shape)}")
+        return xs
+
+    def _fields_np(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        c = np.ascontiguousarray(self.fields_table.lookup_np(xs))
+        return _unpack_fields_np(c, self.state_dim, self.controls.dim)
 
     def fields(self, x: Tensor) -> ModelFields:
         x = torch.as_tensor(x, dtype=torch.float32)

@@ -7,6 +7,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -92,6 +93,13 @@ class StateDomain:
         wrapped = lo + torch.remainder(x - lo, hi - lo)
         return torch.where(mask, wrapped, x)
 
+    def wrap_np(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`wrap` for a float64 numpy batch ``(B, n)`` (the failure functions' numpy twins use it)."""
+        if not any(self.periodic):
+            return x
+        lo, hi = np.asarray(self.lo), np.asarray(self.hi)
+        return np.where(np.asarray(self.periodic), lo + np.remainder(x - lo, hi - lo), x)
+
     def contains(self, x: Tensor) -> Tensor:
         """Boolean ``(B,)``: inside the box in every non-periodic dimension."""
         lo, hi = self.tensors(x.device, x.dtype)
@@ -135,6 +143,21 @@ class ControlAffineSystem(ABC):
     @abstractmethod
     def failure(self, x: Tensor) -> Tensor:
         """Failure function ``l(x)``, shape ``(B,)``; negative exactly on the failure set."""
+
+    def failure_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``l(x)`` ``(B,)`` and ``grad l(x)`` ``(B, n)`` for a float64 numpy batch ``(B, n)``, without a graph.
+
+        The filter's hot path calls this once a state. This default differentiates :meth:`failure` by
+        autograd in float64 (exact, but torch's per-call overhead); systems override it with a closed form
+        that ``tests/test_neural_numpy.py`` checks against this autograd reference on random states.
+        At kinks the overrides follow autograd's conventions (``d|t|/dt = 0`` at 0, ties of a minimum
+        split the gradient in half).
+        """
+        with torch.enable_grad():
+            xt = torch.as_tensor(np.asarray(x, dtype=np.float64)).clone().requires_grad_(True)
+            l = self.failure(xt)
+            grad = torch.autograd.grad(l.sum(), xt)[0] if l.requires_grad else torch.zeros_like(xt)
+        return l.detach().numpy(), grad.numpy()
 
     def dynamics(self, x: Tensor, u: Tensor) -> Tensor:
         """``f1(x) + f2(x) u``, shape ``(B, n)``."""

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -35,6 +36,11 @@ class DoubleIntegrator(ControlAffineSystem):
 
     def failure(self, x: Tensor) -> Tensor:
         return self.bound - x[..., 0].abs()
+
+    def failure_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        grad = np.zeros(x.shape)
+        grad[..., 0] = -np.sign(x[..., 0])
+        return self.bound - np.abs(x[..., 0]), grad
 
     def analytic_safe(self, x: Tensor) -> Tensor:
         """Boolean: inside the infinite-horizon safe set."""

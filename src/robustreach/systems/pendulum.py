@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -48,3 +49,9 @@ class InvertedPendulum(ControlAffineSystem):
     def failure(self, x: Tensor) -> Tensor:
         theta = self.domain.wrap(x)[..., 0]
         return self.failure_angle - theta.abs()
+
+    def failure_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        theta = self.domain.wrap_np(x)[..., 0]
+        grad = np.zeros(x.shape)
+        grad[..., 0] = -np.sign(theta)  # wrapping is a shift: d theta_wrapped / d theta = 1
+        return self.failure_angle - np.abs(theta), grad

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -18,6 +19,17 @@ from .base import ControlAffineSystem, ControlBox, StateDomain
 def arena_failure(px: Tensor, py: Tensor, arena_x: float, arena_y: float) -> Tensor:
     """Signed distance-like margin to leaving the rectangle ``|px| <= arena_x/2, |py| <= arena_y/2``."""
     return torch.minimum(arena_x / 2 - px.abs(), arena_y / 2 - py.abs())
+
+
+def arena_failure_np(x: np.ndarray, arena_x: float, arena_y: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`arena_failure` of ``x[..., 0], x[..., 1]`` and its gradient w.r.t. ``x`` ``(B, n)``, in numpy."""
+    px, py = x[..., 0], x[..., 1]
+    mx, my = arena_x / 2 - np.abs(px), arena_y / 2 - np.abs(py)
+    wx = np.where(mx < my, 1.0, np.where(mx == my, 0.5, 0.0))  # autograd's minimum: a tie splits the gradient
+    grad = np.zeros(x.shape)
+    grad[..., 0] = -np.sign(px) * wx
+    grad[..., 1] = -np.sign(py) * (1.0 - wx)
+    return np.minimum(mx, my), grad
 
 
 @dataclass
@@ -48,6 +60,9 @@ class Dubins3D(ControlAffineSystem):
 
     def failure(self, x: Tensor) -> Tensor:
         return arena_failure(x[..., 0], x[..., 1], self.arena_x, self.arena_y)
+
+    def failure_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return arena_failure_np(x, self.arena_x, self.arena_y)
 
 
 @dataclass
@@ -92,6 +107,9 @@ class PayloadTurtleBot(ControlAffineSystem):
 
     def failure(self, x: Tensor) -> Tensor:
         return arena_failure(x[..., 0], x[..., 1], self.arena_x, self.arena_y)
+
+    def failure_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return arena_failure_np(x, self.arena_x, self.arena_y)
 
     def step(self, x: Tensor, u: Tensor, dt: float, generator: torch.Generator | None = None) -> Tensor:
         """Euler step plus yaw-rate process noise (Euler-Maruyama)."""
