@@ -85,7 +85,7 @@ def child(args) -> None:
         neural = fit_neural(model, vehicle, cfg, reference, grid)
         wall = time.perf_counter() - start
         safe = neural.value(grid.points()).numpy() > 0
-        ref = nodes > 0
+        ref = nodes.reshape(-1) > 0
         row = {"stage": "neural", "steps": neural.info.get("steps"), "batch_points": cfg.value.batch_points,
                "train_time_s": neural.info.get("train_time_s"),
                "iou_vs_grid": float((safe & ref).sum() / max(1, (safe | ref).sum())),

@@ -1,7 +1,7 @@
 # `robustreach reproduce turtlebot --config configs/turtlebot/reproduce.yaml [--quick]`
 # The paper's TurtleBot study in simulation (issue 7): PayloadTurtleBot = the real vehicle, Dubins3D = the
-# nominal model. --quick replaces the ensemble by 3 x 128 / 20 epochs, the grids by 25x25x20x9 and
-# 61x61x48, and the neural fit by 2500 steps of 4096 points (TurtleBotStudyConfig.quick).
+# nominal model. --quick replaces the ensemble by 3 x 128 / 20 epochs, the grids by 41x41x32x15 and
+# 61x61x48, and the neural fit by 4000 steps of 4096 points (TurtleBotStudyConfig.quick).
 study:
   system:
     name: payload_turtlebot
@@ -30,9 +30,10 @@ study:
   batch_size: 256
   alpha: 3.0
   gamma: 3.0
-  horizon: 10.0
+  horizon: 10.0             # grid solves (each reports its set change since convergence_check * horizon)
+  neural_horizon: 6.0       # the neural solve: the set has nearly converged by 6 s and the PINN is more accurate
   convergence_check: 0.8
-  grid_shape: [31, 31, 24, 11]
+  grid_shape: [51, 51, 40, 17]
   dubins_grid_shape: [81, 81, 64]
   accuracy: very_high
   neural: true
@@ -53,7 +54,7 @@ study:
     seed: 0
   certify: true             # raise the neural level until worst-case rollouts on the learned model stay inside
   certify_samples: 2000
-  certify_dt: 0.05
+  certify_dt: 0.01
   truth: true
   evaluation:
     starts: 200

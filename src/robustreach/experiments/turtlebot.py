@@ -6,9 +6,10 @@ code sees it only through recorded trajectories. Pipeline:
 1. record 120 runs of about 5 s under random angular-velocity set points (finite differences of noisy
    poses) and fit the 5-member ensemble over ``(theta, omega)``: the vehicle's dynamics do not depend on
    where it is, so the nets drop ``px, py`` (``input_dims=[2, 3]``);
-2. our robust safe set (alpha = gamma = 3) with the neural solver, cross-checked by a coarse 4-D grid;
-   the mean-dynamics set (grid); the Dubins3D set at the nominal speed and turn limit (3-D grid); and,
-   since this is a simulation, the true vehicle's set (grid, noise-free) as a diagnostic;
+2. our robust safe set (alpha = gamma = 3) with the neural solver, its level certified by worst-case
+   rollouts on the learned model, cross-checked by a coarse 4-D grid; the mean-dynamics set (grid); the
+   Dubins3D set at the nominal speed and turn limit (3-D grid); and, since this is a simulation, the
+   true vehicle's set (grid, noise-free) as a diagnostic;
 3. closed-loop tests on the true vehicle: safety controllers from inside each set, and the nominal
    ``u = 0`` filtered least-restrictively by the Dubins3D value and by ours.
 
@@ -17,6 +18,7 @@ The Dubins value lives on ``[px, py, theta]``; :class:`LiftedValue` lets a filte
 """
 from __future__ import annotations
 
+import copy
 import json
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -42,9 +44,12 @@ from ..uncertainty.model import ModelFields, UncertainModel
 from ..value import PointQuery, ValueFunction
 
 ENTRIES = ("mean_controller", "ours_controller", "dubins_filter", "ours_filter")
-COLORS = {"ours": "tab:blue", "ours_grid": "tab:cyan", "mean": "tab:orange", "dubins": "tab:red"}
-LABELS = {"ours": "ours (neural)", "ours_grid": "ours (4-D grid check)", "mean": "mean dynamics",
-          "dubins": "Dubins3D", "truth": "true vehicle (simulation only)"}
+COLORS = {"ours": "tab:blue", "ours_uncertified": "tab:purple", "ours_grid": "tab:cyan", "mean": "tab:orange",
+          "dubins": "tab:red"}
+STYLES = {"ours_grid": "--", "ours_uncertified": ":"}
+LABELS = {"ours": "ours (neural, certified)", "ours_uncertified": "ours (neural, before certification)",
+          "ours_grid": "ours (4-D grid check)", "mean": "mean dynamics", "dubins": "Dubins3D",
+          "truth": "true vehicle (simulation only)"}
 
 
 # ------------------------------------------------------------------------------------------ configs
@@ -61,11 +66,12 @@ class TurtleBotDataConfig:
             ``|omega| < 0.3``, far below the ~0.75 rad/s at which the vehicle turns under a full set point
             (and at which every safety controller drives it), so by default each set point is held
             for 0.5 s. With ``hold_steps = 1`` the ensemble never sees hard turns and our robust set
-            shrinks to empty (measured: see the study notes).
+            shrinks to nothing (measured, 3 x 128 ensemble: 0% of a 25 x 25 x 20 x 9 grid safe by 20 s
+            time-to-go, still 19% at 8 s; with the 0.5 s hold it converges at 37% by 8 s).
         state_noise_std: std of the pose measurement noise [m, rad, rad/s]; labels are finite
             differences of the noisy samples, as on hardware.
-        start_box: runs start with ``|px|, |py| <= start_box`` [m] (inside the 2 m arena, so that most
-            runs last the full duration), any heading.
+        start_box: runs start with ``|px|, |py| <= start_box`` [m] (near the middle of the 2 m arena,
+            so that few runs reach a wall early: 83 samples a run on average), any heading.
         start_omega: initial yaw rates uniform in ``[-start_omega, start_omega]`` (0: at rest).
         seed: random seed.
     """
@@ -129,8 +135,15 @@ class TurtleBotStudyConfig:
         ensemble: the 5-member ensemble (3 x 512 hidden, ``px, py`` dropped, heading as sin/cos).
         batch_size: ensemble training batch.
         alpha, gamma: bound multiples of the ensemble std.
-        horizon: time-to-go [s] of every solve, long enough for the sets to stop changing (each solve
-            reports the change since ``convergence_check * horizon``).
+        horizon: time-to-go [s] of every grid solve, long enough for the sets to stop changing (each
+            solve reports the change since ``convergence_check * horizon``).
+        neural_horizon: time-to-go [s] of the neural solve. Shorter than ``horizon`` because the set has
+            nearly converged by then (4-D grid, quick ensemble: IoU 0.983 between the 6 s and the 12 s
+            sets) while a PINN fitted over a longer time range is less accurate for the same steps
+            (quick config, IoU with the 10 s grid set after 4000 steps: 0.965 at 6 s, 0.955 at 8 s, 0.956
+            at 10 s, also 0.956 after 8000 steps at 10 s; worst-case rollouts on the learned model under
+            the network's own controller failed from 2.1% of its safe set at 6 s against 12.5% at 10 s). The cross-check compares it with the grid's converged set, so
+            the truncation is part of the reported disagreement.
         convergence_check: fraction of the horizon at which the set is compared with the final one.
         grid_shape: the 4-D grid of the cross-check, the mean-dynamics and the true-vehicle sets.
         dubins_grid_shape: the 3-D Dubins3D grid.
@@ -156,15 +169,16 @@ class TurtleBotStudyConfig:
     alpha: float = 3.0
     gamma: float = 3.0
     horizon: float = 10.0
+    neural_horizon: float = 6.0
     convergence_check: float = 0.8
-    grid_shape: list[int] = field(default_factory=lambda: [31, 31, 24, 11])
+    grid_shape: list[int] = field(default_factory=lambda: [51, 51, 40, 17])
     dubins_grid_shape: list[int] = field(default_factory=lambda: [81, 81, 64])
     accuracy: str = "very_high"
     neural: bool = True
     value: ValueTrainingConfig = field(default_factory=_default_value)
     certify: bool = True
     certify_samples: int = 2000
-    certify_dt: float = 0.05
+    certify_dt: float = 0.01
     truth: bool = True
     evaluation: TurtleBotEvalConfig = field(default_factory=TurtleBotEvalConfig)
     slice_theta: float = 0.7
@@ -172,10 +186,12 @@ class TurtleBotStudyConfig:
     seed: int = 0
 
     def quick(self) -> "TurtleBotStudyConfig":
-        """The reduced run (``--quick``): small nets, few epochs and neural steps, coarser grids."""
+        """The reduced run (``--quick``): a 3 x 128 ensemble for 20 epochs, half the neural steps at half the
+        points, coarser grids (41 x 41 x 32 x 15 is as coarse as the 4-D cross-check can go: at 31 x 31 x
+        24 x 11 the grid's own set is eroded, IoU 0.958 with the 41 one, so it would be no check)."""
         return replace(self, ensemble=replace(self.ensemble, hidden=[128, 128, 128], max_epochs=20),
-                       grid_shape=[25, 25, 20, 9], dubins_grid_shape=[61, 61, 48],
-                       value=replace(self.value, steps=min(self.value.steps, 2500), batch_points=4096,
+                       grid_shape=[41, 41, 32, 15], dubins_grid_shape=[61, 61, 48],
+                       value=replace(self.value, steps=min(self.value.steps, 4000), batch_points=4096,
                                      pool_size=100_000, validation_interval=500, table_resolution=61))
 
 
@@ -321,7 +337,7 @@ def fit_neural(model: UncertainModel, system: ControlAffineSystem, cfg: TurtleBo
     from ..neural.fit import fit_value
 
     ref = None if reference is None or grid is None else (grid.axes_np(), reference.nodes, grid.periodic)
-    return fit_value(model, system, cfg.horizon, cfg.value, reference=ref, system=system.describe())
+    return fit_value(model, system, cfg.neural_horizon, cfg.value, reference=ref, system=system.describe())
 
 
 def certify_neural(neural, cfg: TurtleBotStudyConfig) -> dict:
@@ -341,10 +357,6 @@ def _load_solve(path: Path) -> GridSolve:
 
     value = GridValue.load(path)
     return GridSolve(value, value.value_grid, dict(value.config.get("check", {}), resumed=True))
-
-
-def _neural_iou(neural, grid: Grid, nodes: np.ndarray) -> float:
-    return iou(neural.value(grid.points()).numpy() > neural.level, nodes.reshape(-1) > 0)
 
 
 def solve_dubins(cfg: TurtleBotStudyConfig) -> GridSolve:
@@ -429,10 +441,8 @@ def _sets_panel(ax, xs, ys, planes: dict[str, np.ndarray], system: ControlAffine
         plane = planes[key]
         with warnings.catch_warnings():  # a set that fills or misses the slice has no boundary
             warnings.simplefilter("ignore")
-            ax.contour(X, Y, plane, levels=[0.0], colors=[COLORS[key]], linewidths=1.8,
-                       linestyles="--" if key == "ours_grid" else "-")
-        handles.append(Line2D([], [], color=COLORS[key], lw=1.8, ls="--" if key == "ours_grid" else "-",
-                              label=LABELS[key]))
+            ax.contour(X, Y, plane, levels=[0.0], colors=[COLORS[key]], linewidths=1.8, linestyles=STYLES.get(key, "-"))
+        handles.append(Line2D([], [], color=COLORS[key], lw=1.8, ls=STYLES.get(key, "-"), label=LABELS[key]))
     _arena(ax, system)
     handles.append(Line2D([], [], color="k", ls="--", lw=1.5, label="arena walls"))
     ax.legend(handles=handles, fontsize="small", loc="upper left", bbox_to_anchor=(1.02, 1.0))
@@ -608,19 +618,21 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print, r
         if resume and path.exists():
             from ..neural.value import NeuralValue
             neural = NeuralValue.load(path)
+            neural.level = 0.0  # the fit is reused; certification is cheap and redone with this config
             log(f"neural value: resumed from {path}")
         else:
             neural = fit_neural(ours_model, vehicle, cfg, solves["ours_grid"], grid)
             t = lap("neural_s", t)
-            neural.info["iou_before_certification"] = _neural_iou(neural, grid, solves["ours_grid"].nodes)
-            if cfg.certify:
-                neural.info["certification"] = certify_neural(neural, cfg)
-                t = lap("certify_s", t)
-                log(f"certified level {neural.level:.4f}: {json.dumps(neural.info['certification'])}")
-            neural.save(path)
-        metrics["neural"] = {k: neural.info.get(k) for k in ("train_time_s", "steps", "iou_before_certification",
-                                                             "certification", "history")}
+        if cfg.certify:
+            neural.info["certification"] = certify_neural(neural, cfg)
+            t = lap("certify_s", t)
+            log(f"certified level {neural.level:.4f}: {json.dumps(neural.info['certification'])}")
+        neural.save(path)
+        metrics["neural"] = {k: neural.info.get(k) for k in ("train_time_s", "steps", "certification", "history")}
         values["ours"] = neural
+        if neural.level != 0.0:  # the network's own set {V > 0}, to show what certification changed
+            values["ours_uncertified"] = copy.copy(neural)
+            values["ours_uncertified"].level = 0.0
     else:
         values["ours"] = values["ours_grid"]
 
@@ -630,10 +642,14 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print, r
     in_arena = (vehicle.failure(nodes) >= 0).numpy()
     metrics["coverage"] = {k: float((v > 0).mean()) for k, v in on_nodes.items()}
     metrics["coverage_of_arena"] = {k: float((v[in_arena] > 0).mean()) for k, v in on_nodes.items()}
-    ours_safe, grid_safe = on_nodes["ours"] > 0, on_nodes["ours_grid"] > 0
-    metrics["neural_vs_grid"] = {"iou": iou(ours_safe, grid_safe),
-                                 "false_safe": float((ours_safe & ~grid_safe).sum()) / max(1, int(ours_safe.sum())),
-                                 "missed": float((grid_safe & ~ours_safe).sum()) / max(1, int(grid_safe.sum()))}
+    grid_safe = on_nodes["ours_grid"] > 0
+    metrics["neural_vs_grid"] = {}
+    for key in ("ours_uncertified", "ours"):  # the solver's agreement first, then that of the certified set
+        if key in on_nodes:
+            safe = on_nodes[key] > 0
+            metrics["neural_vs_grid"]["certified" if key == "ours" and "ours_uncertified" in on_nodes else "uncertified"] = {
+                "iou": iou(safe, grid_safe), "false_safe": float((safe & ~grid_safe).sum()) / max(1, int(safe.sum())),
+                "missed": float((grid_safe & ~safe).sum()) / max(1, int(grid_safe.sum()))}
     if cfg.truth:
         truth_safe = on_nodes["truth"] > 0
         metrics["versus_truth"] = {k: {"false_safe": float(((v > 0) & ~truth_safe).sum()) / max(1, int((v > 0).sum())),
@@ -655,6 +671,9 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print, r
             "dubins_filter_outside_ours": ("dubins", dubins_only, True),
             "ours_grid_controller": ("ours_grid", inside["ours_grid"], False),
             "ours_grid_filter": ("ours_grid", inside["ours_grid"], True)}
+    if "ours_uncertified" in values:
+        plan.update({"ours_uncertified_controller": ("ours_uncertified", inside["ours_uncertified"], False),
+                     "ours_uncertified_filter": ("ours_uncertified", inside["ours_uncertified"], True)})
     tests = {}
     for entry, (key, idx, filtered) in plan.items():
         idx = idx[: ev.starts]
