@@ -74,3 +74,31 @@ def test_coverage_report_of_true_model_is_complete_and_of_wrong_model_is_not():
     wrong = coverage_report(mean_dynamics(PerturbedPendulum(s), s.controls, s.domain), data)
     assert wrong.all_components < 0.5
     assert "coverage" in str(wrong)
+
+
+def test_fields_with_input_dims_equal_the_full_evaluation_and_run_once_per_distinct_key():
+    from robustreach.grid import Grid
+    from robustreach.systems import make_system
+    from robustreach.uncertainty.model import ModelFields, UncertainModel
+
+    vehicle = make_system("payload_turtlebot")
+    seen = []
+
+    def fields_fn(x):  # depends on theta and omega only, like the vehicle's ensemble
+        seen.append(x.shape[0])
+        f1 = torch.stack([torch.cos(x[:, 2]), torch.sin(x[:, 2]), x[:, 3], -x[:, 3] ** 2], -1)
+        f2 = (1 + x[:, 3:4] ** 2).expand(-1, 4).unsqueeze(-1)
+        return ModelFields(f1, f2, f1.abs(), f2 / 2)
+
+    x = Grid.from_domain(vehicle.domain, [7, 5, 6, 5]).points()
+    full = UncertainModel(fields_fn, vehicle.controls, vehicle.domain).fields(x)
+    keyed = UncertainModel(fields_fn, vehicle.controls, vehicle.domain, input_dims=(2, 3))
+    seen.clear()
+    fast = keyed.fields(x)
+    assert seen == [6 * 5]
+    for k in ("f1", "f2", "D1", "D2"):
+        assert torch.equal(getattr(fast, k), getattr(full, k))
+    assert keyed.with_fields(fields_fn, "copy").input_dims == (2, 3)
+    seen.clear()
+    keyed.fields(vehicle.domain.sample(50, torch.Generator().manual_seed(0)))  # all distinct: no dedupe
+    assert seen == [50]

@@ -29,6 +29,13 @@ def _moments(ensemble: EnsembleLike, x: Tensor) -> tuple[Tensor, Tensor, Tensor,
     return (*ensemble.nominal(x), *ensemble.std(x))
 
 
+def _input_dims(ensemble: EnsembleLike) -> tuple[int, ...] | None:
+    """The state dims the ensemble's nets see (all when it does not say), so grids evaluate it once per
+    distinct combination of them."""
+    dims = getattr(ensemble, "input_dims", None)
+    return None if dims is None else tuple(int(i) for i in dims)
+
+
 def ensemble_bounds(ensemble: EnsembleLike, controls: ControlBox, domain: StateDomain,
                     alpha: float = 3.0, gamma: float = 3.0) -> UncertainModel:
     """Ours: ``D1 = alpha * std_k NN1^k``, ``D2 = gamma * std_k NN2^k`` (state-dependent)."""
@@ -39,7 +46,7 @@ def ensemble_bounds(ensemble: EnsembleLike, controls: ControlBox, domain: StateD
         f1, f2, s1, s2 = _moments(ensemble, x)
         return ModelFields(f1, f2, alpha * s1, gamma * s2)
 
-    return UncertainModel(fields, controls, domain, "ours", {"alpha": alpha, "gamma": gamma})
+    return UncertainModel(fields, controls, domain, "ours", {"alpha": alpha, "gamma": gamma}, _input_dims(ensemble))
 
 
 def mean_dynamics(ensemble: EnsembleLike, controls: ControlBox, domain: StateDomain) -> UncertainModel:
@@ -48,7 +55,7 @@ def mean_dynamics(ensemble: EnsembleLike, controls: ControlBox, domain: StateDom
         f1, f2 = ensemble.nominal(x)
         return ModelFields(f1, f2, torch.zeros_like(f1), torch.zeros_like(f2))
 
-    return UncertainModel(fields, controls, domain, "mean", {})
+    return UncertainModel(fields, controls, domain, "mean", {}, _input_dims(ensemble))
 
 
 def conformal_quantile(scores: Tensor, coverage: float) -> Tensor:
@@ -83,7 +90,7 @@ def conformal_bounds(ensemble: EnsembleLike, truth: ControlAffineSystem, calibra
 
     return UncertainModel(fields, truth.controls, truth.domain, "conformal",
                           {"coverage": coverage, "calibration_samples": int(calibration_states.shape[0]),
-                           "D1": q1.tolist(), "D2": q2.tolist()})
+                           "D1": q1.tolist(), "D2": q2.tolist()}, _input_dims(ensemble))
 
 
 def partial_game(model: UncertainModel) -> UncertainModel:

@@ -55,6 +55,9 @@ class UncertainModel:
 
     ``fields(x)`` evaluates everything a solver needs at a batch of states ``(B, n)``. ``name`` says
     where the bounds came from (``ours``, ``mean``, ``conformal``, ``partial``, ``truth``).
+    ``input_dims``: the state dims the fields depend on (``None``: all). A grid repeats each combination
+    of those dims many times (a vehicle's 51 x 51 positions for every heading and yaw rate), so
+    :meth:`fields` evaluates ``fields_fn`` once per distinct combination and broadcasts.
     """
 
     fields_fn: FieldFunction
@@ -62,6 +65,7 @@ class UncertainModel:
     domain: StateDomain
     name: str = "model"
     info: dict | None = None
+    input_dims: tuple[int, ...] | None = None
 
     @property
     def state_dim(self) -> int:
@@ -76,13 +80,25 @@ class UncertainModel:
         """Fields at states ``x`` (B, n), evaluated in chunks so large grids fit in memory."""
         if x.ndim != 2 or x.shape[-1] != self.state_dim:
             raise ValueError(f"states must have shape (B, {self.state_dim}), got {tuple(x.shape)}")
+        dims = self.input_dims
+        if dims is not None and len(dims) < self.state_dim and x.shape[0] > 1:
+            keys, inverse = torch.unique(x[:, list(dims)], dim=0, return_inverse=True)
+            if keys.shape[0] < x.shape[0] // 2:  # worth it: on random states every row is distinct
+                # One representative state per distinct key (the other dims do not matter).
+                first = torch.full((keys.shape[0],), x.shape[0], dtype=torch.long, device=x.device)
+                first.scatter_reduce_(0, inverse, torch.arange(x.shape[0], device=x.device), "amin")
+                return self._fields_chunked(x[first], chunk).map(lambda t: t[inverse])
+        return self._fields_chunked(x, chunk)
+
+    def _fields_chunked(self, x: Tensor, chunk: int) -> ModelFields:
         if x.shape[0] <= chunk:
             return self.fields_fn(x)
         parts = [self.fields_fn(x[i:i + chunk]) for i in range(0, x.shape[0], chunk)]
         return ModelFields(*(torch.cat([getattr(p, k) for p in parts]) for k in ("f1", "f2", "D1", "D2")))
 
     def with_fields(self, fields_fn: FieldFunction, name: str, info: dict | None = None) -> "UncertainModel":
-        return UncertainModel(fields_fn, self.controls, self.domain, name, info)
+        """The same controls, domain and input dims with other fields (e.g. a transform of these)."""
+        return UncertainModel(fields_fn, self.controls, self.domain, name, info, self.input_dims)
 
 
 def system_model(system: ControlAffineSystem, name: str = "truth") -> UncertainModel:
