@@ -377,9 +377,9 @@ class SafetyFilter:
         xs, kind = self._states(x)
         un = self._nominal(u_nominal, xs.shape[0], kind.single)
         q = self._query(xs)
-        a, s, u_star = self._gains_and_u_star(q)
         if xs.shape[0] == 1 and self.mode == "switch":
-            return self._decide_one(q, un, u_star, kind)
+            return self._decide_one(q, un, kind)
+        a, s, u_star = self._gains_and_u_star(q)
         ok = (un >= self._u_lo_check) & (un <= self._u_hi_check)  # False for NaN too
         invalid = ~ok.all(1)
         if invalid.any():
@@ -396,16 +396,16 @@ class SafetyFilter:
         return FilterDecision(u, act | invalid, q.value, invalid), kind
 
     # ------------------------------------------------------------------ internals
-    def _decide_one(self, q: PointQuery, un: np.ndarray, u_star: np.ndarray,
-                    kind: _Kind) -> tuple[FilterDecision, _Kind]:
-        """Switch mode for one state with Python scalars: the same decision as the batch path, faster."""
+    def _decide_one(self, q: PointQuery, un: np.ndarray, kind: _Kind) -> tuple[FilterDecision, _Kind]:
+        """Switch mode for one state with Python scalars: the same decision as the batch path, faster
+        (``u*`` is computed only when it is applied)."""
         lo_ok, hi_ok, lo, hi = self._py_controls
         row = un[0].tolist()
         invalid = not all(a <= v <= b for v, a, b in zip(row, lo_ok, hi_ok))  # NaN fails too
         if invalid and self.on_invalid == "raise":
             self._raise_bad_nominal(un, kind.single)
         act = invalid or float(q.value[0]) <= self.level
-        u = u_star if act else np.array([[min(max(v, a), b) for v, a, b in zip(row, lo, hi)]])
+        u = self._u_star(q) if act else np.array([[min(max(v, a), b) for v, a, b in zip(row, lo, hi)]])
         return FilterDecision(u, np.array([act]), q.value, np.array([invalid])), kind
 
     def _raise_bad_nominal(self, un: np.ndarray, single: bool) -> None:
