@@ -405,6 +405,9 @@ class SafetyFilter:
         if invalid and self.on_invalid == "raise":
             self._raise_bad_nominal(un, kind.single)
         act = invalid or float(q.value[0]) <= self.level
+        # A corrupt value function is refused even when the nominal passes (as the batch path does).
+        if not act and not np.isfinite(q.gradient.sum() + q.f2.sum() + q.D2.sum()):
+            raise _corrupt("the gradient or the control fields")
         u = self._u_star(q) if act else np.array([[min(max(v, a), b) for v, a, b in zip(row, lo, hi)]])
         return FilterDecision(u, np.array([act]), q.value, np.array([invalid])), kind
 
