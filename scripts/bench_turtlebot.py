@@ -61,7 +61,7 @@ def child(args) -> None:
 
     torch.set_num_threads(args.threads)
     from robustreach.ensemble import load_ensemble
-    from robustreach.experiments.turtlebot import GridSolve, fit_neural, solve_on_grid
+    from robustreach.experiments.turtlebot import GridSolve, fit_neural, set_agreement, solve_on_grid
     from robustreach.grid import Grid
     from robustreach.uncertainty import BoundsConfig, build_uncertain_model
 
@@ -88,8 +88,7 @@ def child(args) -> None:
         ref = nodes.reshape(-1) > 0
         row = {"stage": "neural", "steps": neural.info.get("steps"), "batch_points": cfg.value.batch_points,
                "train_time_s": neural.info.get("train_time_s"),
-               "iou_vs_grid": float((safe & ref).sum() / max(1, (safe | ref).sum())),
-               "false_safe_vs_grid": float((safe & ~ref).sum() / max(1, safe.sum())),
+               **{f"{k}_vs_grid": v for k, v in set_agreement(safe, ref).items()},
                "history": neural.info.get("history")}
     row.update({"wall_s": wall, "peak_rss_mib": peak_rss_mib(), "rss_before_mib": base_rss,
                 "load_before": load0, "load_after": os.getloadavg()[0], "threads": args.threads})

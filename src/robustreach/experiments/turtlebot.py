@@ -32,7 +32,7 @@ from torch import Tensor
 from ..config import SystemConfig
 from ..data import TransitionDataset, finite_difference_transitions
 from ..ensemble.config import EnsembleConfig
-from ..evaluate.metrics import iou
+from ..evaluate.metrics import false_safe, iou
 from ..evaluate.rollouts import RolloutResult, rollout
 from ..filter import SafetyFilter
 from ..grid import Grid, GridSolution, SolverSettings, solve_brt
@@ -142,8 +142,9 @@ class TurtleBotStudyConfig:
             sets) while a PINN fitted over a longer time range is less accurate for the same steps
             (quick config, IoU with the 10 s grid set after 4000 steps: 0.965 at 6 s, 0.955 at 8 s, 0.956
             at 10 s, also 0.956 after 8000 steps at 10 s; worst-case rollouts on the learned model under
-            the network's own controller failed from 2.1% of its safe set at 6 s against 12.5% at 10 s). The cross-check compares it with the grid's converged set, so
-            the truncation is part of the reported disagreement.
+            the network's own controller failed from 2.1% of its safe set at 6 s against 12.5% at 10 s).
+            The cross-check compares it with the grid's converged set, so the truncation is part of the
+            reported disagreement.
         convergence_check: fraction of the horizon at which the set is compared with the final one.
         grid_shape: the 4-D grid of the cross-check, the mean-dynamics and the true-vehicle sets.
         dubins_grid_shape: the 3-D Dubins3D grid.
@@ -393,6 +394,13 @@ def exit_summary(result: RolloutResult) -> dict:
             "mean_time_to_exit_s": s["mean_time_to_failure"], "intervention_rate": s["intervention_rate"]}
 
 
+def set_agreement(safe: np.ndarray, reference: np.ndarray) -> dict:
+    """IoU of two boolean masks on the same nodes, the share of ``safe`` outside ``reference``
+    (``false_safe``) and the share of ``reference`` that ``safe`` misses (``missed``)."""
+    return {"iou": iou(safe, reference), "false_safe": false_safe(safe, reference),
+            "missed": false_safe(reference, safe)}
+
+
 def values_on(values: dict[str, ValueFunction], x: Tensor) -> dict[str, np.ndarray]:
     """Each value function at states ``x`` less its level (numpy): positive exactly inside its safe set."""
     return {k: v.value(x).detach().cpu().numpy().astype(np.float64) - float(v.level) for k, v in values.items()}
@@ -441,7 +449,8 @@ def _sets_panel(ax, xs, ys, planes: dict[str, np.ndarray], system: ControlAffine
         plane = planes[key]
         with warnings.catch_warnings():  # a set that fills or misses the slice has no boundary
             warnings.simplefilter("ignore")
-            ax.contour(X, Y, plane, levels=[0.0], colors=[COLORS[key]], linewidths=1.8, linestyles=STYLES.get(key, "-"))
+            ax.contour(X, Y, plane, levels=[0.0], colors=[COLORS[key]], linewidths=1.8,
+                       linestyles=STYLES.get(key, "-"))
         handles.append(Line2D([], [], color=COLORS[key], lw=1.8, ls=STYLES.get(key, "-"), label=LABELS[key]))
     _arena(ax, system)
     handles.append(Line2D([], [], color="k", ls="--", lw=1.5, label="arena walls"))
@@ -643,16 +652,13 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print, r
     metrics["coverage"] = {k: float((v > 0).mean()) for k, v in on_nodes.items()}
     metrics["coverage_of_arena"] = {k: float((v[in_arena] > 0).mean()) for k, v in on_nodes.items()}
     grid_safe = on_nodes["ours_grid"] > 0
-    metrics["neural_vs_grid"] = {}
-    for key in ("ours_uncertified", "ours"):  # the solver's agreement first, then that of the certified set
-        if key in on_nodes:
-            safe = on_nodes[key] > 0
-            metrics["neural_vs_grid"]["certified" if key == "ours" and "ours_uncertified" in on_nodes else "uncertified"] = {
-                "iou": iou(safe, grid_safe), "false_safe": float((safe & ~grid_safe).sum()) / max(1, int(safe.sum())),
-                "missed": float((grid_safe & ~safe).sum()) / max(1, int(grid_safe.sum()))}
+    # The solver's own agreement ("uncertified": the network's {V > 0}), then the certified set's.
+    certified = "ours_uncertified" in on_nodes
+    compared = {"uncertified": "ours_uncertified", "certified": "ours"} if certified else {"uncertified": "ours"}
+    metrics["neural_vs_grid"] = {name: set_agreement(on_nodes[key] > 0, grid_safe) for name, key in compared.items()}
     if cfg.truth:
         truth_safe = on_nodes["truth"] > 0
-        metrics["versus_truth"] = {k: {"false_safe": float(((v > 0) & ~truth_safe).sum()) / max(1, int((v > 0).sum())),
+        metrics["versus_truth"] = {k: {"false_safe": false_safe(v > 0, truth_safe),
                                        "recovered": float(((v > 0) & truth_safe).sum()) / max(1, int(truth_safe.sum()))}
                                    for k, v in on_nodes.items() if k != "truth"}
     log(f"coverage {json.dumps(metrics['coverage'])}; neural vs grid {json.dumps(metrics['neural_vs_grid'])}")
