@@ -9,7 +9,7 @@ import json
 import sys
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from jsonargparse import ActionConfigFile, ArgumentParser, Namespace
 
@@ -17,7 +17,7 @@ from . import commands
 from .config import set_threads
 
 # name -> (help, {section: dataclass}, {flag: (type, default, help)}, handler)
-COMMANDS: dict[str, tuple[str, dict[str, type], dict[str, tuple[Any, Any, str]], Callable]] = commands.REGISTRY
+COMMANDS = commands.REGISTRY
 
 
 def build_parser() -> ArgumentParser:

@@ -1,0 +1,50 @@
+"""``robustreach fit-value``: the DeepReach-style neural value function."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..config import LoggerConfig, SystemConfig, TrainerConfig, trainer_kwargs
+from ..uncertainty.build import BoundsConfig
+from .registry import command
+
+
+def _value_config_type():
+    from ..neural.config import ValueTrainingConfig
+    return ValueTrainingConfig
+
+
+@command("fit-value", "Train the DeepReach-style neural value function and write a .ckpt checkpoint.",
+         {"system": SystemConfig, "model": BoundsConfig, "value": _value_config_type(), "trainer": TrainerConfig,
+          "logger": LoggerConfig},
+         {"horizon": (float, 0.7, "time horizon [s]"),
+          "reference": (str | None, None, "grid .npz of the same problem, for validation metrics"),
+          "out": (str, "results/pendulum/robust_neural.ckpt", "value-function checkpoint to write"),
+          "resume": (str | None, None, "Lightning training checkpoint to resume from"),
+          "certify": (int, 0, "after training, certify with this many sampled safe states (0: skip)")})
+def fit_value_command(system: SystemConfig, model: BoundsConfig, value, trainer: TrainerConfig,
+                      logger: LoggerConfig, horizon: float, reference: str | None, out: str, resume: str | None,
+                      certify: int, resolved_config: dict) -> None:
+    from ..neural.fit import fit_value
+    from ..uncertainty import build_uncertain_model
+
+    plant = system.build()
+    uncertain = build_uncertain_model(plant, model)
+    kwargs = trainer_kwargs(trainer, logger, "value")
+    # The step-driven loader never ends an epoch, so training checkpoints are written every N steps
+    # (into trainer.default_root_dir/checkpoints); `--resume` takes one of them.
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    every = max(1, min(value.validation_interval, value.steps))
+    kwargs.update(enable_checkpointing=True, callbacks=[ModelCheckpoint(
+        dirpath=Path(trainer.default_root_dir) / "checkpoints", every_n_train_steps=every, save_last=True)])
+    neural = fit_value(uncertain, plant, horizon, value, reference=reference, trainer_kwargs=kwargs,
+                       ckpt_path=resume, system=plant.describe())
+    if certify:
+        from ..neural.certify import CertificationConfig, certify as certify_value
+        result = certify_value(neural, plant=plant if model.kind != "truth" else None,
+                               config=CertificationConfig(samples=certify, tune_samples=certify))
+        neural.level = result.delta
+        print(result)
+    neural.info["config"] = resolved_config
+    path = neural.save(out)
+    history = neural.info.get("history") or []
+    print(f"wrote {path}" + (f"; last validation: {history[-1]}" if history else ""))
