@@ -5,7 +5,8 @@ explicitly (``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1`` turns an *unset* ``weights_on
 explicit ``True``). Every checkpoint robustreach reads goes through :func:`load_trusted`, and a Lightning
 resume is checked with :func:`check_resumable` first and then handed to ``Trainer.fit(..., weights_only=True)``.
 
-Only torch and the standard library are imported here, so any layer may use it.
+Only torch, the standard library and :mod:`robustreach.errors` (which imports nothing) are imported here,
+so any layer may use it.
 """
 from __future__ import annotations
 
@@ -17,12 +18,18 @@ from typing import Any, Iterable
 
 import torch
 
+from .errors import UserError
+
 # The keys Lightning writes into a full training checkpoint (``Trainer.save_checkpoint``, weights_only=False).
 RESUME_KEYS = ("state_dict", "optimizer_states", "loops", "epoch", "global_step")
 
 
-class CheckpointReadError(ValueError):
+class CheckpointReadError(UserError, ValueError):
     """A checkpoint file cannot be read safely; the message names the file and says why."""
+
+
+class CheckpointNotFoundError(CheckpointReadError, FileNotFoundError):
+    """No file at the checkpoint path (also a ``FileNotFoundError``)."""
 
 
 def _looks_like_text(head: bytes) -> bool:
@@ -48,12 +55,12 @@ def describe_foreign(path: Path, head: bytes) -> str:
 def load_trusted(path: str | Path, map_location: str | torch.device = "cpu", what: str = "checkpoint") -> dict:
     """``torch.load(path, weights_only=True)`` with one clear error naming the file.
 
-    Returns the checkpoint, which must be a dict. Raises :class:`FileNotFoundError` for a missing file and
+    Returns the checkpoint, which must be a dict. Raises :class:`CheckpointNotFoundError` (also a ``FileNotFoundError``) for a missing file and
     :class:`CheckpointReadError` (a ``ValueError``) for a damaged, foreign or code-carrying one.
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such {what} file")
+        raise CheckpointNotFoundError(f"{path}: no such {what} file")
     with open(path, "rb") as fh:
         head = fh.read(256)
     if not head.startswith(b"PK"):
@@ -106,5 +113,5 @@ def check_finite(path: str | Path, tensors: dict[str, Any], what: str = "checkpo
             raise CheckpointReadError(f"{path}: {what} tensor {name!r} has NaN or infinite entries")
 
 
-__all__ = ["CheckpointReadError", "RESUME_KEYS", "load_trusted", "check_resumable", "check_finite",
+__all__ = ["CheckpointReadError", "CheckpointNotFoundError", "RESUME_KEYS", "load_trusted", "check_resumable", "check_finite",
            "describe_foreign"]
