@@ -1,23 +1,21 @@
-"""True plants and analytic models (stage 1 of the data flow)."""
-from .base import ControlAffineSystem, ControlBox, StateDomain
-from .pendulum import InvertedPendulum
-from .vehicles import Dubins3D, PayloadTurtleBot
+"""True plants and analytic models (stage 1 of the data flow), declared systems and the system registry.
+
+A new built-in system is one file plus one ``register_system`` line below.
+"""
+from .base import ControlAffineSystem, ControlBox, FailureSetSystem, StateDomain
+from .declared import DeclaredSystem, UnknownDynamicsError
 from .double_integrator import DoubleIntegrator
+from .failure import Ball, Bound, FailureSet
+from .pendulum import InvertedPendulum
+from .registry import SYSTEMS, import_system_class, make_system, rebuild_system, register_system, system_from_config
+from .vehicles import Dubins3D, PayloadTurtleBot
 
-SYSTEMS: dict[str, type[ControlAffineSystem]] = {
-    "inverted_pendulum": InvertedPendulum,
-    "dubins3d": Dubins3D,
-    "payload_turtlebot": PayloadTurtleBot,
-    "double_integrator": DoubleIntegrator,
-}
+register_system("inverted_pendulum", InvertedPendulum)
+register_system("dubins3d", Dubins3D)
+register_system("payload_turtlebot", PayloadTurtleBot)
+register_system("double_integrator", DoubleIntegrator)
 
-
-def make_system(name: str, **params: float) -> ControlAffineSystem:
-    """Build a registered system by name, e.g. ``make_system("inverted_pendulum", max_torque=0.3)``."""
-    if name not in SYSTEMS:
-        raise ValueError(f"unknown system {name!r}; known: {sorted(SYSTEMS)}")
-    return SYSTEMS[name](**params)
-
-
-__all__ = ["ControlAffineSystem", "ControlBox", "StateDomain", "InvertedPendulum", "Dubins3D",
-           "PayloadTurtleBot", "DoubleIntegrator", "SYSTEMS", "make_system"]
+__all__ = ["ControlAffineSystem", "ControlBox", "StateDomain", "FailureSetSystem", "FailureSet", "Bound", "Ball",
+           "DeclaredSystem", "UnknownDynamicsError", "InvertedPendulum", "Dubins3D", "PayloadTurtleBot",
+           "DoubleIntegrator", "SYSTEMS", "register_system", "make_system", "system_from_config", "rebuild_system",
+           "import_system_class"]

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -10,6 +9,8 @@ from typing import Sequence
 import numpy as np
 import torch
 from torch import Tensor
+
+from .failure import FailureSet
 
 
 def _as_tuple(values: Sequence[float] | float, length: int | None = None) -> tuple[float, ...]:
@@ -48,10 +49,6 @@ class ControlBox:
         """Uniform random controls, shape ``(count, m)``."""
         lo, hi = self.tensors()
         return lo + (hi - lo) * torch.rand(count, self.dim, generator=generator)
-
-    def clip(self, u: Tensor) -> Tensor:
-        lo, hi = self.tensors(u.device, u.dtype)
-        return torch.maximum(torch.minimum(u, hi), lo)
 
 
 @dataclass(frozen=True)
@@ -123,6 +120,12 @@ class ControlAffineSystem(ABC):
     name: str = "system"
     controls: ControlBox
     domain: StateDomain
+    known_dynamics: bool = True
+    """False for a declared system: ``f1``/``f2`` are unknown, only learned bounds apply (``truth`` is refused)."""
+
+    def kinematic_rows(self) -> dict[int, int]:
+        """Rows of ``xdot`` known exactly: ``{i: j}`` means ``xdot_i = x_j`` (no learning, no uncertainty)."""
+        return {}
 
     @property
     def state_dim(self) -> int:
@@ -168,12 +171,18 @@ class ControlAffineSystem(ABC):
         return self.domain.wrap(x + dt * self.dynamics(x, u))
 
     def describe(self) -> dict:
-        """A JSON-able identity of the system, stored in checkpoints to catch mismatches."""
-        return {"name": self.name, "state_dim": self.state_dim, "control_dim": self.control_dim,
+        """A JSON-able identity of the system, stored in checkpoints to catch mismatches and to rebuild it
+        (:func:`robustreach.systems.rebuild_system`). A class from outside robustreach also records its
+        import path (``"import": "pkg.module:Class"``)."""
+        desc = {"name": self.name, "state_dim": self.state_dim, "control_dim": self.control_dim,
                 "controls": {"lo": list(self.controls.lo), "hi": list(self.controls.hi)},
                 "domain": {"lo": list(self.domain.lo), "hi": list(self.domain.hi),
                            "periodic": list(self.domain.periodic), "names": list(self.domain.names)},
                 "params": self.params()}
+        cls = type(self)
+        if not cls.__module__.startswith("robustreach."):
+            desc["import"] = f"{cls.__module__}:{cls.__qualname__}"
+        return desc
 
     def params(self) -> dict:
         """The constructor constants (``make_system(name, **params)`` rebuilds the system)."""
@@ -182,4 +191,22 @@ class ControlAffineSystem(ABC):
         return {}
 
 
-PI = math.pi
+
+class FailureSetSystem(ControlAffineSystem):
+    """A system whose failure function is a :class:`~robustreach.systems.failure.FailureSet`.
+
+    ``failure`` (torch) and ``failure_np`` (closed-form float64 value and gradient) both come from the
+    one definition in :attr:`failure_set`; subclasses set it (in ``__post_init__`` or ``__init__``).
+    """
+
+    failure_set: FailureSet
+
+    def failure(self, x: Tensor) -> Tensor:
+        return self.failure_set(x)
+
+    def failure_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.failure_set.numpy(x)
+
+    def keep_set(self, keep_in: list | tuple = (), keep_out: list | tuple = ()) -> FailureSet:
+        """A failure set on this system's domain (periodic states are wrapped before the margins)."""
+        return FailureSet(keep_in, keep_out, self.domain.lo, self.domain.hi, self.domain.periodic)

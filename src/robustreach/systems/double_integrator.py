@@ -3,15 +3,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from .base import ControlAffineSystem, ControlBox, StateDomain
+from .base import ControlBox, FailureSetSystem, StateDomain
+from .failure import Bound
 
 
 @dataclass
-class DoubleIntegrator(ControlAffineSystem):
+class DoubleIntegrator(FailureSetSystem):
     """``x1' = x2, x2' = u, |u| <= max_accel``, failure ``|x1| > bound``.
 
     Safe set: ``x1 + x2 |x2| / (2 a) <= bound`` and its mirror ``x1 + x2 |x2| / (2 a) >= -bound``.
@@ -25,6 +25,7 @@ class DoubleIntegrator(ControlAffineSystem):
         self.name = "double_integrator"
         self.controls = ControlBox((-self.max_accel,), (self.max_accel,))
         self.domain = StateDomain((-self.extent, -self.extent), (self.extent, self.extent), (False, False), ("x1", "x2"))
+        self.failure_set = self.keep_set([Bound(0, "abs_le", self.bound)])
 
     def f1(self, x: Tensor) -> Tensor:
         return torch.stack([x[..., 1], torch.zeros_like(x[..., 1])], -1)
@@ -33,14 +34,6 @@ class DoubleIntegrator(ControlAffineSystem):
         col = torch.zeros(*x.shape[:-1], 2, 1, dtype=x.dtype, device=x.device)
         col[..., 1, 0] = 1.0
         return col
-
-    def failure(self, x: Tensor) -> Tensor:
-        return self.bound - x[..., 0].abs()
-
-    def failure_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        grad = np.zeros(x.shape)
-        grad[..., 0] = -np.sign(x[..., 0])
-        return self.bound - np.abs(x[..., 0]), grad
 
     def analytic_safe(self, x: Tensor) -> Tensor:
         """Boolean: inside the infinite-horizon safe set."""

@@ -4,15 +4,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from .base import ControlAffineSystem, ControlBox, StateDomain
+from .base import ControlBox, FailureSetSystem, StateDomain
+from .failure import Bound
 
 
 @dataclass
-class InvertedPendulum(ControlAffineSystem):
+class InvertedPendulum(FailureSetSystem):
     """``x = [theta, thetadot]``, ``thetaddot = (-b thetadot + m g l sin(theta) / 2 - u) / (m l^2 / 3)``.
 
     theta = 0 is upright. Failure: ``|theta| > failure_angle`` with ``l(x) = failure_angle - |theta|``.
@@ -31,6 +31,7 @@ class InvertedPendulum(ControlAffineSystem):
         self.controls = ControlBox((-self.max_torque,), (self.max_torque,))
         self.domain = StateDomain((-math.pi, -self.max_speed), (math.pi, self.max_speed), (True, False),
                                   ("theta [rad]", "thetadot [rad/s]"))
+        self.failure_set = self.keep_set([Bound(0, "abs_le", self.failure_angle)])
 
     @property
     def inertia(self) -> float:
@@ -45,13 +46,3 @@ class InvertedPendulum(ControlAffineSystem):
         col = torch.zeros(*x.shape[:-1], 2, 1, dtype=x.dtype, device=x.device)
         col[..., 1, 0] = -1.0 / self.inertia
         return col
-
-    def failure(self, x: Tensor) -> Tensor:
-        theta = self.domain.wrap(x)[..., 0]
-        return self.failure_angle - theta.abs()
-
-    def failure_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        theta = self.domain.wrap_np(x)[..., 0]
-        grad = np.zeros(x.shape)
-        grad[..., 0] = -np.sign(theta)  # wrapping is a shift: d theta_wrapped / d theta = 1
-        return self.failure_angle - np.abs(theta), grad

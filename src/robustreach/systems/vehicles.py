@@ -9,31 +9,20 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from .base import ControlAffineSystem, ControlBox, StateDomain
+from .base import ControlBox, FailureSetSystem, StateDomain
+from .failure import Bound
 
 
-def arena_failure(px: Tensor, py: Tensor, arena_x: float, arena_y: float) -> Tensor:
-    """Signed distance-like margin to leaving the rectangle ``|px| <= arena_x/2, |py| <= arena_y/2``."""
-    return torch.minimum(arena_x / 2 - px.abs(), arena_y / 2 - py.abs())
-
-
-def arena_failure_np(x: np.ndarray, arena_x: float, arena_y: float) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`arena_failure` of ``x[..., 0], x[..., 1]`` and its gradient w.r.t. ``x`` ``(B, n)``, in numpy."""
-    px, py = x[..., 0], x[..., 1]
-    mx, my = arena_x / 2 - np.abs(px), arena_y / 2 - np.abs(py)
-    wx = np.where(mx < my, 1.0, np.where(mx == my, 0.5, 0.0))  # autograd's minimum: a tie splits the gradient
-    grad = np.zeros(x.shape)
-    grad[..., 0] = -np.sign(px) * wx
-    grad[..., 1] = -np.sign(py) * (1.0 - wx)
-    return np.minimum(mx, my), grad
+def arena_keep_in(arena_x: float, arena_y: float) -> list[Bound]:
+    """Stay in the rectangle ``|px| <= arena_x/2, |py| <= arena_y/2`` (states 0 and 1)."""
+    return [Bound(0, "abs_le", arena_x / 2), Bound(1, "abs_le", arena_y / 2)]
 
 
 @dataclass
-class Dubins3D(ControlAffineSystem):
+class Dubins3D(FailureSetSystem):
     """``[px, py, theta]' = [V cos theta, V sin theta, u]``: the nominal model a roboticist would write down."""
 
     speed: float = 0.25
@@ -48,6 +37,7 @@ class Dubins3D(ControlAffineSystem):
         hx, hy = self.arena_x / 2 + self.margin, self.arena_y / 2 + self.margin
         self.domain = StateDomain((-hx, -hy, -math.pi), (hx, hy, math.pi), (False, False, True),
                                   ("px [m]", "py [m]", "theta [rad]"))
+        self.failure_set = self.keep_set(arena_keep_in(self.arena_x, self.arena_y))
 
     def f1(self, x: Tensor) -> Tensor:
         theta = x[..., 2]
@@ -58,15 +48,9 @@ class Dubins3D(ControlAffineSystem):
         col[..., 2, 0] = 1.0
         return col
 
-    def failure(self, x: Tensor) -> Tensor:
-        return arena_failure(x[..., 0], x[..., 1], self.arena_x, self.arena_y)
-
-    def failure_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return arena_failure_np(x, self.arena_x, self.arena_y)
-
 
 @dataclass
-class PayloadTurtleBot(ControlAffineSystem):
+class PayloadTurtleBot(FailureSetSystem):
     """The simulated "real vehicle" ``[px, py, theta, omega]`` carrying a payload.
 
     ``u`` is an angular-velocity set point. The payload adds what a Dubins model misses:
@@ -94,6 +78,7 @@ class PayloadTurtleBot(ControlAffineSystem):
         hx, hy = self.arena_x / 2 + self.margin, self.arena_y / 2 + self.margin
         self.domain = StateDomain((-hx, -hy, -math.pi, -self.max_omega), (hx, hy, math.pi, self.max_omega),
                                   (False, False, True, False), ("px [m]", "py [m]", "theta [rad]", "omega [rad/s]"))
+        self.failure_set = self.keep_set(arena_keep_in(self.arena_x, self.arena_y))
 
     def f1(self, x: Tensor) -> Tensor:
         theta, omega = x[..., 2], x[..., 3]
@@ -104,12 +89,6 @@ class PayloadTurtleBot(ControlAffineSystem):
         col = torch.zeros(*x.shape[:-1], 4, 1, dtype=x.dtype, device=x.device)
         col[..., 3, 0] = self.gain / self.lag
         return col
-
-    def failure(self, x: Tensor) -> Tensor:
-        return arena_failure(x[..., 0], x[..., 1], self.arena_x, self.arena_y)
-
-    def failure_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return arena_failure_np(x, self.arena_x, self.arena_y)
 
     def step(self, x: Tensor, u: Tensor, dt: float, generator: torch.Generator | None = None) -> Tensor:
         """Euler step plus yaw-rate process noise (Euler-Maruyama)."""
