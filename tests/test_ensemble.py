@@ -255,11 +255,11 @@ def test_resuming_from_a_checkpoint_continues_the_same_run(tmp_path):
 
 
 def test_load_ensemble_rejects_missing_and_foreign_files(tmp_path):
-    with pytest.raises(FileNotFoundError, match="no ensemble checkpoint"):
+    with pytest.raises(FileNotFoundError, match="absent.ckpt: no such ensemble checkpoint file"):
         load_ensemble(tmp_path / "absent.ckpt")
     text = tmp_path / "notes.ckpt"
     text.write_text("not a checkpoint")
-    with pytest.raises(ValueError, match="not a readable torch checkpoint"):
+    with pytest.raises(ValueError, match=r"notes.ckpt: not a torch ensemble checkpoint \(it is a text file"):
         load_ensemble(text)
     other = tmp_path / "other.ckpt"
     torch.save({"state_dict": {}, "hyper_parameters": {}}, other)

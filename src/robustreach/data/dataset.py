@@ -8,11 +8,13 @@ from typing import Sequence
 
 import numpy as np
 
+from ..errors import UserError
+
 FORMAT = "robustreach-transitions-v1"
 
 
-class DataError(ValueError):
-    """Bad input data; the message names the file and, where it applies, the row."""
+class DataError(UserError, ValueError):
+    """Bad input data; the message names the file and, where it applies, the file's line number."""
 
 
 @dataclass

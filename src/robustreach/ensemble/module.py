@@ -29,6 +29,7 @@ import torch
 from torch import Tensor
 
 from ..data.dataset import TransitionDataset
+from ..trusted_load import CheckpointReadError, check_finite, load_trusted
 from .vectorised import ControlAffineEnsembleNet
 
 CHECKPOINT_KIND = "robustreach-ensemble-v1"
@@ -282,25 +283,48 @@ class EnsembleModule(pl.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint["robustreach"] = {"kind": CHECKPOINT_KIND}
 
+    @classmethod
+    def load_from_checkpoint(cls, checkpoint_path: Any, map_location: Any = None, hparams_file: Any = None,
+                             strict: bool | None = None, weights_only: bool | None = True,
+                             **kwargs: Any) -> "EnsembleModule":
+        """Lightning's loader with ``weights_only=True`` pinned (an unset value is what
+        ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1`` turns into unrestricted unpickling); prefer :func:`load_ensemble`."""
+        if weights_only is not True:
+            raise ValueError("EnsembleModule checkpoints are only read with weights_only=True")
+        return super().load_from_checkpoint(checkpoint_path, map_location=map_location, hparams_file=hparams_file,
+                                            strict=strict, weights_only=True, **kwargs)
+
 
 def load_ensemble(path: str | Path) -> EnsembleModule:
-    """Load a trained ensemble checkpoint (``.ckpt``) on the CPU, in eval mode."""
+    """Load a trained ensemble checkpoint (``.ckpt``) on the CPU, in eval mode.
+
+    Read with ``weights_only=True`` whatever the environment says, and checked: the format tag, the
+    hyper-parameters, tensor shapes, finite weights and statistics, positive scales. Every problem is a
+    ``CheckpointReadError`` (a ``ValueError``) naming the file; a missing file is also a ``FileNotFoundError``.
+    """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no ensemble checkpoint at {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # not a torch file, truncated, or holding arbitrary pickled objects
-        raise ValueError(f"{path}: not a readable torch checkpoint ({type(exc).__name__}: {exc})") from exc
-    kind = ckpt.get("robustreach", {}).get("kind") if isinstance(ckpt, dict) else None
+    ckpt = load_trusted(path, what="ensemble checkpoint")
+    tag = ckpt.get("robustreach")
+    kind = tag.get("kind") if isinstance(tag, dict) else None
     if kind != CHECKPOINT_KIND:
-        found = sorted(ckpt)[:8] if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise ValueError(f"{path}: not a robustreach ensemble checkpoint (kind {kind!r}, found {found}); "
-                         "train one with `robustreach fit-ensemble`")
+        raise CheckpointReadError(f"{path}: not a robustreach ensemble checkpoint (kind {kind!r}, found "
+                                  f"{sorted(map(str, ckpt))[:8]}); train one with `robustreach fit-ensemble`")
+    stored, state = ckpt.get("hyper_parameters"), ckpt.get("state_dict")
+    if not isinstance(stored, dict) or not isinstance(state, dict):
+        raise CheckpointReadError(f"{path}: ensemble checkpoint without hyper_parameters or state_dict dicts")
     # Keep only constructor arguments: LightningCLI adds its own keys (``_instantiator``, ``_class_path``).
     accepted = inspect.signature(EnsembleModule.__init__).parameters
-    hparams = {k: v for k, v in ckpt["hyper_parameters"].items() if k in accepted and k != "self"}
-    model = EnsembleModule(**hparams)
-    model.load_state_dict(ckpt["state_dict"])
+    hparams = {k: v for k, v in stored.items() if k in accepted and k != "self"}
+    try:
+        model = EnsembleModule(**hparams)
+        model.load_state_dict(state)
+    except (TypeError, ValueError, RuntimeError, KeyError, IndexError, OverflowError) as exc:
+        msg = str(exc).splitlines()[0][:300] if str(exc) else type(exc).__name__
+        raise CheckpointReadError(f"{path}: inconsistent ensemble checkpoint ({msg})") from None
+    check_finite(path, state, "ensemble")
+    if not bool(model.normalisation_fitted):
+        raise CheckpointReadError(f"{path}: the ensemble was saved before its normalisation was fitted")
+    for name in ("feature_std", "control_scale", "label_std"):
+        if not bool((getattr(model, name) > 0).all()):
+            raise CheckpointReadError(f"{path}: ensemble statistic {name!r} must be positive")
     return model.eval()
-
