@@ -42,8 +42,8 @@ def test_mean_dynamics_controller_fails_from_inside_its_own_safe_set():
 
 
 def test_robust_set_is_inside_the_ground_truth_and_smaller_than_mean():
-    from robustreach.grid import GridValue
-    ours, mean, truth = (GridValue.load(CHECKPOINTS / f"{k}_grid.npz").value_grid > 0 for k in ("robust", "mean", "truth"))
+    from robustreach.checkpoints import load_value
+    ours, mean, truth = (load_value(CHECKPOINTS / f"{k}_grid.npz").value_grid > 0 for k in ("robust", "mean", "truth"))
     assert ours.sum() > 0.5 * truth.sum()
     assert not (ours & ~truth).any()
     assert (mean & ~truth).any()

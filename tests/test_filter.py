@@ -12,8 +12,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from robustreach.filter import (CheckpointError, FilterInputError, SafetyFilter, closest_feasible_control,
-                                constraint_gains)
+from robustreach.filter import CheckpointError, FilterInputError, SafetyFilter, closest_feasible_control
+from robustreach.hamiltonian import control_terms as constraint_gains
 from robustreach.systems import ControlBox, DoubleIntegrator, InvertedPendulum, StateDomain
 from robustreach.uncertainty.model import ModelFields, system_model
 from robustreach.value import PointQuery, ValueFunction

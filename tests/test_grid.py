@@ -14,7 +14,7 @@ from robustreach.grid.time_integration import tvd_rk1, tvd_rk2, tvd_rk3
 from robustreach.grid.value import GridValue
 from robustreach.systems import ControlBox, DoubleIntegrator, InvertedPendulum, StateDomain
 from robustreach.uncertainty.model import ModelFields, UncertainModel, system_model
-from robustreach.value import load_value
+from robustreach.checkpoints import load_value
 
 QUIET = dict(progress=False, device="cpu")
 
@@ -309,8 +309,8 @@ def test_bad_checkpoints_raise_clear_errors(tmp_path):
     np.savez(missing, **partial)
     garbage = tmp_path / "garbage.npz"
     garbage.write_text("not a zip")
-    for path, message in ((truncated, "unreadable"), (foreign, "not a robustreach"), (missing, "lacks f1"),
-                          (garbage, "unreadable")):
+    for path, message in ((truncated, "not a readable"), (foreign, "not a robustreach"), (missing, "lacks f1"),
+                          (garbage, "not a readable")):
         with pytest.raises(ValueError, match=message) as info:
-            GridValue.load(path)
+            load_value(path)
         assert path.name in str(info.value)

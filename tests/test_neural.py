@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from robustreach.neural import (CertificationConfig, CheckpointError, GridReference, NetworkConfig, NeuralValue,
+from robustreach.checkpoints import CheckpointError
+from robustreach.neural import (CertificationConfig, GridReference, NetworkConfig, NeuralValue,
                                 ValueNetwork, ValueTrainingConfig, certify, fit_value, safe_set_metrics,
                                 violation_bound)
 from robustreach.neural.networks import failure_with_gradient
@@ -23,7 +24,7 @@ from robustreach.neural.table import StateTable, detect_dependencies
 from robustreach.systems import Dubins3D, InvertedPendulum
 from robustreach.systems.base import ControlBox, StateDomain
 from robustreach.uncertainty.model import ModelFields, UncertainModel
-from robustreach.value import load_value
+from robustreach.checkpoints import load_value
 
 ROOT = Path(__file__).resolve().parents[1]
 NETWORKS = [NetworkConfig("siren", (32, 32)), NetworkConfig("mlp", (32, 32), "tanh"),
@@ -187,9 +188,9 @@ def test_loading_a_bad_file_names_it(tmp_path):
     garbage.write_text("not a checkpoint")
     for path in (truncated, foreign, garbage, tmp_path / "missing.ckpt"):
         with pytest.raises(ValueError, match=path.name):
-            NeuralValue.load(path)
+            load_value(path)
     with pytest.raises(CheckpointError):
-        NeuralValue.load(foreign)
+        load_value(foreign)
 
 
 def test_safe_set_metrics_on_known_sets():

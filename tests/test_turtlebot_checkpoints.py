@@ -14,7 +14,7 @@ from robustreach import SafetyFilter
 from robustreach.evaluate.rollouts import rollout
 from robustreach.experiments.turtlebot import LiftedValue, sample_arena_states
 from robustreach.systems import PayloadTurtleBot
-from robustreach.value import load_value
+from robustreach.checkpoints import load_value
 
 CHECKPOINTS = Path(os.environ.get("ROBUSTREACH_TURTLEBOT_CHECKPOINTS",
                                   Path(__file__).resolve().parents[1] / "checkpoints" / "turtlebot"))

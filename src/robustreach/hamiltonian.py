@@ -40,6 +40,20 @@ def control_gains(p: Tensor, f2: Tensor, D2: Tensor) -> tuple[Tensor, Tensor]:
     return a, s
 
 
+def drift_term(p: Tensor, f1: Tensor, D1: Tensor) -> Tensor:
+    """``p . f1 - sum_i |p_i| D1_i``: the control-free part of the worst-case rate ``min_d <p, f>``, ``(B,)``."""
+    return (p * f1).sum(-1) - (_xp(p).abs(p) * D1).sum(-1)
+
+
+def control_terms(u: Tensor, a: Tensor, s: Tensor) -> Tensor:
+    """``g_j(u_j) = u_j a_j - |u_j| s_j``: control ``j``'s worst-case contribution to ``<p, f>``, ``(B, m)``.
+
+    Concave and piecewise linear in ``u_j`` (the minimising ``d2`` picks the sign of ``|u_j|``); the
+    Hamiltonian is ``drift_term + max_u sum_j g_j(u_j)``. Broadcasts over leading axes.
+    """
+    return u * a - _xp(u).abs(u) * s
+
+
 def optimal_control(a: Tensor, s: Tensor, u_lo: Tensor, u_hi: Tensor) -> Tensor:
     """The maximising control from the gains: ``u_hi`` if ``a - s > 0``, ``u_lo`` if ``a + s < 0``, else 0."""
     xp = _xp(a)
@@ -58,7 +72,7 @@ def robust_hamiltonian(p: Tensor, f1: Tensor, f2: Tensor, D1: Tensor, D2: Tensor
     xp = _xp(p)
     a, s = control_gains(p, f2, D2)
     u = optimal_control(a, s, u_lo, u_hi)
-    H = (p * f1).sum(-1) - (xp.abs(p) * D1).sum(-1) + (u * a - xp.abs(u) * s).sum(-1)
+    H = drift_term(p, f1, D1) + control_terms(u, a, s).sum(-1)
     d1 = -D1 * xp.sign(p)
     d2 = -D2 * xp.sign(p[..., :, None] * u[..., None, :])
     return GameSolution(H, u, d1, d2)
@@ -71,7 +85,7 @@ def hamiltonian_value(p: Tensor, f1: Tensor, f2: Tensor, D1: Tensor, D2: Tensor,
     a, s = control_gains(p, f2, D2)
     # Best of the three candidate controls, per component; avoids building u, d1, d2.
     best = xp.maximum(xp.maximum(u_hi * (a - s), u_lo * (a + s)), xp.zeros_like(a))
-    return (p * f1).sum(-1) - (xp.abs(p) * D1).sum(-1) + best.sum(-1)
+    return drift_term(p, f1, D1) + best.sum(-1)
 
 
 def dynamics_magnitude(f1: Tensor, f2: Tensor, D1: Tensor, D2: Tensor, u_lo: Tensor, u_hi: Tensor) -> Tensor:

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..checkpoints import load_value
 from ..config import SystemConfig
 from ..data import TransitionDataset, finite_difference_transitions
 from ..ensemble.config import EnsembleConfig
@@ -41,7 +42,7 @@ from ..systems import ControlAffineSystem
 from ..systems.base import StateDomain
 from ..uncertainty import BoundsConfig, build_uncertain_model, system_model
 from ..uncertainty.model import ModelFields, UncertainModel
-from ..value import PointQuery, ValueFunction
+from ..value import LiftedValue, PointQuery, ValueFunction
 
 ENTRIES = ("mean_controller", "ours_controller", "dubins_filter", "ours_filter")
 COLORS = {"ours": "tab:blue", "ours_uncertified": "tab:purple", "ours_grid": "tab:cyan", "mean": "tab:orange",
@@ -253,52 +254,6 @@ def train_ensemble(data: TransitionDataset, cfg: TurtleBotStudyConfig):
 
 
 # ------------------------------------------------------------------------------------ value functions
-class LiftedValue(ValueFunction):
-    """A value function of the leading ``k`` state components, acting on a larger state.
-
-    ``V(x) = base(x[:k])``; the gradient and the model fields are zero in the other components, so the
-    safety controller and the filter play exactly the base model's game. Used to filter the 4-D vehicle
-    with the 3-D Dubins3D value: the Dubins model has no yaw-rate state.
-    """
-
-    def __init__(self, base: ValueFunction, domain: StateDomain) -> None:
-        k = base.state_dim
-        if domain.dim < k or tuple(domain.periodic[:k]) != tuple(base.domain.periodic):
-            raise ValueError(f"the base value's {k} dims must lead the {domain.dim}-D domain with the same periodicity")
-        self.base, self.domain, self.controls = base, domain, base.controls
-        self.system, self.level = dict(base.system), base.level
-        self._k, self._extra = k, domain.dim - k
-
-    def _pad(self, a: Tensor) -> Tensor:
-        """Append zero rows along the state axis (axis 1) for the components the base ignores."""
-        shape = list(a.shape)
-        shape[1] = self._extra
-        return torch.cat([a, a.new_zeros(shape)], dim=1)
-
-    def value(self, x: Tensor) -> Tensor:
-        return self.base.value(x[:, : self._k])
-
-    def gradient(self, x: Tensor) -> Tensor:
-        return self._pad(self.base.gradient(x[:, : self._k]))
-
-    def fields(self, x: Tensor) -> ModelFields:
-        return self.base.fields(x[:, : self._k]).map(self._pad)
-
-    def query_np(self, x: np.ndarray) -> PointQuery:
-        q = self.base.query_np(np.asarray(x)[:, : self._k])
-
-        def pad(a: np.ndarray) -> np.ndarray:
-            width = [(0, 0)] * a.ndim
-            width[1] = (0, self._extra)
-            return np.pad(a, width)
-
-        return PointQuery(q.value, pad(q.gradient), pad(q.f1), pad(q.f2), pad(q.D1), pad(q.D2))
-
-    def save(self, path: str | Path) -> Path:
-        """Saves the base value (a lifted value is rebuilt from it with :class:`LiftedValue`)."""
-        return self.base.save(path)
-
-
 @dataclass
 class GridSolve:
     """One grid solve with its convergence check."""
@@ -354,9 +309,7 @@ def certify_neural(neural, cfg: TurtleBotStudyConfig) -> dict:
 
 def _load_solve(path: Path) -> GridSolve:
     """A grid solve written by :func:`run_turtlebot_study` (its convergence check rides in the config)."""
-    from ..grid.value import GridValue
-
-    value = GridValue.load(path)
+    value = load_value(path)
     return GridSolve(value, value.value_grid, dict(value.config.get("check", {}), resumed=True))
 
 
@@ -625,8 +578,7 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print, r
     if cfg.neural:
         path = out / "robust_neural.ckpt"
         if resume and path.exists():
-            from ..neural.value import NeuralValue
-            neural = NeuralValue.load(path)
+            neural = load_value(path)
             neural.level = 0.0  # the fit is reused; certification is cheap and redone with this config
             log(f"neural value: resumed from {path}")
         else:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import math
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -23,11 +22,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..files import save_npz
 from ..systems.base import ControlBox, StateDomain
 from ..uncertainty.model import ModelFields
 from ..value import PointQuery, ValueFunction
 from .grid import Grid
-from .interpolation import OUTSIDE_MODES, Interpolator, central_gradient
+from ..interpolation import OUTSIDE_MODES, Interpolator, central_gradient
 from .solver import GridSolution
 
 FORMAT = "robustreach-grid-v1"
@@ -61,6 +61,8 @@ class GridValue(ValueFunction):
     horizon: None for a converged (infinite-horizon) solve. outside: ``raise`` or ``clip`` for states
     beyond a non-periodic bound.
     """
+
+    format = FORMAT
 
     def __init__(self, value: np.ndarray | Tensor, grid: Grid, fields: ModelFields | dict, system: dict,
                  controls: ControlBox, domain: StateDomain, config: dict | None = None,
@@ -139,11 +141,6 @@ class GridValue(ValueFunction):
         return PointQuery(rows[:, 0], rows[:, 1:1 + n], get("f1"), get("f2").reshape(b, n, m), get("D1"),
                          get("D2").reshape(b, n, m))
 
-    def fields_np(self, x) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``(f1, f2, D1, D2)`` at ``(B, n)`` states (a single state gets B = 1)."""
-        q = self.query_np(x)
-        return q.f1, q.f2, q.D1, q.D2
-
     def _time_weights(self, tau, count: int) -> tuple[np.ndarray, np.ndarray]:
         if self.times is None:
             raise ValueError("this grid value holds no snapshots; solve with save_times to use V(x, tau)")
@@ -203,13 +200,23 @@ class GridValue(ValueFunction):
     def gradient_at_time(self, x: Tensor, tau: float | Tensor) -> Tensor:
         return self._back(self.gradient_at_time_np(_np(x).reshape(-1, self.grid.ndim), _np(tau)), x)
 
-    # ---- checkpoints ----------------------------------------------------------------------------
-    def save(self, path: str | Path) -> Path:
-        """Write the ``robustreach-grid-v1`` ``.npz`` described in this module's docstring."""
-        path = Path(path)
-        if path.suffix != ".npz":
-            path = path.with_suffix(".npz")
-        path.parent.mkdir(parents=True, exist_ok=True)
+    # ---- checkpoints (read through robustreach.checkpoints.load_value) -------------------------------
+    def solved_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """The domain, narrowed to the grid in non-periodic dims (a grid may cover less than the domain)."""
+        lo, hi = super().solved_box()
+        bounded = ~np.asarray(self.domain.periodic, bool)
+        lo = np.where(bounded, np.maximum(lo, np.asarray(self.grid.lo, np.float64)), lo)
+        hi = np.where(bounded, np.minimum(hi, np.asarray(self.grid.hi, np.float64)), hi)
+        return lo, hi
+
+    def stored_arrays(self) -> dict[str, np.ndarray]:
+        arrays = {"value": self.value_grid, **self.fields_grid}
+        if self.values_grid is not None:
+            arrays["values"], arrays["times"] = self.values_grid, self.times
+        return arrays
+
+    def to_payload(self) -> dict[str, np.ndarray]:
+        """The ``robustreach-grid-v1`` arrays described in this module's docstring."""
         arrays: dict[str, np.ndarray] = {
             "format": np.array(FORMAT), "value": self.value_grid,
             "periodic": np.asarray(self.grid.periodic, dtype=bool),
@@ -224,45 +231,32 @@ class GridValue(ValueFunction):
             arrays[f"axis_{i}"] = axis
         if self.times is not None:
             arrays["values"], arrays["times"] = self.values_grid, self.times
-        with open(path, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-        return path
+        return arrays
 
-    @classmethod
-    def load(cls, path: str | Path, outside: str = "raise") -> "GridValue":
-        """Read a checkpoint written by :meth:`save`; a damaged or foreign file raises a ValueError."""
+    def save(self, path: str | Path) -> Path:
+        """Write the ``robustreach-grid-v1`` ``.npz`` atomically (a kill mid-save keeps the old file)."""
         path = Path(path)
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                keys = set(data.files)
-                if "format" not in keys:
-                    raise ValueError(f"{path}: not a robustreach grid checkpoint (no 'format' entry)")
-                fmt = str(data["format"])
-                if fmt != FORMAT:
-                    raise ValueError(f"{path}: checkpoint format {fmt!r}, expected {FORMAT!r}")
-                missing = [k for k in _REQUIRED if k not in keys]
-                ndim = len(data["periodic"]) if "periodic" in keys else 0
-                missing += [f"axis_{i}" for i in range(ndim) if f"axis_{i}" not in keys]
-                if missing:
-                    raise ValueError(f"{path}: grid checkpoint lacks {', '.join(missing)}")
-                arrays = {k: data[k] for k in keys}
-        except (zipfile.BadZipFile, EOFError, OSError, KeyError) as err:
-            raise ValueError(f"{path}: unreadable grid checkpoint ({type(err).__name__}: {err})") from err
-        except ValueError as err:
-            if str(err).startswith(str(path)):
-                raise
-            raise ValueError(f"{path}: unreadable grid checkpoint ({err})") from err
-        return cls._from_arrays(arrays, path, outside)
+        if path.suffix != ".npz":
+            path = path.with_suffix(".npz")
+        return save_npz(path, **self.to_payload())
 
     @classmethod
-    def _from_arrays(cls, a: dict[str, np.ndarray], path: Path, outside: str) -> "GridValue":
+    def from_payload(cls, a: dict[str, Any], outside: str = "raise") -> "GridValue":
+        """Rebuild from the arrays of a checkpoint (``KeyError``/``ValueError`` name what is damaged)."""
+        missing = [k for k in _REQUIRED if k not in a]
+        ndim = len(a["periodic"]) if "periodic" in a else 0
+        missing += [f"axis_{i}" for i in range(ndim) if f"axis_{i}" not in a]
+        if missing:
+            raise ValueError(f"grid checkpoint lacks {', '.join(missing)}")
         periodic = tuple(bool(p) for p in a["periodic"])
         axes = [np.asarray(a[f"axis_{i}"], dtype=np.float64) for i in range(len(periodic))]
         shape = tuple(len(ax) for ax in axes)
         if a["value"].shape != shape:
-            raise ValueError(f"{path}: value has shape {a['value'].shape} but the axes give {shape}")
+            raise ValueError(f"value has shape {a['value'].shape} but the axes give {shape}")
         lo, hi = [], []
         for ax, p in zip(axes, periodic):
+            if len(ax) < 2 or not np.isfinite(ax).all() or not (np.diff(ax) > 0).all():
+                raise ValueError("grid axes must be finite and increasing")
             h = (ax[-1] - ax[0]) / (len(ax) - 1)
             lo.append(float(ax[0]))
             hi.append(float(ax[0] + h * len(ax)) if p else float(ax[-1]))
@@ -272,14 +266,14 @@ class GridValue(ValueFunction):
         expect = {"f1": (*shape, n), "D1": (*shape, n), "f2": (*shape, n, m), "D2": (*shape, n, m)}
         for k, s in expect.items():
             if a[k].shape != s:
-                raise ValueError(f"{path}: {k} has shape {a[k].shape}, expected {s}")
+                raise ValueError(f"{k} has shape {a[k].shape}, expected {s}")
         names = tuple(str(s) for s in a["domain_names"]) if "domain_names" in a else ()
         domain = StateDomain(tuple(a["domain_lo"]), tuple(a["domain_hi"]), periodic, names)
         controls = ControlBox(tuple(a["controls_lo"]), tuple(a["controls_hi"]))
         try:
             system, config = json.loads(str(a["system"])), json.loads(str(a["config"]))
         except json.JSONDecodeError as err:
-            raise ValueError(f"{path}: system/config entries are not JSON ({err})") from err
+            raise ValueError(f"system/config entries are not JSON ({err})") from err
         horizon = float(a["horizon"])
         values, times = (a["values"], a["times"]) if "values" in a and "times" in a else (None, None)
         level = float(a["level"]) if "level" in a else 0.0

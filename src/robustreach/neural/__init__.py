@@ -18,7 +18,7 @@ import importlib
 _EXPORTS = {
     "fit_value": "fit", "build_module": "fit", "trainer_defaults": "fit",
     "ValueTrainingConfig": "config", "ValueModule": "module",
-    "NeuralValue": "value", "FORMAT": "value", "CheckpointError": "value",
+    "NeuralValue": "value", "FORMAT": "value",
     "NetworkConfig": "networks", "ValueNetwork": "networks",
     "GridReference": "validation", "as_reference": "validation", "safe_set_metrics": "validation",
     "zero_level_figure": "validation", "synthetic_robust_model": "synthetic",

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..interpolation import Interpolator, NodeAxes
 from ..systems.base import StateDomain
 
 
@@ -116,12 +117,11 @@ class StateTable:
         if not self.dims:
             return np.broadcast_to(self.values.double().numpy().reshape(1, -1), (x.shape[0], self.values.shape[-1]))
         if getattr(self, "_np", None) is None:
-            from ..grid.grid import Grid
-            from ..grid.interpolation import Interpolator
-            lo = [float(a[0]) for a in self.axes]
-            hi = [float(a[0] + (a[1] - a[0]) * len(a)) if p else float(a[-1]) for a, p in zip(self.axes, self.periodic)]
-            grid = Grid(lo, hi, [len(a) for a in self.axes], self.periodic)
-            self._np = (Interpolator(grid), self.values.double().numpy().reshape(-1, self.values.shape[-1]))
+            lo = tuple(float(a[0]) for a in self.axes)
+            hi = tuple(float(a[0] + (a[1] - a[0]) * len(a)) if p else float(a[-1])
+                       for a, p in zip(self.axes, self.periodic))
+            axes = NodeAxes(lo, hi, tuple(len(a) for a in self.axes), tuple(self.periodic))
+            self._np = (Interpolator(axes), self.values.double().numpy().reshape(-1, self.values.shape[-1]))
         interp, flat = self._np
         return interp.interpolate(flat, np.ascontiguousarray(x[:, self.dims], dtype=np.float64), outside="clip")
 

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..files import torch_save
 from ..systems.base import ControlAffineSystem, ControlBox, StateDomain
 from ..uncertainty.model import ModelFields, UncertainModel
 from ..value import PointQuery, ValueFunction
@@ -36,14 +37,6 @@ FORMAT = "robustreach-neural-v1"
 # (measured on the pendulum's 3 x 128 SIREN, one thread: 0.11x torch's time at 1 state, 0.7x at 32, 1.8x
 # at 128). Large batches therefore keep the torch path and its results.
 NUMPY_MAX_BATCH = 32
-
-
-class CheckpointError(ValueError):
-    """A file is not a readable ``robustreach-neural-v1`` checkpoint."""
-
-
-class MissingCheckpointError(CheckpointError, FileNotFoundError):
-    """No file at the checkpoint path (both a ``ValueError`` and a ``FileNotFoundError``)."""
 
 
 def _pack_fields(f: ModelFields) -> Tensor:
@@ -124,6 +117,8 @@ class NeuralValue(ValueFunction):
     parameter swapped for a new tensor object inside ``net`` is not noticed, so build a new
     ``NeuralValue`` for new weights.
     """
+
+    format = FORMAT
 
     def __init__(self, net: ValueNetwork, failure_spec: dict, fields_table: StateTable, controls: ControlBox,
                  domain: StateDomain, system: dict, level: float = 0.0, info: dict | None = None) -> None:
@@ -282,30 +277,21 @@ class NeuralValue(ValueFunction):
         }
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(self.to_dict(), tmp)
-        tmp.replace(path)  # never leave a half-written checkpoint under the real name
-        return path
+        """``torch.save`` of :meth:`to_dict`, atomically (never a half-written file under the real name)."""
+        return torch_save(self.to_dict(), path)
+
+    def stored_arrays(self) -> dict[str, np.ndarray]:
+        """The network's weights and the field table's columns (``D1``, ``D2`` split out)."""
+        n, m = self.state_dim, self.controls.dim
+        flat = self.fields_table.values.reshape(-1, self.fields_table.values.shape[-1]).double().numpy()
+        s1, s2, s3, _ = _field_sizes(n, m)
+        arrays = {f"network {k}": v.detach().double().numpy() for k, v in self.net.state_dict().items()}
+        return {**arrays, "fields f1, f2": flat[:, :s1 + s2], "D1": flat[:, s1 + s2:s1 + s2 + s3],
+                "D2": flat[:, s1 + s2 + s3:]}
 
     @classmethod
-    def load(cls, path: str | Path) -> "NeuralValue":
-        path = Path(path)
-        if not path.is_file():
-            raise MissingCheckpointError(f"{path}: no neural value checkpoint there")
-        try:
-            d = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:  # noqa: BLE001 - truncated, foreign or pickled-object files alike
-            raise CheckpointError(f"{path}: not a readable {FORMAT} checkpoint ({type(err).__name__}: {err})") from err
-        if not isinstance(d, dict) or d.get("format") != FORMAT:
-            found = d.get("format") if isinstance(d, dict) else type(d).__name__
-            raise CheckpointError(f"{path}: not a {FORMAT} checkpoint (format tag {found!r}); "
-                                  "a Lightning training checkpoint is not a value checkpoint")
-        try:
-            return cls.from_dict(d)
-        except (KeyError, TypeError, RuntimeError, ValueError) as err:
-            raise CheckpointError(f"{path}: damaged {FORMAT} checkpoint ({type(err).__name__}: {err})") from err
+    def from_payload(cls, payload: dict) -> "NeuralValue":
+        return cls.from_dict(payload)
 
     @classmethod
     def from_dict(cls, d: dict) -> "NeuralValue":

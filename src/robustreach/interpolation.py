@@ -1,15 +1,49 @@
-"""Multilinear interpolation of node tables on a grid, in numpy (fast for single states)."""
+"""Multilinear interpolation of node tables on a regular grid, in numpy: the one interpolator that grid
+values, the neural checkpoint's field tables and any other tabulated function share."""
 from __future__ import annotations
 
 import itertools
 import math
-from typing import Sequence
+from dataclasses import dataclass
+from typing import Protocol, Sequence
 
 import numpy as np
 
-from .grid import Grid
-
 OUTSIDE_MODES = ("raise", "clip")
+
+
+class RegularAxes(Protocol):
+    """What the interpolator needs of a grid (:class:`robustreach.grid.Grid` and :class:`NodeAxes` have it)."""
+
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    shape: tuple[int, ...]
+    periodic: tuple[bool, ...]
+
+    @property
+    def ndim(self) -> int: ...
+
+    @property
+    def spacing(self) -> tuple[float, ...]: ...
+
+
+@dataclass(frozen=True)
+class NodeAxes:
+    """Regular nodes over ``[lo, hi]`` (periodic axes: ``[lo, hi)``), with no solver constraints on their count."""
+
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    shape: tuple[int, ...]
+    periodic: tuple[bool, ...]
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    @property
+    def spacing(self) -> tuple[float, ...]:
+        return tuple((b - a) / (n if p else max(n - 1, 1))
+                     for a, b, n, p in zip(self.lo, self.hi, self.shape, self.periodic))
 
 
 class Interpolator:
@@ -21,7 +55,7 @@ class Interpolator:
     tolerance of a bound are always clamped.
     """
 
-    def __init__(self, grid: Grid, names: Sequence[str] | None = None) -> None:
+    def __init__(self, grid: RegularAxes, names: Sequence[str] | None = None) -> None:
         self.grid = grid
         self.names = tuple(names) if names is not None else tuple(f"x{i}" for i in range(grid.ndim))
         self.lo = np.asarray(grid.lo, dtype=np.float64)
@@ -116,7 +150,7 @@ class Interpolator:
         return np.einsum("bk,bkc->bc", w, rows)
 
 
-def central_gradient(values: np.ndarray, grid: Grid) -> np.ndarray:
+def central_gradient(values: np.ndarray, grid: RegularAxes) -> np.ndarray:
     """Central-difference gradient on the nodes, ``(*shape, n)``; periodic axes wrap, edges one-sided."""
     out = []
     for axis, (h, periodic) in enumerate(zip(grid.spacing, grid.periodic)):

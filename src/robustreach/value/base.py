@@ -3,14 +3,14 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from .systems.base import ControlBox, StateDomain
-from .uncertainty.model import ModelFields
+from ..systems.base import ControlBox, StateDomain
+from ..uncertainty.model import ModelFields
 
 
 class PointQuery(NamedTuple):
@@ -27,15 +27,20 @@ class PointQuery(NamedTuple):
 class ValueFunction(ABC):
     """A solved robust value function ``V(x)`` at the start of the horizon (``V > 0``: robustly safe).
 
-    Implementations: :class:`robustreach.grid.GridValue` and :class:`robustreach.neural.NeuralValue`.
-    Besides ``V`` and its gradient, a value function carries the uncertain model it was solved for
-    (``fields``), so the safety controller and the filter need nothing else.
+    Implementations: :class:`robustreach.grid.GridValue`, :class:`robustreach.neural.NeuralValue`,
+    :class:`~robustreach.value.LiftedValue` and others. Besides ``V`` and its gradient, a value function
+    carries the uncertain model it was solved for (``fields``), so the safety controller and the filter
+    need nothing else. A class that has its own checkpoint file sets ``format`` (the in-file tag) and
+    implements ``from_payload``; :mod:`robustreach.checkpoints` dispatches on the tag.
     """
+
+    format: ClassVar[str | None] = None  # the in-file format tag of this class's checkpoints
 
     controls: ControlBox
     domain: StateDomain
     system: dict  # ``ControlAffineSystem.describe()`` of the system the value was solved for
     level: float = 0.0  # the safe set is ``{V > level}`` (certification may raise it)
+    horizon: float | None = None  # seconds solved for (None: to convergence, or unknown)
 
     @property
     def state_dim(self) -> int:
@@ -55,7 +60,25 @@ class ValueFunction(ABC):
 
     @abstractmethod
     def save(self, path: str | Path) -> Path:
-        """Write a checkpoint that :func:`load_value` reads back."""
+        """Write a checkpoint (atomically) that :func:`robustreach.checkpoints.load_value` reads back."""
+
+    @classmethod
+    def from_payload(cls, payload: dict[str, Any]) -> "ValueFunction":
+        """Rebuild from the raw contents of a checkpoint file (a dict of arrays/tensors/plain values).
+
+        Called by :func:`robustreach.checkpoints.load_value` after it read the file and matched ``format``;
+        raise ``KeyError``/``ValueError``/``TypeError`` for a damaged payload (the loader names the file).
+        """
+        raise NotImplementedError(f"{cls.__name__} has no checkpoint format of its own")
+
+    def solved_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(lo, hi)`` float64 ``(n,)``: where the value is known (a grid may cover less than the domain)."""
+        return np.asarray(self.domain.lo, np.float64), np.asarray(self.domain.hi, np.float64)
+
+    def stored_arrays(self) -> dict[str, np.ndarray]:
+        """Named arrays this value was rebuilt from, for load-time checks: all must be finite, and the
+        uncertainty half-widths (names starting ``D1``/``D2``) non-negative. None by default."""
+        return {}
 
     def query_np(self, x: np.ndarray) -> PointQuery:
         """Value, gradient and model fields at states ``x (B, n)`` in one call, as numpy.
@@ -76,28 +99,3 @@ class ValueFunction(ABC):
     def is_safe(self, x: Tensor) -> Tensor:
         """Boolean ``(B,)``: inside the (possibly certified) safe set ``{V > level}``."""
         return self.value(x) > self.level
-
-
-def load_value(path: str | Path) -> ValueFunction:
-    """Load a grid (``.npz``) or neural (``.ckpt``) value function checkpoint."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no value-function checkpoint at {path}")
-    if path.suffix == ".npz":
-        from .grid.value import GridValue
-        return GridValue.load(path)
-    if path.suffix in (".ckpt", ".pt"):
-        from .neural.value import NeuralValue
-        return NeuralValue.load(path)
-    raise ValueError(f"{path}: unknown checkpoint type {path.suffix!r}; expected a grid .npz or a neural .ckpt")
-
-
-def as_tensor_states(x, dim: int, dtype: torch.dtype = torch.float32) -> tuple[Tensor, bool]:
-    """Accept ``(n,)`` or ``(B, n)`` numpy/torch/list; return ``(B, n)`` tensor and whether it was a single state."""
-    t = torch.as_tensor(x, dtype=dtype)
-    single = t.ndim == 1
-    if single:
-        t = t.unsqueeze(0)
-    if t.ndim != 2 or t.shape[-1] != dim:
-        raise ValueError(f"expected a state of shape ({dim},) or a batch ({'B'}, {dim}), got {tuple(t.shape)}")
-    return t, single
