@@ -18,4 +18,4 @@ trainer:
   devices: 1
 logger:
   kind: wandb          # offline; `wandb sync logs/wandb/offline-run-*` uploads later. `csv` needs nothing.
-out: checkpoints/pendulum/ensemble.ckpt
+out: results/pendulum/ensemble.ckpt   # never the shipped checkpoints/pendulum/ensemble.ckpt (scripts/make_pendulum_checkpoints.py makes it)

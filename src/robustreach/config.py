@@ -1,25 +1,84 @@
-"""Config sections shared by the commands: which system, how Lightning trains, where logs go."""
+"""Config sections shared by the commands: which system, how Lightning trains, where logs go.
+
+Plain dataclasses only, cheap to import (no torch, no Lightning): the CLI builds its parsers from them.
+The runtime helpers that act on them (loggers, Trainer arguments, threads) live in
+:mod:`robustreach.runtime`.
+"""
 from __future__ import annotations
 
-import os
+import numbers
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-import torch
+from .errors import ConfigError, UserError
 
-from .systems import ControlAffineSystem, make_system
+if TYPE_CHECKING:
+    from .systems import ControlAffineSystem
 
 
 @dataclass
 class SystemConfig:
-    """A registered system and its constants, e.g. ``name: inverted_pendulum, params: {max_torque: 0.25}``."""
+    """Which system: a registered one, one from the user's code, or one declared here with no code.
 
-    name: str = "inverted_pendulum"
+    - ``name: inverted_pendulum`` (registered), ``params: {max_torque: 0.25}`` its constants;
+    - ``name: my_package.robots:MyRobot`` (an import path; constants in ``params``), or ``name: robot.yaml``
+      (a file holding a declaration);
+    - a declaration: ``states``, ``controls``, ``keep_in`` / ``keep_out`` (see
+      :mod:`robustreach.systems.declared`); ``name`` then only names it.
+
+    Nothing given: the inverted pendulum of the paper's first study.
+    """
+
+    name: str | None = None
     params: dict = field(default_factory=dict)
+    states: list[dict] | None = None
+    controls: dict | None = None
+    keep_in: list[dict] | None = None
+    keep_out: list[dict] | None = None
 
     def build(self) -> ControlAffineSystem:
-        return make_system(self.name, **self.params)
+        """The system; an unknown name, a misspelt or mistyped constant or a bad declaration raises
+        :class:`ConfigError`."""
+        from .systems import SYSTEMS, system_from_config
+
+        if self.states is None:
+            declared = [k for k in ("controls", "keep_in", "keep_out") if getattr(self, k) is not None]
+            if declared:
+                raise ConfigError(f"system: {', '.join(declared)} given without states: a declared system lists its states")
+            name = self.name or "inverted_pendulum"
+            if name in SYSTEMS:  # other names (import paths, files) are the registry's to resolve and check
+                check_params(SYSTEMS[name], self.params, f"system.params ({name})")
+            section: dict[str, Any] = {"name": name, "params": dict(self.params)}
+        else:
+            section = {k: getattr(self, k) for k in ("name", "states", "controls", "keep_in", "keep_out", "params")
+                       if getattr(self, k)}
+        try:
+            return system_from_config(section)
+        except UserError:
+            raise
+        except ValueError as exc:  # the system's own checks (lo >= hi, ...) are the user's to fix
+            raise ConfigError(f"system: {exc}") from exc
+
+
+def check_params(cls: type, params: dict[str, Any], where: str) -> None:
+    """Refuse constants ``cls`` does not take, and non-numbers where its signature wants a number.
+
+    A misspelt key names the keys that exist, so the user sees the fix in the error line.
+    """
+    import inspect
+
+    sig = inspect.signature(cls)
+    accepted = {n: p for n, p in sig.parameters.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    takes_any = any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values())
+    for key, value in params.items():
+        if key not in accepted:
+            if takes_any:
+                continue
+            raise ConfigError(f"{where}: unknown constant {key!r}; known: {sorted(accepted)}")
+        wanted = accepted[key].annotation
+        wanted = wanted if isinstance(wanted, str) else getattr(wanted, "__name__", "")
+        if wanted in ("float", "int") and (isinstance(value, bool) or not isinstance(value, numbers.Real)):
+            raise ConfigError(f"{where}: {key} must be a number, got {value!r}")
 
 
 @dataclass
@@ -49,49 +108,15 @@ class TrainerConfig:
     deterministic: bool = False
 
 
-def make_logger(cfg: LoggerConfig, run_name: str):
-    """A Lightning logger that never needs the network (wandb offline unless the user opts in)."""
-    name = cfg.name or run_name
-    Path(cfg.save_dir).mkdir(parents=True, exist_ok=True)
-    if cfg.kind == "none":
-        return False
-    if cfg.kind == "csv":
-        from lightning.pytorch.loggers import CSVLogger
-        return CSVLogger(cfg.save_dir, name=name)
-    if cfg.kind == "tensorboard":
-        from lightning.pytorch.loggers import TensorBoardLogger
-        return TensorBoardLogger(cfg.save_dir, name=name)
-    from lightning.pytorch.loggers import WandbLogger
-    if cfg.offline:
-        os.environ.setdefault("WANDB_MODE", "offline")
-    os.environ.setdefault("WANDB_SILENT", "true")
-    return WandbLogger(project=cfg.project, name=name, save_dir=cfg.save_dir, offline=cfg.offline)
+_MOVED = ("make_logger", "trainer_kwargs", "quiet_lightning", "set_threads")
 
 
-def trainer_kwargs(cfg: TrainerConfig, logger_cfg: LoggerConfig, run_name: str) -> dict:
-    """Keyword arguments for ``lightning.pytorch.Trainer`` from the two config sections."""
-    return dict(accelerator=cfg.accelerator, devices=cfg.devices, strategy=cfg.strategy, num_nodes=cfg.num_nodes,
-                precision=cfg.precision, enable_progress_bar=cfg.progress_bar, default_root_dir=cfg.default_root_dir,
-                deterministic=cfg.deterministic, logger=make_logger(logger_cfg, run_name), enable_model_summary=False)
+def __getattr__(name: str) -> Any:
+    # Transitional: these runtime helpers moved to robustreach.runtime; import them from there.
+    if name in _MOVED:
+        from . import runtime
+        return getattr(runtime, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def quiet_lightning() -> None:
-    """Silence Lightning's per-fit banners (GPU/TPU availability, tips) in loops of many small fits."""
-    import logging
-    import warnings
-
-    for name in ("lightning.pytorch", "lightning.fabric", "pytorch_lightning"):
-        logging.getLogger(name).setLevel(logging.WARNING)
-    warnings.filterwarnings("ignore", message=r".*LeafSpec.*")
-    warnings.filterwarnings("ignore", message=r".*does not have many workers.*")
-
-
-def set_threads(threads: int | None = None) -> int:
-    """Use every core for intra-op work (2 here) and one inter-op thread; returns the count."""
-    n = threads or int(os.environ.get("ROBUSTREACH_THREADS", 0)) or (os.cpu_count() or 1)
-    torch.set_num_threads(n)
-    try:
-        torch.set_num_interop_threads(1)
-    except RuntimeError:  # already set once in this process
-        pass
-    return n
+__all__ = ["SystemConfig", "LoggerConfig", "TrainerConfig", "check_params"]

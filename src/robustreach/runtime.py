@@ -1,0 +1,96 @@
+"""Process-wide runtime helpers for the commands and studies: torch threads, Lightning loggers and Trainer
+arguments. The config sections themselves live in :mod:`robustreach.config` (plain dataclasses, light to
+import); this module imports torch and Lightning only inside the function that needs them.
+
+It imports nothing from robustreach (the config sections are described by the protocols below), so the
+config module can re-export these names without an import circle.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Protocol
+
+
+class LoggerSettings(Protocol):
+    """What :func:`make_logger` reads (``robustreach.config.LoggerConfig``)."""
+
+    kind: str
+    project: str
+    save_dir: str
+    name: str | None
+    offline: bool
+
+
+class TrainerSettings(Protocol):
+    """What :func:`trainer_kwargs` reads (``robustreach.config.TrainerConfig``)."""
+
+    accelerator: str
+    devices: int | str
+    strategy: str
+    num_nodes: int
+    precision: str
+    progress_bar: bool
+    default_root_dir: str
+    deterministic: bool
+
+
+def make_logger(cfg: LoggerSettings, run_name: str) -> Any:
+    """A Lightning logger that never needs the network (wandb offline unless the user opts in).
+
+    Returns ``False`` for ``kind: none`` (Lightning's "no logger").
+    """
+    name = cfg.name or run_name
+    if cfg.kind == "none":
+        return False
+    Path(cfg.save_dir).mkdir(parents=True, exist_ok=True)
+    if cfg.kind == "csv":
+        from lightning.pytorch.loggers import CSVLogger
+        return CSVLogger(cfg.save_dir, name=name)
+    if cfg.kind == "tensorboard":
+        from lightning.pytorch.loggers import TensorBoardLogger
+        return TensorBoardLogger(cfg.save_dir, name=name)
+    if cfg.kind != "wandb":
+        raise ValueError(f"logger.kind: unknown logger {cfg.kind!r}; known: wandb, csv, tensorboard, none")
+    from lightning.pytorch.loggers import WandbLogger
+    if cfg.offline:  # set before wandb starts: it reads the mode from the environment
+        os.environ.setdefault("WANDB_MODE", "offline")
+    os.environ.setdefault("WANDB_SILENT", "true")
+    return WandbLogger(project=cfg.project, name=name, save_dir=cfg.save_dir, offline=cfg.offline)
+
+
+def trainer_kwargs(cfg: TrainerSettings, logger_cfg: LoggerSettings, run_name: str) -> dict[str, Any]:
+    """Keyword arguments for ``lightning.pytorch.Trainer`` from the two config sections."""
+    return dict(accelerator=cfg.accelerator, devices=cfg.devices, strategy=cfg.strategy, num_nodes=cfg.num_nodes,
+                precision=cfg.precision, enable_progress_bar=cfg.progress_bar, default_root_dir=cfg.default_root_dir,
+                deterministic=cfg.deterministic, logger=make_logger(logger_cfg, run_name), enable_model_summary=False)
+
+
+def quiet_lightning() -> None:
+    """Silence Lightning's per-fit banners (GPU/TPU availability, tips) in loops of many small fits."""
+    import logging
+    import warnings
+
+    for name in ("lightning.pytorch", "lightning.fabric", "pytorch_lightning"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", message=r".*LeafSpec.*")
+    warnings.filterwarnings("ignore", message=r".*does not have many workers.*")
+
+
+def set_threads(threads: int | None = None) -> int:
+    """Use every core for intra-op work and one inter-op thread; returns the count.
+
+    ``threads`` wins, then the ``ROBUSTREACH_THREADS`` environment variable, then ``os.cpu_count()``.
+    """
+    import torch
+
+    n = threads or int(os.environ.get("ROBUSTREACH_THREADS", 0) or 0) or (os.cpu_count() or 1)
+    torch.set_num_threads(n)
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:  # already set once in this process
+        pass
+    return n
+
+
+__all__ = ["LoggerSettings", "TrainerSettings", "make_logger", "trainer_kwargs", "quiet_lightning", "set_threads"]
