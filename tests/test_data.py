@@ -68,9 +68,9 @@ def test_csv_trajectories_load(tmp_path):
 
 
 @pytest.mark.parametrize("case, match", [
-    ("nan", r"row 3 has a NaN"),
-    ("columns", r"row 2 has 3 columns"),
-    ("dt", r"dt = 0 <= 0\) at row 1"),
+    ("nan", r"line 3 has a NaN"),
+    ("columns", r"line 2 has 3 columns"),
+    ("dt", r"dt = 0 <= 0\) at line 3"),
     ("few", r"at least 50 needed"),
     ("missing", r"missing columns \['u'\]"),
 ])
@@ -95,7 +95,7 @@ def test_bad_trajectory_files_name_the_file_and_row(tmp_path, case, match):
 
 
 def test_bad_in_memory_and_foreign_files(tmp_path):
-    with pytest.raises(DataError, match="row 1"):
+    with pytest.raises(DataError, match=r"sample 1 \(0-based\)"):
         TransitionDataset(np.array([[0.0, 0.0], [np.nan, 0.0]]), np.zeros((2, 1)), np.zeros((2, 2)))
     with pytest.raises(DataError, match="differ in count"):
         TransitionDataset(np.zeros((3, 2)), np.zeros((2, 1)), np.zeros((3, 2)))

@@ -2,6 +2,7 @@
 from .dataset import DataError, TransitionDataset
 from .rollouts import RolloutConfig, collect_rollouts
 from .trajectories import TrajectoryFileConfig, finite_difference_transitions, load_trajectories
+from .vehicle_trajectories import VehicleTrajectoryConfig, collect_trajectories
 
 
 def __getattr__(name: str):
@@ -13,4 +14,5 @@ def __getattr__(name: str):
 
 
 __all__ = ["TransitionDataModule", "DataError", "TransitionDataset", "RolloutConfig", "collect_rollouts",
-           "TrajectoryFileConfig", "finite_difference_transitions", "load_trajectories"]
+           "TrajectoryFileConfig", "finite_difference_transitions", "load_trajectories", "VehicleTrajectoryConfig",
+           "collect_trajectories"]

@@ -17,6 +17,22 @@ class DataError(UserError, ValueError):
     """Bad input data; the message names the file and, where it applies, the file's line number."""
 
 
+def sniff(path: Path) -> str:
+    """What a file holds, from its first bytes: ``empty``, ``zip`` (npz, torch), ``text`` or ``binary``."""
+    with open(path, "rb") as fh:
+        head = fh.read(512)
+    if not head:
+        return "empty"
+    if head.startswith(b"PK"):
+        return "zip"
+    try:
+        # A multi-byte character cut at the 512th byte is still text.
+        head.decode("utf-8") if len(head) < 512 else head[:-4].decode("utf-8")
+    except UnicodeDecodeError:
+        return "binary"
+    return "binary" if b"\x00" in head else "text"
+
+
 @dataclass
 class TransitionDataset:
     """Samples of a control-affine plant: states ``(N, n)``, controls ``(N, m)``, derivatives ``(N, n)``."""
@@ -47,7 +63,7 @@ class TransitionDataset:
         bad = ~(np.isfinite(s).all(1) & np.isfinite(u).all(1) & np.isfinite(d).all(1))
         if bad.any():
             rows = np.flatnonzero(bad)
-            raise DataError(f"{source}: non-finite (NaN/inf) values in row {rows[0]}"
+            raise DataError(f"{source}: non-finite (NaN/inf) values in sample {rows[0]} (0-based)"
                             + (f" and {len(rows) - 1} more rows" if len(rows) > 1 else ""))
 
     def __len__(self) -> int:
@@ -82,27 +98,43 @@ class TransitionDataset:
                    np.concatenate([p.derivatives for p in parts]), dict(parts[0].meta))
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(path, states=self.states, controls=self.controls, derivatives=self.derivatives,
-                 meta=json.dumps(self.meta), format=FORMAT)
-        return path
+        """Write the dataset to ``path`` (an ``.npz``) atomically: an interrupted save keeps the old file."""
+        from ..files import save_npz
+
+        return save_npz(path, states=self.states, controls=self.controls, derivatives=self.derivatives,
+                        meta=json.dumps(self.meta), format=FORMAT)
 
     @classmethod
     def load(cls, path: str | Path) -> "TransitionDataset":
-        """Load a dataset written by :meth:`save`."""
+        """Load a dataset written by :meth:`save`; every problem is a :class:`DataError` naming the file."""
         path = Path(path)
-        if not path.exists():
-            raise DataError(f"{path}: no such file")
+        if not path.is_file():
+            raise DataError(f"{path}: no such dataset file" + (" (it is a folder)" if path.is_dir() else ""))
+        kind = sniff(path)
+        if kind != "zip":
+            hint = {"empty": "the file is empty",
+                    "text": "it is a text file, e.g. a CSV log: turn it into a dataset with `robustreach collect "
+                            "--trajectories.path=FILE ...` (load_trajectories)",
+                    "binary": "it is not a zip archive"}[kind]
+            raise DataError(f"{path}: not a robustreach transition dataset (.npz): {hint}")
         try:
             with np.load(path, allow_pickle=False) as z:
-                if "format" not in z or str(z["format"]) != FORMAT:
+                if "format" not in z.files or str(z["format"]) != FORMAT:
                     raise DataError(f"{path}: not a robustreach transition dataset (use `load_trajectories` "
                                     "for your own trajectory files)")
+                missing = [k for k in ("states", "controls", "derivatives", "meta") if k not in z.files]
+                if missing:
+                    raise DataError(f"{path}: transition dataset without {missing}")
+                arrays = {k: z[k] for k in ("states", "controls", "derivatives")}
                 meta = json.loads(str(z["meta"]))
-                meta["source"] = str(path)
-                return cls(z["states"], z["controls"], z["derivatives"], meta)
         except DataError:
             raise
-        except Exception as exc:  # zip/pickle errors from a truncated or foreign file
-            raise DataError(f"{path}: cannot read dataset ({exc})") from exc
+        except Exception as exc:  # zip/CRC/header errors from a truncated or damaged file, bad JSON
+            raise DataError(f"{path}: cannot read dataset ({type(exc).__name__}: {str(exc)[:200]})") from None
+        for k, a in arrays.items():
+            if a.dtype.kind not in "biuf":
+                raise DataError(f"{path}: dataset array {k!r} holds {a.dtype} values, not numbers")
+        if not isinstance(meta, dict):
+            raise DataError(f"{path}: dataset metadata is not a JSON object")
+        meta["source"] = str(path)
+        return cls(arrays["states"], arrays["controls"], arrays["derivatives"], meta)

@@ -47,3 +47,21 @@ class SplitConfig:
     fractions: list[float] = field(default_factory=lambda: [0.8, 0.2, 0.0])
     batch_size: int = 256
     seed: int = 0
+
+
+@dataclass
+class CheckpointConfig:
+    """Training checkpoints of ``fit-ensemble``, to resume a killed or interrupted fit with ``--resume``.
+
+    Args:
+        dir: folder of ``last.ckpt`` and the kept ``epoch-NNNN.ckpt`` (default: ``<out>_training/``
+            beside ``--out``).
+        every_n_epochs: keep a numbered checkpoint after every this many epochs (0: none).
+        last_every_n_epochs: overwrite ``last.ckpt`` after every this many epochs (0: only on SIGINT and
+            after the last epoch). One save of the paper's pendulum ensemble (16 MB) costs about as much
+            as one epoch of its training, hence not every epoch by default.
+    """
+
+    dir: str | None = None
+    every_n_epochs: int = 50
+    last_every_n_epochs: int = 5
