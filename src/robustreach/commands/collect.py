@@ -1,24 +1,33 @@
-"""``robustreach collect``: simulated rollouts or a user's trajectory file -> a transition dataset."""
+"""``robustreach collect``: simulated rollouts, a user's trajectory file or a gymnasium env -> a dataset."""
 from __future__ import annotations
 
 from ..config import SystemConfig
 from ..data.rollouts import RolloutConfig
 from ..data.trajectories import TrajectoryFileConfig
+from ..gym.config import GymCollectConfig
 from .registry import command
 
 
 @command("collect", "Collect a transition dataset: simulated rollouts, or a user's trajectory file.",
-         {"system": SystemConfig, "data": RolloutConfig, "trajectories": TrajectoryFileConfig},
+         {"system": SystemConfig, "data": RolloutConfig, "trajectories": TrajectoryFileConfig, "gym": GymCollectConfig},
          {"out": (str, "results/pendulum/data.npz", "where to write the dataset (.npz)")})
-def collect(system: SystemConfig, data: RolloutConfig, trajectories: TrajectoryFileConfig, out: str,
-            resolved_config: dict) -> None:
-    from ..data import collect_rollouts, load_trajectories
-
+def collect(system: SystemConfig, data: RolloutConfig, trajectories: TrajectoryFileConfig, gym: GymCollectConfig,
+            out: str, resolved_config: dict) -> None:
     plant = system.build()
-    if trajectories.path:
+    if trajectories.path and gym.env:
+        raise ValueError("give either trajectories.path (a file) or gym.env (an environment), not both")
+    if gym.env:
+        from ..gym.collect import collect_transitions
+
+        dataset = collect_transitions(plant, gym)
+    elif trajectories.path:
+        from ..data import load_trajectories
+
         dataset = load_trajectories(trajectories, plant.domain)
         dataset.meta["system"] = plant.describe()
     else:
+        from ..data import collect_rollouts
+
         dataset = collect_rollouts(plant, data)
     path = dataset.save(out)
-    print(f"wrote {len(dataset)} transitions of {plant.name} to {path}")
+    print(f"wrote {len(dataset)} transitions of {plant.name} from {dataset.meta.get('source', 'simulation')} to {path}")

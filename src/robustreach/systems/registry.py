@@ -4,8 +4,8 @@
   one :func:`register_system` line in ``systems/__init__.py``.
 - From the user's own code: ``make_system("my_package.robots:MyRobot", mass=2.0)`` imports a
   :class:`~robustreach.systems.ControlAffineSystem` subclass (a module in the current folder is found too).
-- Declared: ``make_system(declaration={...})`` or a config section with ``states:`` (see
-  :mod:`robustreach.systems.declared`).
+- Declared: ``make_system(declaration={...})``, a config section with ``states:``, or the name of a YAML
+  file holding the declaration, ``make_system("robot.yaml")`` (see :mod:`robustreach.systems.declared`).
 
 :func:`rebuild_system` turns a checkpoint's ``describe()`` record back into the system, with no user code
 for declared systems.
@@ -15,6 +15,7 @@ from __future__ import annotations
 import importlib
 import os
 import sys
+from pathlib import Path
 from typing import Any, Mapping
 
 from ..errors import ConfigError
@@ -22,6 +23,7 @@ from .base import ControlAffineSystem
 from .declared import DECLARATION_KEYS, DeclaredSystem
 
 SYSTEMS: dict[str, type[ControlAffineSystem]] = {}
+DECLARATION_SUFFIXES = (".yaml", ".yml", ".json")
 
 
 def register_system(name: str, cls: type[ControlAffineSystem]) -> type[ControlAffineSystem]:
@@ -78,6 +80,10 @@ def make_system(name: str | None = None, /, *, declaration: Mapping | None = Non
         return DeclaredSystem(declaration)
     if not name:
         raise ConfigError("a system needs a name (registered or 'package.module:Class') or a declaration (states: ...)")
+    if name.lower().endswith(DECLARATION_SUFFIXES):
+        if params:
+            raise ConfigError(f"a declared system ({name}) takes no params, got {sorted(params)}")
+        return declaration_from_file(name)
     if ":" in name:
         cls = import_system_class(name)
         system = _construct(cls, name, params)
@@ -88,6 +94,29 @@ def make_system(name: str | None = None, /, *, declaration: Mapping | None = Non
         raise ConfigError(f"unknown system {name!r}; registered: {sorted(SYSTEMS)} (or give 'package.module:Class', "
                           "or declare one with states:)")
     return _construct(SYSTEMS[name], name, params)
+
+
+def declaration_from_file(path: str | Path) -> DeclaredSystem:
+    """The declared system in a YAML (or JSON) file: the declaration itself, or under a ``system:`` key.
+
+    Without a ``name:`` the system is named after the file (``cartpole.yaml`` -> ``cartpole``).
+    """
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"system declaration file {path} does not exist")
+    try:
+        content = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise ConfigError(f"system declaration file {path} is not valid YAML: {' '.join(str(err).split())}") from err
+    if isinstance(content, Mapping) and "system" in content and "states" not in content:
+        content = content["system"]
+    if not isinstance(content, Mapping):
+        raise ConfigError(f"system declaration file {path} must hold a mapping (states, controls, keep_in ...)")
+    content = dict(content)
+    content.setdefault("name", path.stem)
+    return system_from_config(content)
 
 
 def _construct(cls: type[ControlAffineSystem], name: str, params: Mapping) -> ControlAffineSystem:
@@ -129,4 +158,4 @@ def rebuild_system(desc: Mapping) -> ControlAffineSystem:
 
 
 __all__ = ["SYSTEMS", "register_system", "make_system", "system_from_config", "rebuild_system",
-           "import_system_class"]
+           "import_system_class", "declaration_from_file"]
