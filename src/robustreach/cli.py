@@ -118,7 +118,7 @@ def command_parser(name: str) -> Any:
             p.add_argument(f"--{flag}", type=bool, nargs="?", const=True, default=default, help=flag_help)
         else:
             p.add_argument(f"--{flag}", type=typ, default=default, help=flag_help)
-    if "out" in spec.flags:
+    if "out" in spec.flags and "overwrite" not in spec.flags:  # a command may declare its own, stricter one
         p.add_argument("--overwrite", type=bool, nargs="?", const=True, default=False,
                        help="allow --out to replace a shipped file in the repository's checkpoints/")
     return p
@@ -152,7 +152,8 @@ def run(name: str, args: list[str], threads: int = 0) -> None:
     resolved = json.loads(json.dumps(_to_plain(cfg), default=str))
     if "out" in spec.flags:
         kwargs["out"] = resolved["out"] = expand_out(kwargs["out"], resolved)
-        check_output(kwargs["out"], str(spec.flags["out"][1]), bool(init.get("overwrite")))
+        default = spec.flags["out"][1]
+        check_output(kwargs["out"], None if default is None else str(default), bool(init.get("overwrite")))
     check_devices(kwargs)
     from .runtime import set_threads
 

@@ -58,20 +58,21 @@ def _inside(path: Path, folder: Path) -> bool:
         return False
 
 
-def check_output(out: str | None, default: str, overwrite: bool = False) -> None:
+def check_output(out: str | None, default: str | None, overwrite: bool = False) -> None:
     """Before any work: ``out`` can be created (its nearest existing folder is writable), it is a file or a
-    folder as the command expects (the default's suffix tells), and it replaces nothing shipped.
+    folder as the command expects (the default's suffix tells; no default, no check), and it replaces
+    nothing shipped.
 
     Raises :class:`UserError` naming ``--out`` and the reason.
     """
     if not out:
         return
     path = Path(out).expanduser()
-    wants_file = bool(Path(default).suffix)
+    wants_file = None if default is None else bool(Path(default).suffix)
     if path.exists():
         if wants_file and path.is_dir():
-            raise UserError(f"--out {out}: is a folder; expected a file path like {Path(default).name}")
-        if not wants_file and not path.is_dir():
+            raise UserError(f"--out {out}: is a folder; expected a file path like {Path(str(default)).name}")
+        if wants_file is False and not path.is_dir():
             raise UserError(f"--out {out}: is a file; expected a folder")
         shipped = next((d for d in shipped_dirs() if _inside(path, d)), None)
         if shipped is not None and not overwrite:
@@ -138,14 +139,19 @@ def _mps(torch: Any) -> bool:
     return bool(backend is not None and backend.is_available())
 
 
-def _raised_in_robustreach(exc: BaseException) -> bool:
-    """Whether the innermost frame is robustreach's own code: a deliberate check, not a library's failure."""
+def _raised_by_a_check(exc: BaseException) -> bool:
+    """Whether a ``raise`` statement in robustreach's own code raised ``exc``: a deliberate check of the
+    input. A ``ValueError`` from inside a library, or from an expression in our code (a failed broadcast,
+    ``float("x")``), is not one: it keeps its traceback."""
+    import linecache
+
     tb = exc.__traceback__
     if tb is None:
         return False
     while tb.tb_next is not None:
         tb = tb.tb_next
-    return _inside(Path(tb.tb_frame.f_code.co_filename), PACKAGE_DIR)
+    filename = tb.tb_frame.f_code.co_filename
+    return _inside(Path(filename), PACKAGE_DIR) and linecache.getline(filename, tb.tb_lineno).lstrip().startswith("raise")
 
 
 def user_message(exc: BaseException) -> str | None:
@@ -153,8 +159,9 @@ def user_message(exc: BaseException) -> str | None:
 
     User errors: :class:`~robustreach.errors.UserError` (and its subclasses such as ``ConfigError`` and
     ``CheckpointError``); an ``OSError`` about a named file (missing, a folder, no permission); a file that is
-    not UTF-8; and a ``ValueError`` raised by robustreach's own checks. A ``ValueError`` from inside numpy,
-    torch or another library, and every other exception (``TypeError``, ``KeyError``...), is a bug.
+    not UTF-8; and a ``ValueError`` that a ``raise`` statement in robustreach's own code raised (its checks of
+    the input). A ``ValueError`` from inside numpy, torch or another library, or from an expression in our
+    code, and every other exception (``TypeError``, ``KeyError``, ``RuntimeError``...), is a bug.
     """
     if isinstance(exc, UserError):
         return str(exc) or type(exc).__name__
@@ -162,7 +169,7 @@ def user_message(exc: BaseException) -> str | None:
         return f"{exc.filename}: {exc.strerror or exc}"
     if isinstance(exc, UnicodeDecodeError):
         return f"a file is not UTF-8 text ({exc.reason}, byte 0x{exc.object[exc.start]:02x} at offset {exc.start})"
-    if isinstance(exc, ValueError) and _raised_in_robustreach(exc):
+    if isinstance(exc, ValueError) and _raised_by_a_check(exc):
         return str(exc) or type(exc).__name__
     return None
 
