@@ -1,8 +1,32 @@
-"""Uncertainty stage: the UncertainModel solvers consume and the builders of its bounds."""
-from .bounds import conformal_bounds, conformal_quantile, ensemble_bounds, mean_dynamics, partial_game
-from .build import BoundsConfig, build_uncertain_model
-from .coverage import CoverageReport, coverage_report
-from .model import ModelFields, UncertainModel, system_model
+"""Uncertainty stage: the UncertainModel solvers consume and the builders of its bounds.
 
-__all__ = ["ModelFields", "UncertainModel", "system_model", "ensemble_bounds", "mean_dynamics",
-           "conformal_bounds", "conformal_quantile", "partial_game", "BoundsConfig", "build_uncertain_model", "CoverageReport", "coverage_report"]
+Names load on first use, so ``robustreach.uncertainty.build.BoundsConfig`` (a config class) can be
+imported without torch.
+"""
+from __future__ import annotations
+
+from importlib import import_module
+from typing import Any
+
+_EXPORTS = {
+    "ModelFields": "model", "UncertainModel": "model", "system_model": "model",
+    "ensemble_bounds": "bounds", "mean_dynamics": "bounds", "conformal_bounds": "bounds",
+    "conformal_quantile": "bounds", "partial_game": "bounds",
+    "calibrated_bounds": "calibrated", "CalibrationRecord": "calibrated", "spread_floor": "calibrated",
+    "calibration_scores": "calibrated",
+    "held_out_data": "heldout", "check_disjoint": "heldout", "CalibrationOverlapError": "heldout",
+    "with_kinematic_rows": "kinematic",
+    "BoundsConfig": "build", "build_uncertain_model": "build",
+    "register_bounds": "registry", "known_kinds": "registry", "learned_kinds": "registry",
+    "CoverageReport": "coverage", "coverage_report": "coverage", "coverage_table": "coverage",
+    "format_coverage_table": "coverage",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(import_module(f".{_EXPORTS[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = sorted(_EXPORTS)

@@ -77,8 +77,13 @@ def conformal_bounds(ensemble: EnsembleLike, truth: ControlAffineSystem, calibra
     """Baseline 2: state-independent boxes from split conformal prediction.
 
     ``D1_i``, ``D2_ij`` are the conformal quantiles of ``|f1bar - f1|`` and ``|f2bar - f2|`` on held-out
-    calibration states. It needs the true decomposition ``f1, f2``: a simulation-only baseline.
+    calibration states. It needs the true decomposition ``f1, f2``: a simulation-only baseline, refused
+    for a system whose dynamics are unknown (a declared system; use ``calibrated`` bounds there, which
+    calibrate on realised errors from data).
     """
+    if not getattr(truth, "known_dynamics", True):
+        raise ValueError(f"conformal bounds (B2) need the true f1, f2 of the plant; system {truth.name!r} is "
+                         "declared with unknown dynamics: use kind 'calibrated' (calibrated on realised errors from data)")
     with torch.no_grad():
         f1bar, f2bar = ensemble.nominal(calibration_states)
         q1 = conformal_quantile((f1bar - truth.f1(calibration_states)).abs(), coverage)
