@@ -26,7 +26,7 @@ def coverage(system: SystemConfig, model: BoundsConfig, data: str, data_off: str
     from ..data import TransitionDataset
     from ..files import write_json
     from ..uncertainty import build_uncertain_model, coverage_table, format_coverage_table
-    from ..uncertainty.registry import bounds_kind, known_kinds
+    from ..uncertainty.build import bounds_kind, known_kinds
 
     plant = system.build()
     names = known_kinds() if kinds.strip() == "all" else [k.strip() for k in kinds.split(",") if k.strip()] or [model.kind]

@@ -8,7 +8,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from .registry import bounds_kind, known_kinds
+from . import registry
+from .registry import BoundsKind
 
 if TYPE_CHECKING:
     from ..systems.base import ControlAffineSystem
@@ -19,6 +20,24 @@ def _register_kinds() -> None:
     """Import the modules that register bound kinds: a new kind's module is added here (one line)."""
     from . import kinds  # noqa: F401  (registration: the paper's kinds)
     from . import calibrated  # noqa: F401
+
+
+def known_kinds() -> list[str]:
+    """Every registered bound kind, in registration order."""
+    _register_kinds()
+    return registry.known_kinds()
+
+
+def learned_kinds() -> list[str]:
+    """The kinds that come from an ensemble (all but ``truth``): e.g. a study's methods."""
+    _register_kinds()
+    return registry.learned_kinds()
+
+
+def bounds_kind(name: str) -> BoundsKind:
+    """The registered kind ``name``; a ``ValueError`` listing the known kinds otherwise."""
+    _register_kinds()
+    return registry.bounds_kind(name)
 
 
 @dataclass
@@ -61,7 +80,6 @@ class BoundsConfig:
     floor_fraction: float = 0.1
 
     def __post_init__(self) -> None:
-        _register_kinds()
         bounds_kind(self.kind)  # a clear error listing the known kinds
 
 
@@ -70,7 +88,6 @@ def build_uncertain_model(system: ControlAffineSystem, cfg: BoundsConfig, ensemb
 
     Every learned kind gets the system's kinematic rows (``xdot_i = x_j``) imposed exactly.
     """
-    _register_kinds()
     kind = bounds_kind(cfg.kind)
     if not kind.learned:
         return kind.builder(system, cfg, None)
@@ -86,4 +103,4 @@ def build_uncertain_model(system: ControlAffineSystem, cfg: BoundsConfig, ensemb
     return with_kinematic_rows(kind.builder(system, cfg, ensemble), system)
 
 
-__all__ = ["BoundsConfig", "build_uncertain_model", "known_kinds"]
+__all__ = ["BoundsConfig", "build_uncertain_model", "known_kinds", "learned_kinds", "bounds_kind"]

@@ -95,9 +95,9 @@ def coverage_report(model: UncertainModel, data: TransitionDataset, rtol: float 
     exact = tuple(sorted(int(i) for i in (model.info or {}).get("kinematic_rows", {})))
     learned = [i for i in range(inside.shape[1]) if i not in exact] or list(range(inside.shape[1]))
     joint = inside[:, learned].all(1)
-    return CoverageReport(inside.float().mean(0).tolist(), float(joint.float().mean()), len(data), model.name,
-                          tuple(model.domain.names), tuple(int(k) for k in inside.sum(0)), int(joint.sum()),
-                          exact, nominal_level(model), confidence)
+    covered, n = tuple(int(k) for k in inside.sum(0)), len(data)
+    return CoverageReport([k / n for k in covered], int(joint.sum()) / n, n, model.name, tuple(model.domain.names),
+                          covered, int(joint.sum()), exact, nominal_level(model), confidence)
 
 
 def coverage_table(models: dict[str, UncertainModel], datasets: dict[str, TransitionDataset],
