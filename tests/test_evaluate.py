@@ -206,10 +206,16 @@ def test_metrics_on_hand_made_masks():
     assert safe_set_recovered(torch.tensor(found), torch.tensor(truth)) == pytest.approx(0.5)
     c = compare_sets(found, truth)
     assert (c.size, c.truth_size) == (4, 6) and c.to_dict()["iou"] == pytest.approx(3 / 7)
+    assert c.missed == pytest.approx(3 / 6) and not c.contained and c.safe_share == pytest.approx(4 / 8)
+    assert compare_sets(found & truth, truth).contained
     assert safe_set_recovered(truth, truth) == 1.0 and false_safe(truth, truth) == 0.0
-    assert false_safe(np.zeros_like(truth), truth) == 0.0
-    with pytest.raises(ValueError, match="empty"):
-        safe_set_recovered(found, np.zeros_like(truth))
+    # The one empty-set rule: a share over an empty set is that of perfect agreement.
+    empty = np.zeros_like(truth)
+    assert false_safe(empty, truth) == 0.0 and safe_set_recovered(found, empty) == 1.0
+    assert iou(empty, empty) == 1.0 and iou(found, empty) == 0.0
+    assert compare_sets(empty, empty).to_dict() == {"recovered": 1.0, "false_safe": 0.0, "iou": 1.0, "missed": 0.0,
+                                                    "contained": True, "safe_share": 0.0, "size": 0,
+                                                    "truth_size": 0}
     with pytest.raises(ValueError, match="shape"):
         iou(found, truth[:1])
     with pytest.raises(ValueError, match="level"):

@@ -1,8 +1,11 @@
 """The pendulum reproduction on a tiny budget: metrics.json's structure and the orderings that hold by construction."""
 import json
+from pathlib import Path
 from dataclasses import replace
 
 import pytest
+
+from robustreach.checkpoints import load_value
 
 from robustreach.ensemble.config import EnsembleConfig
 from robustreach.experiments.pendulum import METHODS, PendulumStudyConfig, run_pendulum_study
@@ -19,6 +22,7 @@ def metrics(tmp_path_factory):
                   ablation_sizes=[100, 200], ablation_seeds=1, conformal_samples=500)
     result = run_pendulum_study(cfg, out, log=lambda *_: None)
     on_disk = json.loads((out / "metrics.json").read_text())
+    on_disk["out"] = str(out)
     assert (out / "safe_sets.png").stat().st_size > 10_000 and (out / "ablation.png").stat().st_size > 10_000
     return on_disk, result
 
@@ -28,9 +32,24 @@ def test_metrics_json_has_every_method_and_the_ablation(metrics):
     assert set(on_disk["methods"]) == {*METHODS, "ours_neural"}
     for m in on_disk["methods"].values():
         assert 0 <= m["recovered"] <= 1 and 0 <= m["false_safe"] <= 1
-        assert m["contained"] == (m["false_safe"] == 0)
     assert [(r["M"], r["seed"]) for r in on_disk["ablation"]] == [(100, 0), (200, 0)]
     assert on_disk["ablation"][1]["ours"]["recovered"] == on_disk["methods"]["ours"]["recovered"]
+
+
+def test_reported_set_metrics_recompute_from_the_saved_grid_values(metrics, tmp_path_factory):
+    on_disk, _ = metrics
+    out = Path(on_disk["out"])
+    truth = load_value(out / "truth_grid.npz").value_grid > 0
+    for kind in METHODS:
+        safe = load_value(out / f"{kind}_grid.npz").value_grid > 0
+        m = on_disk["methods"][kind]
+        assert m["recovered"] == pytest.approx((safe & truth).sum() / truth.sum())
+        assert m["false_safe"] == pytest.approx((safe & ~truth).sum() / max(1, safe.sum()))
+        assert m["contained"] == bool(not (safe & ~truth).any())
+    # B1 (no uncertainty) claims states the truth rejects at this tiny M; ours must not claim more than B1.
+    ours = load_value(out / "ours_grid.npz").value_grid > 0
+    mean = load_value(out / "mean_grid.npz").value_grid > 0
+    assert not (ours & ~mean).any()
 
 
 def test_orderings_that_hold_by_construction(metrics):

@@ -9,17 +9,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..config import SystemConfig, quiet_lightning
+from ..config import SystemConfig, TrainerConfig
+from ..runtime import quiet_lightning
 from ..data import RolloutConfig, collect_rollouts
 from ..ensemble.config import EnsembleConfig
-from ..evaluate.metrics import false_safe, iou, safe_set_recovered
+from ..evaluate.metrics import compare_sets, iou
 from ..evaluate.rollouts import rollout
 from ..filter import SafetyFilter
-from ..grid import Grid, GridValue, SolverSettings, solve_brt
+from ..files import save_figure, write_json
+from ..grid import Grid, GridValue
 from ..neural.config import ValueTrainingConfig
 from ..systems import ControlAffineSystem
 from ..uncertainty import BoundsConfig, build_uncertain_model, coverage_report
 from ..uncertainty.model import UncertainModel
+from .common import device_arguments, solve_on_grid
 
 METHODS = ("ours", "mean", "conformal", "partial")
 LABELS = {"truth": "ground truth", "ours": "ours", "mean": "B1 mean dynamics", "conformal": "B2 conformal",
@@ -44,6 +47,8 @@ class PendulumStudyConfig:
         value: the neural solver's training config.
         ablation_sizes, ablation_seeds: the ablation over M (each size trained with every seed).
         seed: the main run's seed.
+        trainer: how Lightning trains the ensembles and the value network (accelerator, devices,
+            strategy; default: one CPU device, the setting of the recorded results).
     """
 
     system: SystemConfig = field(default_factory=SystemConfig)
@@ -62,6 +67,7 @@ class PendulumStudyConfig:
     ablation_sizes: list[int] = field(default_factory=lambda: [100, 200, 300, 500, 1000, 2000])
     ablation_seeds: int = 3
     seed: int = 0
+    trainer: TrainerConfig | None = None
 
     def quick(self) -> "PendulumStudyConfig":
         """The reduced run (`--quick`): coarser grid, fewer M, one seed, a short neural fit."""
@@ -72,16 +78,12 @@ class PendulumStudyConfig:
 
 def train_ensemble(system: ControlAffineSystem, cfg: PendulumStudyConfig, samples: int, seed: int):
     """Collect ``samples`` training (+25% validation) transitions and fit the ensemble, quietly."""
-    from ..ensemble import fit_ensemble
+    from ..ensemble.train import train_ensemble as fit
 
     collection = replace(cfg.collection, num_samples=int(round(samples * 1.25)), seed=seed)
     data = collect_rollouts(system, collection)
-    module_kwargs = {**cfg.ensemble.module_kwargs(), "seed": seed}
-    trainer = dict(max_epochs=cfg.ensemble.max_epochs, logger=False, enable_checkpointing=False,
-                   enable_progress_bar=False, enable_model_summary=False, accelerator="cpu", devices=1)
-    module, _ = fit_ensemble(data, module_kwargs, trainer, {"fractions": [0.8, 0.2, 0.0], "seed": seed,
-                                                             "batch_size": 256})
-    return module.eval(), data
+    module, _ = fit(data, cfg.ensemble, cfg.trainer, seed=seed)
+    return module, data
 
 
 def method_model(system: ControlAffineSystem, kind: str, ensemble, cfg: PendulumStudyConfig, seed: int) -> UncertainModel:
@@ -92,11 +94,10 @@ def method_model(system: ControlAffineSystem, kind: str, ensemble, cfg: Pendulum
 
 def grid_value(model: UncertainModel, system: ControlAffineSystem, grid: Grid, cfg: PendulumStudyConfig,
                progress: bool = False) -> GridValue:
-    """The grid value function (``V(x, 0)`` and the model's fields) for one uncertain model."""
-    solution = solve_brt(model, system.failure, grid, SolverSettings.preset(cfg.accuracy), cfg.horizon,
-                         device="cpu", progress=progress)
-    return GridValue.from_solution(solution, grid, system.describe(), system.controls, system.domain,
-                                   {"bounds": model.name, "horizon": cfg.horizon})
+    """The grid value function (``V(x, 0)`` and the model's fields) for one uncertain model, with the
+    convergence check over the last 20% of the horizon in its config."""
+    return solve_on_grid(model, system.failure, grid, system.describe(), cfg.accuracy, cfg.horizon, 0.8,
+                         {"bounds": model.name, "horizon": cfg.horizon}).value
 
 
 def closed_loop_failures(value: GridValue, system: ControlAffineSystem, cfg: PendulumStudyConfig,
@@ -112,14 +113,13 @@ def closed_loop_failures(value: GridValue, system: ControlAffineSystem, cfg: Pen
 
 
 def set_metrics(value: np.ndarray, truth_safe: np.ndarray) -> dict:
-    safe = value > 0
-    fs = false_safe(safe, truth_safe)
-    return {"recovered": float(safe_set_recovered(safe, truth_safe)), "false_safe": float(fs),
-            "contained": bool(fs == 0.0), "safe_share": float(safe.mean())}
+    """:func:`~robustreach.evaluate.metrics.compare_sets` of ``{value > 0}`` against the ground truth."""
+    return compare_sets(value > 0, truth_safe).to_dict()
 
 
 def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> dict:
-    """Run the study and write ``metrics.json``, ``safe_sets.png`` and ``ablation.png`` into ``out``."""
+    """Run the study; write ``metrics.json``, ``safe_sets.png``, ``ablation.png``, the main run's grid
+    values (``truth_grid.npz``, ``<method>_grid.npz``) and ``robust_neural.ckpt`` into ``out``."""
     from ..evaluate.plots import plot_ablation, plot_safe_sets
 
     quiet_lightning()
@@ -129,7 +129,9 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
     system = cfg.system.build()
     grid = Grid.from_domain(system.domain, cfg.grid_shape)
     truth = build_uncertain_model(system, BoundsConfig(kind="truth"))
-    values = {"truth": grid_value(truth, system, grid, cfg).value_grid}
+    truth_value = grid_value(truth, system, grid, cfg)
+    truth_value.save(out / "truth_grid.npz")
+    values = {"truth": truth_value.value_grid}
     truth_safe = values["truth"] > 0
     log(f"ground truth: {truth_safe.mean():.1%} of the grid is safe")
 
@@ -140,6 +142,7 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
     for kind in METHODS:
         model = method_model(system, kind, ensemble, cfg, cfg.seed)
         solved = grid_value(model, system, grid, cfg)
+        solved.save(out / f"{kind}_grid.npz")
         solved_values[kind] = solved
         values[kind] = solved.value_grid
         metrics["methods"][kind] = set_metrics(values[kind], truth_safe)
@@ -150,7 +153,7 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
         from ..neural.fit import fit_value
         model = method_model(system, "ours", ensemble, cfg, cfg.seed)
         neural = fit_value(model, system, cfg.horizon, cfg.value, reference=solved_values["ours"],
-                           system=system.describe())
+                           trainer_kwargs=device_arguments(cfg.trainer), system=system.describe())
         neural.save(out / "robust_neural.ckpt")
         points = grid.points()
         values["ours_neural"] = neural.value(points).detach().numpy().reshape(grid.shape)
@@ -162,7 +165,7 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
     fig = plot_safe_sets(grid.axes_np(), {LABELS[k]: v for k, v in values.items() if k != "truth"},
                          truth=values["truth"], names=system.domain.names,
                          title=f"Pendulum safe sets, M = {cfg.train_samples}, {cfg.horizon} s")
-    fig.savefig(out / "safe_sets.png", dpi=150, bbox_inches="tight")
+    save_figure(fig, out / "safe_sets.png", dpi=150, bbox_inches="tight")
 
     rows = []
     for samples in cfg.ablation_sizes:
@@ -184,8 +187,8 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
                 f"{k} {row[k]['recovered']:.3f}/{row[k]['false_safe']:.3f}" for k in METHODS))
     metrics["ablation"] = rows
     fig = plot_ablation(rows, METHODS, LABELS)
-    fig.savefig(out / "ablation.png", dpi=150, bbox_inches="tight")
+    save_figure(fig, out / "ablation.png", dpi=150, bbox_inches="tight")
     metrics["wall_time_s"] = time.perf_counter() - started
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    write_json(out / "metrics.json", metrics)
     log(f"wrote {out / 'metrics.json'} in {metrics['wall_time_s']:.0f} s")
     return metrics
