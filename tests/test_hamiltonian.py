@@ -7,6 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from robustreach.hamiltonian import dynamics_magnitude, hamiltonian_value, robust_hamiltonian
+from robustreach.systems import ControlBox
+from robustreach.uncertainty.model import ModelFields
 
 dims = st.tuples(st.integers(1, 3), st.integers(1, 2))
 
@@ -113,3 +115,18 @@ def test_numpy_and_torch_give_the_same_game():
     for a, b in zip(got_np, got_t):
         np.testing.assert_allclose(a, b.numpy(), atol=1e-12)
     assert isinstance(got_np.H, np.ndarray)
+
+
+def test_model_fields_methods_are_the_one_game():
+    g = torch.Generator().manual_seed(3)
+    B, n, m = 64, 3, 2
+    p = torch.randn(B, n, generator=g)
+    f = ModelFields(torch.randn(B, n, generator=g), torch.randn(B, n, m, generator=g),
+                    torch.rand(B, n, generator=g), torch.rand(B, n, m, generator=g))
+    box = ControlBox((-1.0, -0.3), (0.5, 2.0))
+    sol = f.game(p, box)
+    torch.testing.assert_close(f.hamiltonian(p, box), sol.H)
+    a, s = f.gains(p)
+    torch.testing.assert_close(f.drift(p) + (sol.u * a - sol.u.abs() * s).sum(-1), sol.H)
+    # The drift is the Hamiltonian over the control box {0}.
+    torch.testing.assert_close(f.drift(p), f.hamiltonian(p, ControlBox((0.0, 0.0), (0.0, 0.0))))

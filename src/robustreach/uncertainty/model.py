@@ -7,7 +7,8 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from ..hamiltonian import GameSolution, dynamics_magnitude, robust_hamiltonian
+from ..hamiltonian import (GameSolution, control_gains, drift_term, dynamics_magnitude, hamiltonian_value,
+                           robust_hamiltonian)
 from ..systems.base import ControlAffineSystem, ControlBox, StateDomain
 
 
@@ -39,6 +40,19 @@ class ModelFields:
         """The robust Hamiltonian and saddle strategies at co-states ``p`` (same batch shape)."""
         lo, hi = controls.tensors(p.device, p.dtype)
         return robust_hamiltonian(p, self.f1, self.f2, self.D1, self.D2, lo, hi)
+
+    def hamiltonian(self, p: Tensor, controls: ControlBox) -> Tensor:
+        """Only ``H = max_u min_d <p, f>`` (no strategies): the solvers' lean path, ``(B,)``."""
+        lo, hi = controls.tensors(p.device, p.dtype)
+        return hamiltonian_value(p, self.f1, self.f2, self.D1, self.D2, lo, hi)
+
+    def drift(self, p: Tensor) -> Tensor:
+        """The control-free part of the worst-case rate, ``p . f1 - sum_i |p_i| D1_i``, ``(B,)``."""
+        return drift_term(p, self.f1, self.D1)
+
+    def gains(self, p: Tensor) -> tuple[Tensor, Tensor]:
+        """Per control: nominal gain ``a_j = p . f2_j`` and uncertainty ``s_j = sum_i |p_i| D2_ij``, ``(B, m)``."""
+        return control_gains(p, self.f2, self.D2)
 
     def magnitude(self, controls: ControlBox) -> Tensor:
         """Per-component ``max |f_i|`` over controls and uncertainty (Lax-Friedrichs coefficients)."""
