@@ -73,7 +73,7 @@ def fit_ensemble_command(model: EnsembleConfig, split: SplitConfig, trainer: Tra
         print(f"interrupted after epoch {fitted.current_epoch}: training checkpoint {saver.last_path}; "
               f"continue with `--resume last` (or --resume {saver.last_path})")
         raise SystemExit(130)
-    fitted.save_checkpoint(path)  # atomic (SafeCheckpointIO)
+    fitted.save_checkpoint(path, weights_only=False)  # the full training state, atomically (SafeCheckpointIO)
     write_json(path.with_suffix(path.suffix + ".config.json"), resolved_config)
     metrics = {k: float(v) for k, v in fitted.callback_metrics.items()}
     print(f"wrote ensemble checkpoint {path} after {fitted.current_epoch} epochs; final metrics: {json.dumps(metrics)}")

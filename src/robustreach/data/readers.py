@@ -23,8 +23,7 @@ def read_columns(path: Path, names: list[str]) -> tuple[dict[str, np.ndarray], n
         return _read_npz(path, names), None
     if path.suffix != ".csv":
         raise DataError(f"{path}: unsupported trajectory file type {path.suffix!r} (use .csv or .npz)")
-    if kind not in ("text", "empty"):
-        raise DataError(f"{path}: not a CSV text file ({describe(path, kind)})")
+    # Non-UTF-8 and NUL bytes are not refused here: the reader reports them with their line.
     return _read_csv(path, names)
 
 

@@ -102,10 +102,10 @@ class TrainingCheckpoints(pl.Callback):
         stop = bool(trainer.strategy.reduce_boolean_decision(self._requested, all=False))
         final = trainer.max_epochs is not None and done >= trainer.max_epochs
         if self.every_n_epochs and done % self.every_n_epochs == 0:
-            trainer.save_checkpoint(self.dirpath / self.numbered_name(done))
+            trainer.save_checkpoint(self.dirpath / self.numbered_name(done), weights_only=False)
         if stop or final or (self.last_every_n_epochs and done % self.last_every_n_epochs == 0):
             self.last_path = self.dirpath / self.LAST
-            trainer.save_checkpoint(self.last_path)
+            trainer.save_checkpoint(self.last_path, weights_only=False)
         if stop:
             self.interrupted = True
             trainer.should_stop = True

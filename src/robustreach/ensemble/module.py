@@ -291,6 +291,8 @@ class EnsembleModule(pl.LightningModule):
         ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1`` turns into unrestricted unpickling); prefer :func:`load_ensemble`."""
         if weights_only is not True:
             raise ValueError("EnsembleModule checkpoints are only read with weights_only=True")
+        if isinstance(checkpoint_path, (str, Path)):
+            load_trusted(checkpoint_path, what="ensemble checkpoint")  # robustreach's one-line errors first
         return super().load_from_checkpoint(checkpoint_path, map_location=map_location, hparams_file=hparams_file,
                                             strict=strict, weights_only=True, **kwargs)
 
