@@ -52,8 +52,21 @@ def describe_foreign(path: Path, head: bytes) -> str:
     return "it is not a zip archive (torch checkpoints and .npz files are zip archives)"
 
 
+def _check_archive(path: Path, what: str) -> None:
+    """Verify every member's CRC-32: ``torch.load`` does not, so a flipped bit in a tensor loads silently."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except Exception as exc:  # noqa: BLE001  (zipfile raises BadZipFile, EOFError, zlib.error, OSError...)
+        msg = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
+        raise CheckpointReadError(f"{path}: damaged or unreadable {what} ({type(exc).__name__}: {msg})") from None
+    if bad is not None:
+        raise CheckpointReadError(f"{path}: damaged {what}: record {bad!r} fails its CRC-32 check (the file was "
+                                  "altered or truncated after it was written)")
+
+
 def load_trusted(path: str | Path, map_location: str | torch.device = "cpu", what: str = "checkpoint") -> dict:
-    """``torch.load(path, weights_only=True)`` with one clear error naming the file.
+    """``torch.load(path, weights_only=True)`` after a CRC-32 check of the archive; one clear error naming the file.
 
     Returns the checkpoint, which must be a dict. Raises :class:`CheckpointNotFoundError` (also a ``FileNotFoundError``) for a missing file and
     :class:`CheckpointReadError` (a ``ValueError``) for a damaged, foreign or code-carrying one.
@@ -65,6 +78,7 @@ def load_trusted(path: str | Path, map_location: str | torch.device = "cpu", wha
         head = fh.read(256)
     if not head.startswith(b"PK"):
         raise CheckpointReadError(f"{path}: not a torch {what} ({describe_foreign(path, head)})")
+    _check_archive(path, what)
     try:
         obj = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
