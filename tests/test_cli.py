@@ -253,3 +253,19 @@ def test_the_console_script_prints_one_line_and_exits_2(tmp_path):
     assert run.returncode == 2 and run.stdout == ""
     assert run.stderr.strip().splitlines() == [
         f"robustreach solve-grid: error: Parser key \"config\": File does not exist: '{tmp_path / 'none.yaml'}'"]
+
+
+def test_wandb_logs_offline_by_default(tmp_path, monkeypatch):
+    from lightning.pytorch.loggers import WandbLogger
+
+    from robustreach.config import LoggerConfig
+    from robustreach.runtime import make_logger, trainer_kwargs
+
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    logger = make_logger(LoggerConfig(save_dir=str(tmp_path)), "probe")
+    assert isinstance(logger, WandbLogger) and logger._offline and os.environ["WANDB_MODE"] == "offline"
+    assert make_logger(LoggerConfig(kind="none"), "probe") is False
+    from robustreach.config import TrainerConfig, trainer_kwargs as old_name  # the transitional re-export
+
+    assert old_name is trainer_kwargs
+    assert trainer_kwargs(TrainerConfig(), LoggerConfig(kind="none"), "probe")["logger"] is False

@@ -130,7 +130,7 @@ def _to_plain(value: Any) -> Any:
     if is_dataclass(value) and not isinstance(value, type):
         return asdict(value)
     if isinstance(value, Namespace):
-        return {k: _to_plain(v) for k, v in vars(value).items() if k not in ("config", "overwrite")}
+        return {k: _to_plain(v) for k, v in vars(value).items() if k != "config"}
     if isinstance(value, (list, tuple)):
         return [_to_plain(v) for v in value]
     if isinstance(value, Path):
@@ -150,6 +150,7 @@ def run(name: str, args: list[str], threads: int = 0) -> None:
     init = parser.instantiate(cfg) if hasattr(parser, "instantiate") else parser.instantiate_classes(cfg)
     kwargs = {k: init[k] for k in (*spec.sections, *(f.replace("-", "_") for f in spec.flags))}
     resolved = json.loads(json.dumps(_to_plain(cfg), default=str))
+    resolved.pop("overwrite", None)  # how the output was allowed to land, not what made it
     if "out" in spec.flags:
         kwargs["out"] = resolved["out"] = expand_out(kwargs["out"], resolved)
         default = spec.flags["out"][1]
