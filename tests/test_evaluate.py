@@ -238,6 +238,17 @@ def test_plot_safe_sets_and_rollouts_save_figures(mean_value, robust_value, tmp_
     ax = fig.axes[0]
     assert [t.get_text() for t in ax.get_legend().get_texts()] == ["ground truth safe set", "mean", "robust"]
     assert (ax.get_xlabel(), ax.get_ylabel()) == ("x1", "x2")
+    # The drawn boundary of each set is its zero level: every contour vertex has V ~ 0 there.
+    from matplotlib.contour import ContourSet
+    drawn = [c for c in ax.collections if isinstance(c, ContourSet)]
+    def on_level(value, c) -> bool:
+        vertices = [p.vertices for p in c.get_paths() if len(p.vertices)]
+        if not vertices:
+            return False
+        return np.median(np.abs(value.value_np(np.concatenate(vertices)))) < 0.01 * np.ptp(value.value_grid)
+
+    for value in (mean, robust):
+        assert sum(on_level(value, c) for c in drawn) >= 1
     fig.savefig(tmp_path / "sets.png")
     assert (tmp_path / "sets.png").stat().st_size > 1000
 

@@ -12,6 +12,7 @@ import torch
 
 from robustreach import SafetyFilter
 from robustreach.evaluate.rollouts import rollout
+from robustreach.simulation import worst_case_rollout
 from robustreach.experiments.turtlebot import LiftedValue, sample_arena_states
 from robustreach.systems import PayloadTurtleBot
 from robustreach.checkpoints import load_value
@@ -35,10 +36,14 @@ def filtered_nominal(f: SafetyFilter, x0: torch.Tensor):
 
 
 def test_shipped_neural_value_is_certified_on_the_learned_model():
+    """Recompute the certificate's claim: from fresh states above the stored level, our controller against
+    the worst uncertainty of the stored (learned) model keeps the vehicle in the arena for the horizon."""
     f = SafetyFilter.from_checkpoint(CHECKPOINTS / "robust_neural.ckpt", system="payload_turtlebot")
-    cert = f.value_function.info["certification"]
-    assert f.value_function.level == cert["delta"] > 0
-    assert cert["samples"] >= 1000 and cert["epsilon"] < 0.05
+    value = f.value_function
+    assert value.level == value.info["certification"]["delta"] > 0
+    x0 = starts_inside(f, 150, seed=7)
+    result = worst_case_rollout(value, x0, dt=0.02, horizon=value.horizon)
+    assert int(result.failed.sum()) == 0
 
 
 def test_our_filter_keeps_the_true_vehicle_in_the_arena():
