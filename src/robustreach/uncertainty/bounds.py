@@ -10,6 +10,7 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
+from ..errors import ConfigError
 from ..systems.base import ControlAffineSystem, ControlBox, StateDomain
 from .model import ModelFields, UncertainModel
 
@@ -82,7 +83,7 @@ def conformal_bounds(ensemble: EnsembleLike, truth: ControlAffineSystem, calibra
     calibrate on realised errors from data).
     """
     if not getattr(truth, "known_dynamics", True):
-        raise ValueError(f"conformal bounds (B2) need the true f1, f2 of the plant; system {truth.name!r} is "
+        raise ConfigError(f"conformal bounds (B2) need the true f1, f2 of the plant; system {truth.name!r} is "
                          "declared with unknown dynamics: use kind 'calibrated' (calibrated on realised errors from data)")
     with torch.no_grad():
         f1bar, f2bar = ensemble.nominal(calibration_states)

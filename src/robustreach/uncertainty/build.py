@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from ..errors import ConfigError
 from . import registry
 from .registry import BoundsKind
 
@@ -81,6 +82,11 @@ class BoundsConfig:
 
     def __post_init__(self) -> None:
         bounds_kind(self.kind)  # a clear error listing the known kinds
+        for key in ("coverage", "level"):
+            if not 0 < getattr(self, key) < 1:
+                raise ConfigError(f"model.{key} must lie strictly between 0 and 1, got {getattr(self, key)}")
+        if self.floor_fraction < 0:
+            raise ConfigError(f"model.floor_fraction must be >= 0, got {self.floor_fraction}")
 
 
 def build_uncertain_model(system: ControlAffineSystem, cfg: BoundsConfig, ensemble=None) -> UncertainModel:

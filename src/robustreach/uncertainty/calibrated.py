@@ -78,10 +78,11 @@ def guarantee_text(level: float, joint: bool, rows: int, samples: int) -> str:
                 f"calibration samples, the realised error lies inside the box in all {rows} learned components "
                 f"at once with probability >= {level:g} (each component at >= {1 - eps / rows:g}, union bound), "
                 "marginally over the calibration draw and the new sample.")
+    joint_part = ("" if rows == 1 else f"; all {rows} learned components at once with probability >= "
+                  f"{max(0.0, 1 - rows * eps):g} (union bound)")
     return (f"For a new sample drawn from the calibration distribution independently of the n = {samples} "
             f"calibration samples, the realised error of each learned component lies inside its bound with "
-            f"probability >= {level:g} {exact}, marginally over the calibration draw and the new sample; "
-            f"all {rows} learned components at once with probability >= {max(0.0, 1 - rows * eps):g} (union bound).")
+            f"probability >= {level:g} {exact}, marginally over the calibration draw and the new sample{joint_part}.")
 
 
 def spread_scale(ensemble: EnsembleLike, x: Tensor, u: Tensor) -> Tensor:

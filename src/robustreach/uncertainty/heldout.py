@@ -18,9 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from ..data.dataset import TransitionDataset
+from ..errors import ConfigError, UserError
 
 
-class CalibrationOverlapError(ValueError):
+class CalibrationOverlapError(UserError, ValueError):
     """Calibration samples that the model was trained on: no coverage guarantee would hold."""
 
 
@@ -107,7 +108,7 @@ def held_out_data(calibration_data: str | None, ensemble_path: str | None,
         why = ("records no training data file" if not data_path else
                f"names {data_path}, which is missing" if train_split is None else
                f"has no calibration split (fractions {list(record.get('fractions', ()))})")
-        raise ValueError(f"calibrated bounds need held-out calibration samples: set model.calibration_data to a "
+        raise ConfigError(f"calibrated bounds need held-out calibration samples: set model.calibration_data to a "
                          f"dataset file collected apart from the training data (the ensemble checkpoint "
                          f"{ensemble_path} {why})")
     if training_data:

@@ -3,19 +3,21 @@ from __future__ import annotations
 
 import torch
 
+from ..errors import ConfigError
 from ..systems.base import ControlAffineSystem
 from .bounds import conformal_bounds, ensemble_bounds, mean_dynamics, partial_game
 from .kinematic import has_known_dynamics
 from .model import UncertainModel, system_model
-from .registry import register_bounds
+from .registry import learned_kinds, register_bounds
 
 
 @register_bounds("truth", learned=False, help="the system's own dynamics, no uncertainty")
 def build_truth(system: ControlAffineSystem, cfg, ensemble) -> UncertainModel:
     """Ground truth; refused for a declared system, whose dynamics are unknown by definition."""
     if not has_known_dynamics(system):
-        raise ValueError(f"bounds kind 'truth' needs the system's own dynamics, and system {system.name!r} is "
-                         "declared with unknown dynamics: use a learned kind (ours, mean, partial, calibrated)")
+        usable = ", ".join(k for k in learned_kinds() if k != "conformal")
+        raise ConfigError(f"bounds kind 'truth' needs the system's own dynamics, and system {system.name!r} is "
+                          f"declared with unknown dynamics: use a learned kind ({usable})")
     return system_model(system)
 
 

@@ -15,6 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable
 
+from ..errors import ConfigError
+
 BoundsBuilder = Callable[[Any, Any, Any], Any]  # (system, BoundsConfig, ensemble | None) -> UncertainModel
 
 
@@ -56,7 +58,7 @@ def learned_kinds() -> list[str]:
 
 
 def bounds_kind(name: str) -> BoundsKind:
-    """The registered kind ``name``; a ``ValueError`` listing the known kinds otherwise."""
+    """The registered kind ``name``; a :class:`ConfigError` (a ``ValueError``) listing the known kinds otherwise."""
     if name not in _KINDS:
-        raise ValueError(f"unknown bounds kind {name!r} (model.kind); known kinds: {', '.join(_KINDS)}")
+        raise ConfigError(f"unknown bounds kind {name!r} (model.kind); known kinds: {', '.join(_KINDS)}")
     return _KINDS[name]
