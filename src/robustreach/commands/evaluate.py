@@ -51,6 +51,10 @@ def evaluate_command(gym: GymEnvConfig, checkpoint: str, policy: str, episodes: 
     metrics.update(checkpoint=str(checkpoint), plant=where, system=system.name, config=resolved_config)
     path = write_json(out, metrics)
     figure = plot_closed_loop(metrics, Path(out).with_suffix(".png"), f"{where}: policy {policy}")
+    horizon = metrics["settings"]["value_horizon"]
+    if horizon is not None and steps * plant.dt > horizon + 1e-9:
+        print(f"note: episodes last {steps * plant.dt:g} s, the value's guarantee {horizon:g} s (its horizon); "
+              "failures after that are not the filter's promise")
     f, u = metrics["filtered"], metrics["unfiltered"]
     print(f"{where}, policy {policy}, {episodes} episodes x {steps} steps: failure rate {u['failure_rate']:.0%} "
           f"unfiltered, {f['failure_rate']:.0%} filtered (interventions {f['intervention_rate']:.1%} of steps); "

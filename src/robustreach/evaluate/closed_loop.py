@@ -173,8 +173,9 @@ def compare_filtered(plant: Plant, safety_filter: Any, failure: Callable[[np.nda
             policy_fn = make_policy(policy, safety_filter, np.random.default_rng([seed, i]))
             runs.append(run_episode(plant, policy_fn, failure, steps, x0, safety_filter if mode == "filtered" else None))
         out[mode] = summarise(runs, plant.dt)
+    horizon = getattr(safety_filter.value_function, "horizon", None)  # the guarantee's length (None: converged)
     out["settings"] = {"policy": policy, "episodes": episodes, "steps": steps, "start": start, "seed": seed,
-                       "dt": plant.dt}
+                       "dt": plant.dt, "value_horizon": None if horizon is None else float(horizon)}
     return out
 
 
@@ -198,6 +199,8 @@ def plot_closed_loop(metrics: dict, path: Any, title: str = "") -> Any:
         t = np.concatenate([[0.0], ttf, [horizon]])
         alive = 1.0 - np.concatenate([[0], np.arange(1, len(ttf) + 1), [len(ttf)]]) / n
         ax1.step(t, alive, where="post", color=color, label=m)
+    if metrics["settings"].get("value_horizon"):
+        ax1.axvline(metrics["settings"]["value_horizon"], color="grey", ls="--", lw=1, label="value horizon")
     ax1.set_xlabel("time [s]")
     ax1.set_ylabel("episodes not failed")
     ax1.set_ylim(-0.02, 1.02)
