@@ -25,10 +25,12 @@ from .errors import UserError
 from .grid.value import GridValue
 from .neural.value import NeuralValue
 from .value import ValueFunction
+from .value.product import ProductValue
 
 FORMATS: dict[str, type[ValueFunction]] = {
     GridValue.format: GridValue,
     NeuralValue.format: NeuralValue,
+    ProductValue.format: ProductValue,
 }
 
 NPZ_SUFFIXES = (".npz",)
