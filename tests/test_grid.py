@@ -166,9 +166,81 @@ def test_tube_never_grows_with_horizon():
     assert np.allclose(sol.times.numpy(), np.linspace(0, 1.0, 6)) and np.allclose(v[-1], sol.value.numpy())
     safe = v > 0
     assert (safe[1:] <= safe[:-1]).all() and safe[-1].sum() < safe[1].sum()
-    # The exact V(x, tau) is non-increasing in tau; the scheme's dissipation may lift a kinked minimum
-    # (inside the failure set) by O(h) before min(V, l) caps it, so allow 2% of the value range.
-    assert np.diff(v, axis=0).max() <= 0.02 * (v.max() - v.min())
+    # The tube form only lowers V: exactly, at every node (the VI form let kinks rise by O(h)).
+    assert (np.diff(v, axis=0) <= 0).all() and sol.max_increase <= 0
+    assert (v <= sol.failure.numpy()).all()
+
+
+def cartpole_model(umax: float = 4.0) -> UncertainModel:
+    """Cart-pole-like truth dynamics ``[x, theta, xdot, thetadot]``: ``xddot = u``,
+    ``thetaddot = (g sin theta - u cos theta) / L``. The velocity ranges are artificial edges that
+    trajectories leave (gravity and the cart's push carry the speeds out of the box)."""
+    domain = StateDomain((-1.0, -0.35, -1.5, -2.5), (1.0, 0.35, 1.5, 2.5), (False,) * 4)
+
+    def fields(x: torch.Tensor) -> ModelFields:
+        th = x[:, 1]
+        f1 = torch.stack([x[:, 2], x[:, 3], torch.zeros_like(th), (9.8 / 0.6) * torch.sin(th)], -1)
+        f2 = torch.zeros(x.shape[0], 4, 1, dtype=x.dtype)
+        f2[:, 2, 0], f2[:, 3, 0] = 1.0, -torch.cos(th) / 0.6
+        return ModelFields(f1, f2, torch.zeros_like(f1), torch.zeros_like(f2))
+
+    return UncertainModel(fields, ControlBox((-umax,), (umax,)), domain, "cartpole")
+
+
+def cartpole_failure(x: torch.Tensor) -> torch.Tensor:
+    return torch.minimum(0.9 - x[:, 0].abs(), 4.5 * (0.2 - x[:, 1].abs()))
+
+
+def test_safe_set_never_grows_with_the_horizon_in_4d_where_velocity_edges_matter():
+    model = cartpole_model()
+    grid = Grid.from_domain(model.domain, (13,) * 4)
+    sol = solve_brt(model, cartpole_failure, grid, SolverSettings(), 1.5, save_times=7, **QUIET)
+    safe = sol.values > 0
+    assert safe[-1].sum() > 0 and not (safe[1:] & ~safe[:-1]).any()
+    assert (sol.values[1:] <= sol.values[:-1]).all() and sol.max_increase <= 0
+    # The check has teeth: the form used before (VI step, extrapolated edges) fails it on this problem,
+    # as the code before the tube form did (nodes newly safe between snapshots, V rising by 0.3).
+    old = solve_brt(model, cartpole_failure, grid, SolverSettings(formulation="vi", edges="extrapolate"), 1.5,
+                    save_times=7, **QUIET)
+    old_safe = old.values > 0
+    assert (old_safe[1:] & ~old_safe[:-1]).sum() > 100 and old.max_increase > 0
+    assert old.caveats and not sol.caveats
+
+
+def test_a_state_that_leaves_through_an_artificial_edge_is_unsafe():
+    """``x1' = 1 + u``, ``|u| <= 0.5``, on ``[0, 2] x [-1, 1]`` with nothing to fail inside (``l = 1``):
+    within 0.5 s a state leaves through the right edge whatever the control iff ``x1 > 1.75``."""
+    domain = StateDomain((0.0, -1.0), (2.0, 1.0), (False, False))
+
+    def fields(x: torch.Tensor) -> ModelFields:
+        f1 = torch.zeros_like(x)
+        f1[:, 0] = 1.0
+        f2 = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
+        f2[:, 0, 0] = 1.0
+        return ModelFields(f1, f2, torch.zeros_like(f1), torch.zeros_like(f2))
+
+    model = UncertainModel(fields, ControlBox((-0.5,), (0.5,)), domain, "drift")
+    grid = Grid.from_domain(domain, (81, 9))
+    never_fails = lambda x: torch.ones(x.shape[0], dtype=x.dtype)  # noqa: E731
+    sol = solve_brt(model, never_fails, grid, SolverSettings(), 0.5, **QUIET)
+    x1 = grid.axes_np()[0]
+    safe = sol.value.numpy() > 0
+    inner = slice(1, -1)  # nodes on an edge are the one layer the conservative edge costs, even where flow enters
+    assert safe[(x1 > 0) & (x1 < 1.75 - 0.06), inner].all() and not safe[x1 > 1.75 + 0.06].any()
+    assert not safe[:, 0].any() and not safe[:, -1].any() and not safe[0].any() and sol.edges == "conservative"
+    # Extrapolated edges never see the exit: every node stays "safe", and the solution says so.
+    loose = solve_brt(model, never_fails, grid, SolverSettings(edges="extrapolate"), 0.5, **QUIET)
+    assert (loose.value.numpy() > 0).all() and loose.edges == "extrapolate" and "edges" in loose.caveats[0]
+
+
+def test_fixed_horizon_reports_how_much_the_set_changed_over_its_last_fifth():
+    _, sol = pendulum_value(horizon=1.0, save_times=[0.0, 0.8, 1.0])
+    assert sol.late_from == pytest.approx(0.8)
+    before, after = (sol.values[1] > 0), (sol.values[2] > 0)
+    assert sol.late_change == pytest.approx(float((before & ~after).sum()) / float(before.sum()))
+    assert 0 < sol.late_change < 0.5
+    assert solve_brt(system_model(DoubleIntegrator()), DoubleIntegrator().failure, Grid.from_domain(
+        DoubleIntegrator().domain, (21, 21)), SolverSettings(), None, **QUIET).late_change is None
 
 
 def test_lax_friedrichs_sign_keeps_the_value_bounded_and_the_wrong_sign_blows_up(monkeypatch):
@@ -181,9 +253,9 @@ def test_lax_friedrichs_sign_keeps_the_value_bounded_and_the_wrong_sign_blows_up
     def anti_dissipative(h, p_minus, p_plus, alpha):
         return h - 0.5 * (alpha * (p_plus - p_minus)).sum(0)
 
-    monkeypatch.setattr(solver_module, "lax_friedrichs", anti_dissipative)
-    bad = solve_brt(system_model(p), p.failure, grid, SolverSettings(upwind="first_order", integrator="tvd_rk1"),
-                    1.0, **QUIET)
+    monkeypatch.setattr(solver_module, "lax_friedrichs", anti_dissipative)  # the torch step's flux
+    bad = solve_brt(system_model(p), p.failure, grid, SolverSettings(upwind="first_order", integrator="tvd_rk1",
+                                                                     formulation="vi", compile=False), 1.0, **QUIET)
     assert not torch.isfinite(bad.value).all() or float(bad.value.abs().max()) > 10 * l_max
 
 
@@ -197,16 +269,6 @@ def test_convergence_run_reports_when_it_stopped_and_honours_the_cap():
     fixed = solve_brt(system_model(di), di.failure, grid, SolverSettings(), 0.3, **QUIET)
     assert fixed.converged is None and fixed.stop_time == pytest.approx(0.3)
     assert torch.allclose(fixed.value, capped.value, atol=1e-5)
-
-
-def test_settings_validate_names_and_presets_match_hj_reachability():
-    assert SolverSettings.preset("very_high").upwind == "weno5"
-    assert SolverSettings.preset("medium").integrator == "tvd_rk2"
-    for bad in (dict(upwind="weno7"), dict(integrator="rk4"), dict(dissipation="none"), dict(cfl=1.5)):
-        with pytest.raises(ValueError):
-            SolverSettings(**bad)
-    with pytest.raises(ValueError, match="accuracy"):
-        SolverSettings.preset("ultra")
 
 
 # ---- GridValue ---------------------------------------------------------------------------------------

@@ -66,10 +66,11 @@ def _weno5(v1: Tensor, v2: Tensor, v3: Tensor, v4: Tensor, v5: Tensor) -> Tensor
     a1 = 0.1 / (s1 + WENO_EPS).square()
     a2 = 0.6 / (s2 + WENO_EPS).square()
     a3 = 0.3 / (s3 + WENO_EPS).square()
-    p1 = (2 * v1 - 7 * v2 + 11 * v3) / 6.0
-    p2 = (-v2 + 5 * v3 + 2 * v4) / 6.0
-    p3 = (2 * v3 + 5 * v4 - v5) / 6.0
-    return (a1 * p1 + a2 * p2 + a3 * p3) / (a1 + a2 + a3)
+    # The candidates' common 1/6 goes into the one final division (three fewer divisions a point).
+    p1 = 2 * v1 - 7 * v2 + 11 * v3
+    p2 = -v2 + 5 * v3 + 2 * v4
+    p3 = 2 * v3 + 5 * v4 - v5
+    return (a1 * p1 + a2 * p2 + a3 * p3) / (6 * (a1 + a2 + a3))
 
 
 SCHEMES: dict[str, UpwindScheme] = {
@@ -81,10 +82,13 @@ SCHEMES: dict[str, UpwindScheme] = {
 }
 
 
-def get_scheme(name: str) -> UpwindScheme:
-    if name not in SCHEMES:
-        raise ValueError(f"unknown upwind scheme {name!r}; known: {sorted(SCHEMES)}")
-    return SCHEMES[name]
+def get_scheme(scheme: "str | UpwindScheme") -> UpwindScheme:
+    """The scheme of that name (a scheme object passes through: settings resolve names once)."""
+    if isinstance(scheme, UpwindScheme):
+        return scheme
+    if scheme not in SCHEMES:
+        raise ValueError(f"unknown upwind scheme {scheme!r}; known: {sorted(SCHEMES)}")
+    return SCHEMES[scheme]
 
 
 def padded_differences(v: Tensor, axis: int, dx: float, periodic: bool, ghost: int,
@@ -119,7 +123,7 @@ def _stencils(v: Tensor, axis: int, dx: float, periodic: bool, scheme: UpwindSch
     return left, right
 
 
-def upwind_first(v: Tensor, axis: int, dx: float, periodic: bool, scheme: str = "weno5",
+def upwind_first(v: Tensor, axis: int, dx: float, periodic: bool, scheme: "str | UpwindScheme" = "weno5",
                  boundary: str = "linear") -> tuple[Tensor, Tensor]:
     """Left and right derivatives of ``v`` along one ``axis`` (each ``v``'s shape)."""
     sch = get_scheme(scheme)
@@ -127,8 +131,9 @@ def upwind_first(v: Tensor, axis: int, dx: float, periodic: bool, scheme: str = 
     return sch.combine(*left), sch.combine(*right)
 
 
-def upwind_gradients(v: Tensor, spacing: Sequence[float], periodic: Sequence[bool], scheme: str = "weno5",
-                     boundary: str = "linear", stack: bool = True) -> tuple[Tensor, Tensor]:
+def upwind_gradients(v: Tensor, spacing: Sequence[float], periodic: Sequence[bool],
+                     scheme: "str | UpwindScheme" = "weno5", boundary: str = "linear",
+                     stack: bool = True) -> tuple[Tensor, Tensor]:
     """Left and right derivatives along every axis, each ``(ndim, *v.shape)``.
 
     ``stack``: stack the stencils of all axes and both sides so the scheme runs once on one big tensor

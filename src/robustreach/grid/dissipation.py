@@ -8,17 +8,20 @@ uncertainty (``ModelFields.magnitude``), which does not depend on ``p``, so it i
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 from torch import Tensor
-
-DISSIPATIONS = ("global", "local")
 
 
 def global_alpha(magnitude: Tensor) -> Tensor:
     """Global LF: one coefficient per dimension, the max of ``|f_i|`` over the grid. ``(N, n) -> (n,)``."""
     return magnitude.amax(dim=0)
+
+
+def global_coefficients(magnitude: Tensor, shape: Sequence[int], periodic: Sequence[bool]) -> Tensor:
+    """Global LF as ``(n, 1, ..., 1)``, broadcastable to ``(n, *shape)``."""
+    return global_alpha(magnitude).reshape(-1, *([1] * len(shape)))
 
 
 def local_alpha(magnitude: Tensor, shape: Sequence[int], periodic: Sequence[bool]) -> Tensor:
@@ -42,14 +45,19 @@ def local_alpha(magnitude: Tensor, shape: Sequence[int], periodic: Sequence[bool
     return torch.stack(out)
 
 
+# name -> (magnitude (N, n), shape, periodic) -> alpha broadcastable to (n, *shape)
+DISSIPATIONS: dict[str, Callable[[Tensor, Sequence[int], Sequence[bool]], Tensor]] = {
+    "global": global_coefficients,
+    "local": local_alpha,
+}
+
+
 def dissipation_coefficients(magnitude: Tensor, shape: Sequence[int], periodic: Sequence[bool],
                              kind: str) -> Tensor:
     """``alpha`` broadcastable to ``(n, *shape)`` for ``kind`` = ``global`` or ``local``."""
-    if kind == "global":
-        return global_alpha(magnitude).reshape(-1, *([1] * len(shape)))
-    if kind == "local":
-        return local_alpha(magnitude, shape, periodic)
-    raise ValueError(f"unknown dissipation {kind!r}; known: {DISSIPATIONS}")
+    if kind not in DISSIPATIONS:
+        raise ValueError(f"unknown dissipation {kind!r}; known: {sorted(DISSIPATIONS)}")
+    return DISSIPATIONS[kind](magnitude, shape, periodic)
 
 
 def lax_friedrichs(hamiltonian_avg: Tensor, p_minus: Tensor, p_plus: Tensor, alpha: Tensor) -> Tensor:

@@ -1,14 +1,26 @@
-"""The grid solver's settings: one immutable object holding every scheme choice."""
+"""The grid solver's settings: one immutable object holding every scheme choice.
+
+The fields are names (a YAML config or a command line can set them); :attr:`SolverSettings.schemes`
+resolves them once into the functions the solver calls, as hj_reachability's settings hold callables.
+This module imports no torch, so a command line can describe the settings without loading the solver.
+"""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
-from typing import Literal, Union
+from dataclasses import dataclass, fields, replace
+from typing import Any, Callable, Literal, NamedTuple, Optional, Union
 
-from .derivatives import SCHEMES
-from .dissipation import DISSIPATIONS
-from .time_integration import INTEGRATORS
+Upwind = Literal["first_order", "eno2", "eno3", "weno3", "weno5"]
+Integrator = Literal["tvd_rk1", "tvd_rk2", "tvd_rk3"]
+Accuracy = Literal["low", "medium", "high", "very_high"]
+CompileFlag = Union[bool, Literal["auto", "fused"]]
 
-CompileFlag = Union[bool, Literal["auto"]]
+UPWIND_NAMES = ("first_order", "eno2", "eno3", "weno3", "weno5")
+INTEGRATOR_NAMES = ("tvd_rk1", "tvd_rk2", "tvd_rk3")
+DISSIPATION_NAMES = ("global", "local")
+BOUNDARY_NAMES = ("linear", "constant")
+EDGE_NAMES = ("conservative", "extrapolate")
+FORMULATION_NAMES = ("tube", "vi")
+DTYPE_NAMES = ("float32", "float64")
 
 # Accuracy presets named as hj_reachability's ``SolverSettings.with_accuracy``.
 PRESETS: dict[str, dict[str, str]] = {
@@ -17,54 +29,125 @@ PRESETS: dict[str, dict[str, str]] = {
     "high": {"upwind": "weno3", "integrator": "tvd_rk3"},
     "very_high": {"upwind": "weno5", "integrator": "tvd_rk3"},
 }
+DEFAULT_ACCURACY = "very_high"
+
+
+class Schemes(NamedTuple):
+    """The settings' names resolved to what the solver calls (built once per settings object)."""
+
+    upwind: Any                       # derivatives.UpwindScheme: offsets, ghost width, formula
+    weights: tuple[float, ...]        # Shu-Osher stage weights of the TVD Runge-Kutta integrator
+    dissipation: Callable[..., Any]   # (magnitude, shape, periodic) -> alpha
+    upwind_name: str
+    integrator_name: str
 
 
 @dataclass(frozen=True)
 class SolverSettings:
     """Scheme names and numerical parameters of :func:`robustreach.grid.solve_brt`.
 
+    accuracy: the preset (``low | medium | high | very_high``, as hj_reachability's ``with_accuracy``)
+    that picks ``upwind`` and ``integrator`` where those are not given; unset means ``very_high``. An
+    explicit ``upwind`` or ``integrator`` always wins over the preset (``preset("low", upwind="weno5")``
+    is WENO5 with RK1), so a preset never silently overrides a choice.
     upwind: ``first_order | eno2 | eno3 | weno3 | weno5``; integrator: ``tvd_rk1 | tvd_rk2 | tvd_rk3``;
     dissipation: ``global | local`` Lax-Friedrichs; cfl: fraction of the stable time step;
     tolerance: convergence threshold on ``max |V_new - V_old| / dt`` (value units per second) when
     solving to convergence; max_horizon: time-to-go cap for convergence runs; boundary: ghost-node
-    extrapolation on non-periodic axes (``linear | constant``); dtype: ``float32 | float64``;
-    compile: ``True``, ``False`` or ``"auto"`` (compile the step with ``torch.compile`` when the grid
-    points times the estimated steps are many enough to repay the compile time).
+    extrapolation on non-periodic axes (``linear | constant``).
+    edges: ``conservative`` (default): leaving the grid through a non-periodic edge counts as failure
+    (see :mod:`.edges`); ``extrapolate``: the edges only extrapolate V, so a trajectory that leaves is not
+    followed and the result may be optimistic there (the solution records it).
+    formulation: ``tube`` (default): ``dV/dtau = min(0, Hhat)``, V never rises with the horizon;
+    ``vi``: the variational-inequality step ``V <- min(V + h Hhat, l)`` (the same set in exact arithmetic,
+    not monotone numerically; kept to compare with older results).
+    dtype: ``float32 | float64``.
+    compile: ``"auto"`` (default), ``"fused"``, ``True`` or ``False``: how a step runs (see
+    :mod:`.steppers`): ``"fused"`` the C kernel (CPU), ``True`` ``torch.compile`` (inductor cache in
+    robustreach's cache directory), ``False`` eager torch; ``"auto"`` picks by device and measured cost.
     """
 
-    upwind: str = "weno5"
-    integrator: str = "tvd_rk3"
-    dissipation: str = "global"
+    accuracy: Optional[Accuracy] = None
+    upwind: Optional[Upwind] = None
+    integrator: Optional[Integrator] = None
+    dissipation: Literal["global", "local"] = "global"
     cfl: float = 0.8
     tolerance: float = 1e-3
     max_horizon: float = 100.0
-    boundary: str = "linear"
-    dtype: str = "float32"
+    boundary: Literal["linear", "constant"] = "linear"
+    edges: Literal["conservative", "extrapolate"] = "conservative"
+    formulation: Literal["tube", "vi"] = "tube"
+    dtype: Literal["float32", "float64"] = "float32"
     compile: CompileFlag = "auto"
 
     def __post_init__(self) -> None:
-        checks = [("upwind", self.upwind, SCHEMES), ("integrator", self.integrator, INTEGRATORS),
-                  ("dissipation", self.dissipation, DISSIPATIONS), ("boundary", self.boundary, ("linear", "constant")),
-                  ("dtype", self.dtype, ("float32", "float64"))]
+        checks = [("accuracy", self.accuracy, (None, *PRESETS)), ("upwind", self.upwind, (None, *UPWIND_NAMES)),
+                  ("integrator", self.integrator, (None, *INTEGRATOR_NAMES)),
+                  ("dissipation", self.dissipation, DISSIPATION_NAMES), ("boundary", self.boundary, BOUNDARY_NAMES),
+                  ("edges", self.edges, EDGE_NAMES), ("formulation", self.formulation, FORMULATION_NAMES),
+                  ("dtype", self.dtype, DTYPE_NAMES)]
         for name, value, known in checks:
             if value not in known:
-                raise ValueError(f"unknown {name} {value!r}; known: {sorted(known)}")
+                raise ValueError(f"unknown {name} {value!r}; known: {[k for k in known if k is not None]}")
         if not 0 < self.cfl <= 1:
             raise ValueError(f"cfl must lie in (0, 1], got {self.cfl}")
         if self.tolerance <= 0 or self.max_horizon <= 0:
             raise ValueError("tolerance and max_horizon must be positive")
-        if self.compile not in (True, False, "auto"):
-            raise ValueError(f"compile must be True, False or 'auto', got {self.compile!r}")
+        if self.compile not in (True, False, "auto", "fused"):
+            raise ValueError(f"compile must be True, False, 'auto' or 'fused', got {self.compile!r}")
 
     @classmethod
-    def preset(cls, accuracy: str, **overrides) -> "SolverSettings":
-        """``low`` (first order, RK1), ``medium`` (ENO2, RK2), ``high`` (WENO3, RK3), ``very_high`` (WENO5, RK3)."""
+    def preset(cls, accuracy: str, **overrides: Any) -> "SolverSettings":
+        """``low`` (first order, RK1), ``medium`` (ENO2, RK2), ``high`` (WENO3, RK3), ``very_high`` (WENO5, RK3);
+        explicit ``upwind``/``integrator`` in ``overrides`` win over the preset."""
         if accuracy not in PRESETS:
             raise ValueError(f"unknown accuracy {accuracy!r}; known: {list(PRESETS)}")
-        return cls(**{**PRESETS[accuracy], **overrides})
+        return cls(accuracy=accuracy, **overrides)
 
-    def replace(self, **changes) -> "SolverSettings":
+    @property
+    def upwind_name(self) -> str:
+        """The upwind scheme in effect: the explicit one, else the preset's."""
+        return self.upwind or PRESETS[self.accuracy or DEFAULT_ACCURACY]["upwind"]
+
+    @property
+    def integrator_name(self) -> str:
+        """The time integrator in effect: the explicit one, else the preset's."""
+        return self.integrator or PRESETS[self.accuracy or DEFAULT_ACCURACY]["integrator"]
+
+    @property
+    def schemes(self) -> Schemes:
+        """The names resolved to the scheme objects, once (imports the torch-side modules on first use)."""
+        cached = self.__dict__.get("_schemes")  # not a field: asdict, replace and == ignore it
+        if cached is None:
+            from .derivatives import SCHEMES
+            from .dissipation import DISSIPATIONS
+            from .time_integration import SHU_OSHER
+
+            resolved = Schemes(SCHEMES[self.upwind_name], SHU_OSHER[self.integrator_name],
+                               DISSIPATIONS[self.dissipation], self.upwind_name, self.integrator_name)
+            object.__setattr__(self, "_schemes", resolved)
+            cached = resolved
+        return cached
+
+    def caveats(self) -> list[str]:
+        """What a result solved with these settings does not guarantee (empty for the defaults)."""
+        notes = []
+        if self.edges == "extrapolate":
+            notes.append("edges=extrapolate: leaving the grid through a non-periodic edge is not counted as "
+                         "failure; the safe set may be optimistic near the edges")
+        if self.formulation == "vi":
+            notes.append("formulation=vi: V may rise with the horizon (see the solution's max_increase)")
+        return notes
+
+    def replace(self, **changes: Any) -> "SolverSettings":
         return replace(self, **changes)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The fields, with the upwind scheme and integrator in effect filled in (a record of the solve)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        out["upwind"], out["integrator"] = self.upwind_name, self.integrator_name
+        return out
+
+
+__all__ = ["SolverSettings", "Schemes", "PRESETS", "DEFAULT_ACCURACY", "UPWIND_NAMES", "INTEGRATOR_NAMES",
+           "DISSIPATION_NAMES"]

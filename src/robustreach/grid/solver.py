@@ -1,19 +1,26 @@
-"""Backward reachable tube of the robust HJI variational inequality on a grid.
+"""Backward reachable tube of the robust HJI problem on a grid.
 
-Time-to-go formulation: ``tau`` runs from 0 with ``V(x, 0) = l(x)``, ``dV/dtau = Hhat(x, p-, p+)`` (the
-Lax-Friedrichs flux of :mod:`.dissipation`), and after every step ``V = min(V, l)``: the discrete form
-of ``min{D_t V + H, l - V} = 0``. ``V(x, tau)`` is the value with ``tau`` seconds to go; the robust safe
-set over the horizon is ``{V > 0}``.
+Time-to-go formulation: ``tau`` runs from 0 with ``V(x, 0) = l(x)`` and, by default (the tube form, as
+hj_reachability's ``backwards_reachable_tube``), ``dV/dtau = min(0, Hhat(x, p-, p+))`` with ``Hhat`` the
+Lax-Friedrichs flux of :mod:`.dissipation`. Every forward-Euler stage then only lowers V, and a TVD-RK
+step is a convex combination of such stages with its start, so ``V(tau + h) <= V(tau)`` at every node,
+exactly in floating point: the safe set ``{V > 0}`` never grows with the horizon, and ``V <= l`` holds
+throughout. In exact arithmetic this is the same value as the variational inequality
+``min{D_tau V - H, l - V} = 0``: V is non-increasing in tau there too, so ``H <= 0`` wherever the PDE is
+active. The older step ``V <- min(V + h Hhat, l)`` (``formulation="vi"``) is kept for comparison; it is not
+monotone numerically (issue 12). ``solution.max_increase`` reports the largest rise of V between two
+steps at any node, whichever form ran.
 
-The uncertain model is evaluated on the grid once; every step is then pure array arithmetic, which
-``torch.compile`` can fuse into a few loops (see ``SolverSettings.compile``).
+Non-periodic grid edges are conservative by default (:mod:`.edges`): leaving the grid counts as failure.
+
+The uncertain model is evaluated on the grid once; every step is then pure array arithmetic, run by the
+fused C kernel, ``torch.compile`` or eager torch (:mod:`.steppers`).
 """
 from __future__ import annotations
 
 import math
 import time
-import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import torch
@@ -22,27 +29,29 @@ from torch import Tensor
 from ..hamiltonian import hamiltonian_value
 from ..uncertainty.model import ModelFields, UncertainModel
 from .derivatives import upwind_gradients
-from .dissipation import cfl_time_step, dissipation_coefficients, lax_friedrichs
+from .dissipation import cfl_time_step, lax_friedrichs
+from .edges import fold_edges
 from .grid import Grid
 from .settings import SolverSettings
-from .time_integration import Euler, euler_step, get_weights, tvd_rk
+from .steppers import make_stepper
+from .time_integration import Euler, euler_step
 
-# ``compile="auto"`` compiles when grid points x steps x RK stages exceeds this. Measured on the 2-core
-# CPU: compiling saves ~7e-8 s per point-stage (eager ~8e-8, compiled ~1e-8) and costs ~3 s with a
-# warm inductor cache (~7-14 s cold), so this is about the warm-cache break-even.
-AUTO_COMPILE_WORK = 4e7
-# Eager mode: below this many grid points op overhead dominates and stacking the stencils wins; above
-# it the copies into the stacks cost more than the ops they save (measured, 2-core CPU).
-STACK_BELOW_POINTS = 10_000
+LATE_SHARE = 0.2  # a fixed-horizon solve reports how much its safe set changed over this last share
 
 
 @dataclass
 class GridSolution:
     """The result of :func:`solve_brt` (tensors on the solve device).
 
-    ``value``: ``V`` at time-to-go ``stop_time`` (the start of the horizon), grid shape. ``values``,
+    ``value``: ``V`` at time-to-go ``stop_time`` (the start of the horizon), grid shape. ``failure``: the
+    ``l`` that was solved, with the edge margin folded in when ``edges == "conservative"``. ``values``,
     ``times``: optional snapshots ``V(., times[k])`` with ascending time-to-go. ``converged`` is None for
-    a fixed horizon. ``wall_time`` is the stepping loop, ``compile_time`` the first (compiling) call.
+    a fixed horizon. ``wall_time`` is the stepping loop, ``compile_time`` the first (compiling) call or
+    the kernel build/load. ``backend``: ``fused``, ``compiled`` or ``eager`` (what ran the last step).
+    ``max_increase``: the largest ``V_new - V_old`` at any node over all steps (<= 0 for the tube form).
+    ``late_from``, ``late_change``: for a fixed horizon, the share of the safe set at time-to-go
+    ``late_from`` (the first step past 80% of the horizon) that changed by the horizon: near 0 means the
+    horizon was long enough for the set to settle. ``caveats``: what the settings do not guarantee.
     """
 
     value: Tensor
@@ -59,6 +68,20 @@ class GridSolution:
     compiled: bool
     values: Tensor | None = None
     times: Tensor | None = None
+    backend: str = "eager"
+    edges: str = "conservative"
+    formulation: str = "tube"
+    max_increase: float = 0.0
+    late_from: float | None = None
+    late_change: float | None = None
+    caveats: list[str] = field(default_factory=list)
+
+    def diagnostics(self) -> dict:
+        """A JSON-ready record of how the solve ran and what it guarantees (for a checkpoint's config)."""
+        return {"edges": self.edges, "formulation": self.formulation, "backend": self.backend,
+                "steps": self.steps, "stop_time": self.stop_time, "converged": self.converged,
+                "final_change": self.final_change, "max_increase": self.max_increase,
+                "late_from": self.late_from, "late_change": self.late_change, "caveats": list(self.caveats)}
 
 
 def _grid_layout(fields: ModelFields) -> ModelFields:
@@ -75,19 +98,19 @@ def _grid_layout(fields: ModelFields) -> ModelFields:
 
 def make_euler(grid: Grid, fields: ModelFields, alpha: Tensor, u_lo: Tensor, u_hi: Tensor,
                settings: SolverSettings, stack: bool = False) -> Euler:
-    """The forward-Euler step ``(W, dt) -> W + dt Hhat(W)`` with the grid, fields and alpha bound in.
-
-    ``stack``: evaluate the upwind scheme once on the stacked stencils (see ``upwind_gradients``).
-    """
+    """The forward-Euler step ``(W, dt) -> W + dt Hhat(W)`` (tube form: ``min(0, Hhat)``) with the grid,
+    fields and alpha bound in. ``stack``: evaluate the upwind scheme once on the stacked stencils."""
     n, shape = grid.ndim, grid.shape
     spacing, periodic = grid.spacing, grid.periodic
+    scheme, boundary, tube = settings.schemes.upwind, settings.boundary, settings.formulation == "tube"
     f = _grid_layout(fields)
 
     def rate(v: Tensor) -> Tensor:
-        p_minus, p_plus = upwind_gradients(v, spacing, periodic, settings.upwind, settings.boundary, stack=stack)
+        p_minus, p_plus = upwind_gradients(v, spacing, periodic, scheme, boundary, stack=stack)
         p_avg = 0.5 * (p_minus + p_plus)
         h = hamiltonian_value(p_avg.reshape(n, -1).T, f.f1, f.f2, f.D1, f.D2, u_lo, u_hi).reshape(shape)
-        return lax_friedrichs(h, p_minus, p_plus, alpha)
+        flux = lax_friedrichs(h, p_minus, p_plus, alpha)
+        return flux.clamp(max=0.0) if tube else flux
 
     return euler_step(rate)
 
@@ -135,6 +158,7 @@ def solve_brt(model: UncertainModel, failure: Callable[[Tensor], Tensor], grid: 
         raise ValueError(f"horizon must be positive (or None for convergence), got {horizon}")
     device = _resolve_device(device)
     dtype = getattr(torch, settings.dtype)
+    schemes = settings.schemes
 
     with torch.no_grad():
         points = grid.points(device, dtype)
@@ -142,88 +166,55 @@ def solve_brt(model: UncertainModel, failure: Callable[[Tensor], Tensor], grid: 
         l_values = failure(points).to(device=device, dtype=dtype).reshape(grid.shape)
         if not torch.isfinite(l_values).all():
             raise ValueError("the failure function is not finite on the whole grid")
+        if settings.edges == "conservative":
+            l_values = fold_edges(l_values, points, grid)
         u_lo, u_hi = model.controls.tensors(device, dtype)
         magnitude = fields.magnitude(model.controls)
-        alpha = dissipation_coefficients(magnitude, grid.shape, grid.periodic, settings.dissipation)
+        alpha = schemes.dissipation(magnitude, grid.shape, grid.periodic)
         dt_max = cfl_time_step(alpha, grid.spacing, settings.cfl)
         marks = _schedule(horizon, save_times)
         end = horizon if horizon is not None else settings.max_horizon
+        del points, magnitude
 
         def build(stack: bool) -> Euler:
             return make_euler(grid, fields, alpha, u_lo, u_hi, settings, stack=stack)
 
-        stepper = _Stepper(build, get_weights(settings.integrator), l_values, settings.compile,
-                           grid.num_points, None if horizon is None else math.ceil(horizon / dt_max),
-                           track_change=horizon is None)
-        result = _march(stepper, l_values.clone(), dt_max, end, marks, horizon is None, settings.tolerance,
-                        device, progress)
-    v, steps, tau, converged, change, wall, saved = result
+        def make_fused():
+            from .fused import FusedStep
+            return FusedStep(grid.shape, grid.spacing, grid.periodic, fields.f1, fields.f2, fields.D1, fields.D2,
+                             alpha, u_lo, u_hi, l_values, schemes.upwind_name, settings.boundary, schemes.weights,
+                             tube=settings.formulation == "tube", threads=torch.get_num_threads())
+
+        known = None if horizon is None else math.ceil(horizon / dt_max) + len(marks)
+        stepper = make_stepper(settings, grid, device, build, make_fused, l_values, known)
+        try:
+            result = _march(stepper, l_values.clone(), dt_max, end, marks, horizon is None, settings.tolerance,
+                            device, progress)
+        finally:
+            getattr(stepper, "close", lambda: None)()
+    v, steps, tau, converged, change, wall, saved, late = result
     times = values = None
     if saved:
         times = torch.tensor([t for t, _ in saved], dtype=torch.float64, device=device)
         values = torch.stack([s for _, s in saved])
+    late_from = late_change = None
+    if late is not None:
+        late_from, before = late
+        after = v > 0
+        late_change = float((before != after).sum()) / max(int(before.sum()), 1)
     return GridSolution(value=v, failure=l_values, fields=fields, steps=steps, stop_time=tau, horizon=horizon,
                         converged=converged, final_change=change, dt=dt_max, wall_time=wall - stepper.compile_time,
-                        compile_time=stepper.compile_time, compiled=stepper.compiled, values=values, times=times)
+                        compile_time=stepper.compile_time, compiled=stepper.backend != "eager", values=values,
+                        times=times, backend=stepper.backend, edges=settings.edges,
+                        formulation=settings.formulation, max_increase=stepper.max_increase(), late_from=late_from,
+                        late_change=late_change, caveats=settings.caveats())
 
 
-class _Stepper:
-    """One time step ``V -> min(RK(V), l)`` (and ``max |change|`` when tracked), eager or compiled.
-
-    Only the forward-Euler step is compiled: every Runge-Kutta stage is one, combined with the step's
-    start by a single ``lerp`` in eager mode, so tracing and compiling costs a third of a whole RK3 step.
-    ``compile=True``: compile before the first step; ``False``: never. ``"auto"`` with a known step
-    count: compile up front when the whole solve is worth more than ``AUTO_COMPILE_WORK``; with an
-    unknown count (convergence runs): compile once the eager work done reaches that amount, so at
-    worst about twice the better choice's time is spent (the ski-rental rule).
-    """
-
-    def __init__(self, build: Callable[[bool], Euler], weights: tuple[float, ...], failure: Tensor,
-                 mode: bool | str, num_points: int, known_steps: int | None, track_change: bool) -> None:
-        self.build, self.auto, self.failure, self.track = build, mode == "auto", failure, track_change
-        self.euler = build(num_points < STACK_BELOW_POINTS)
-        self.weights = weights
-        self.compiled, self.compile_time = False, 0.0
-        work_per_step = num_points * len(weights)
-        if mode is True:
-            self.compile_at = 0.0
-        elif mode is False:
-            self.compile_at = math.inf
-        elif known_steps is not None:
-            self.compile_at = 0.0 if known_steps * work_per_step >= AUTO_COMPILE_WORK else math.inf
-        else:
-            self.compile_at = math.ceil(AUTO_COMPILE_WORK / work_per_step)
-
-    def __call__(self, v: Tensor, dt: Tensor, steps_done: int) -> tuple[Tensor, Tensor | None]:
-        if steps_done >= self.compile_at and not self.compiled:
-            self.compile_at = math.inf
-            self._compile(v, dt)
-        new = torch.minimum(tvd_rk(self.euler, v, dt, self.weights), self.failure)
-        return new, ((new - v).abs().amax() if self.track else None)
-
-    def _compile(self, v: Tensor, dt: Tensor) -> None:
-        """Compile the unstacked Euler step (fuses best) and time its first, compiling call.
-
-        In auto mode a failure to compile (no C++ compiler, no triton) keeps the eager step.
-        """
-        start = time.perf_counter()  # torch.compile's first use imports inductor (~1 s): count it too
-        compiled = torch.compile(self.build(False), fullgraph=True, dynamic=False)
-        try:
-            compiled(v, dt)
-        except Exception as err:  # noqa: BLE001  (inductor raises many types)
-            if not self.auto:
-                raise
-            warnings.warn(f"torch.compile failed ({type(err).__name__}: {err}); solving in eager mode")
-            return
-        if v.is_cuda:
-            torch.cuda.synchronize(v.device)
-        self.compile_time = time.perf_counter() - start
-        self.euler, self.compiled = compiled, True
-
-
-def _march(step: _Stepper, v: Tensor, dt_max: float, end: float, marks: list[float], until_converged: bool,
+def _march(step: Callable, v: Tensor, dt_max: float, end: float, marks: list[float], until_converged: bool,
            tolerance: float, device: torch.device, progress: bool):
-    """Step from tau = 0 to ``end`` landing exactly on every mark; stop early on convergence if asked."""
+    """Step from tau = 0 to ``end`` landing exactly on every mark; stop early on convergence if asked.
+
+    A fixed horizon also keeps the safe set at the first step past ``(1 - LATE_SHARE) end`` (``late``)."""
     from tqdm.auto import tqdm
 
     saved: list[tuple[float, Tensor]] = []
@@ -233,22 +224,26 @@ def _march(step: _Stepper, v: Tensor, dt_max: float, end: float, marks: list[flo
     # Segments between marks use equal steps no longer than dt_max, so marks are hit without a sliver step.
     bounds = [m for m in marks if m < end] + [end]
     check_every = 1 if device.type == "cpu" else 10  # a convergence check syncs a GPU
+    late_at = math.inf if until_converged else (1 - LATE_SHARE) * end
+    late = None
     tau, steps, converged, change = 0.0, 0, (False if until_converged else None), None
     bar = tqdm(total=round(end, 6), unit="s", desc="HJ solve", disable=not progress, leave=False,
                bar_format="{desc}: {n:.3f}/{total:.3f} s simulated [{elapsed}<{remaining}]{postfix}")
     start = time.perf_counter()
     done = False
+    h = dt_max
     for bound in bounds:
         count = max(1, math.ceil((bound - tau) / dt_max - 1e-9))
         h = (bound - tau) / count
-        dt = torch.tensor(h, dtype=v.dtype, device=device)
         for k in range(count):
-            v, delta = step(v, dt, steps)
+            v = step(v, h, steps)
             steps += 1
             tau = bound if k == count - 1 else tau + h
             bar.update(h)
+            if late is None and tau >= late_at - 1e-12:
+                late = (tau, v > 0)
             if until_converged and steps % check_every == 0:
-                change = float(delta) / h
+                change = float(step.last_change) / h
                 if steps % 50 == 0:
                     bar.set_postfix(change=f"{change:.2e}")
                 if change < tolerance:
@@ -264,5 +259,5 @@ def _march(step: _Stepper, v: Tensor, dt_max: float, end: float, marks: list[flo
     wall = time.perf_counter() - start
     bar.close()
     if until_converged and change is None:
-        change = float(delta) / h
-    return v, steps, tau, converged, change, wall, saved
+        change = float(step.last_change) / h
+    return v, steps, tau, converged, change, wall, saved, late

@@ -1,0 +1,239 @@
+"""C source of the fused CPU step (see :mod:`.fused`): one Runge-Kutta stage in two passes over the grid.
+
+Pass 1 (``rr_derivs``) writes the left and right upwind derivatives of every axis; pass 2 (``rr_update``)
+turns them into the Lax-Friedrichs Hamiltonian, the forward-Euler step, the stage's convex combination
+and, on the last stage, ``min(V, l)`` and the step's largest rise and change of V. The formulas are those
+of :mod:`.derivatives`, :mod:`.dissipation`, :func:`robustreach.hamiltonian.hamiltonian_value` and
+:mod:`.time_integration`, in the same order of operations (float32 or float64; differences are scaled by
+``1 / dx`` instead of divided), so the two paths agree to rounding; ``tests/test_grid.py`` checks every
+scheme, integrator, dissipation and boundary against torch.
+
+Work is split by the coordinate along axis 0, so threads can share one stage (``c0_begin, c0_end``).
+``REAL`` and ``SFX`` are substituted to build a float and a double version of each function.
+"""
+
+HEADER = r"""
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#define MAXD 16
+#define TB 256
+/* I: ndim, m, scheme, constant_bc, tube, local_alpha, shape[n], periodic[n], f1_nz[n], d1_nz[n],
+      f2_nz[n*m], d2_nz[n*m].  D: b, h, inv_dx[n], u_lo[m], u_hi[m], alpha[n].
+   P: w, v0, out, pm, pp, f1, f2, D1, D2, alpha_local, l (l non-NULL on the last stage only). */
+typedef struct { int64_t n, m, scheme, cbc, tube, local, N; int64_t shape[MAXD], stride[MAXD], per[MAXD];
+                 const int64_t *f1nz, *d1nz, *f2nz, *d2nz; } layout_t;
+
+static void read_layout(const int64_t* I, layout_t* L) {
+    L->n = I[0]; L->m = I[1]; L->scheme = I[2]; L->cbc = I[3]; L->tube = I[4]; L->local = I[5];
+    const int64_t* p = I + 6;
+    for (int64_t i = 0; i < L->n; i++) L->shape[i] = p[i];
+    p += L->n;
+    for (int64_t i = 0; i < L->n; i++) L->per[i] = p[i];
+    p += L->n;
+    L->f1nz = p; p += L->n;
+    L->d1nz = p; p += L->n;
+    L->f2nz = p; p += L->n * L->m;
+    L->d2nz = p;
+    L->N = 1;
+    for (int64_t i = L->n - 1; i >= 0; i--) { L->stride[i] = L->N; L->N *= L->shape[i]; }
+}
+
+/* Ghost half-widths and the difference offsets of each scheme's left stencil (derivatives.SCHEMES). */
+static const int GHOST[5] = {1, 2, 3, 2, 3};   /* first_order, eno2, eno3, weno3, weno5 */
+
+/* Half-node j (difference phi[j+1] - phi[j]) of an axis of N nodes -> the nodes it differences and its
+   factor: periodic wraps; otherwise linear extrapolation repeats the edge difference, constant gives 0. */
+static void map_diff(int64_t j, int64_t N, int64_t periodic, int64_t cbc, int64_t* a, int64_t* b, int* keep) {
+    *keep = 1;
+    if (periodic) { *a = ((j % N) + N) % N; *b = (*a + 1) % N; return; }
+    if (j < 0) { j = 0; *keep = !cbc; }
+    else if (j > N - 2) { j = N - 2; *keep = !cbc; }
+    *a = j; *b = j + 1;
+}
+"""
+
+BODY = r"""
+static inline REAL smaller_SFX(REAL a, REAL b) { return ABSR(a) <= ABSR(b) ? a : b; }
+
+static inline REAL eno2_SFX(REAL v1, REAL v2, REAL v3) {
+    return v2 + (REAL)0.5 * smaller_SFX(v2 - v1, v3 - v2);
+}
+static inline REAL eno3_SFX(REAL v1, REAL v2, REAL v3, REAL v4, REAL v5) {
+    REAL a = v3 - v2, b = v4 - v3;
+    int left = ABSR(a) <= ABSR(b);
+    REAL second = (REAL)0.5 * (left ? a : b);
+    REAL mid = b - a;
+    REAL third = (left ? 2 * smaller_SFX(a - (v2 - v1), mid) : -smaller_SFX(mid, (v5 - v4) - b)) / (REAL)6.0;
+    return v3 + second + third;
+}
+static inline REAL weno3_SFX(REAL v1, REAL v2, REAL v3) {
+    const REAL eps = (REAL)1e-6;
+    REAL q1 = (v2 - v1) * (v2 - v1) + eps, q2 = (v3 - v2) * (v3 - v2) + eps;
+    REAL a1 = (REAL)(1.0 / 3.0) / (q1 * q1), a2 = (REAL)(2.0 / 3.0) / (q2 * q2);
+    return (a1 * ((REAL)1.5 * v2 - (REAL)0.5 * v1) + a2 * ((REAL)0.5 * (v2 + v3))) / (a1 + a2);
+}
+static inline REAL weno5_SFX(REAL v1, REAL v2, REAL v3, REAL v4, REAL v5) {
+    const REAL eps = (REAL)1e-6, c = (REAL)(13.0 / 12.0), q = (REAL)0.25;
+    REAL t1 = v1 - 2 * v2 + v3, u1 = v1 - 4 * v2 + 3 * v3;
+    REAL t2 = v2 - 2 * v3 + v4, u2 = v2 - v4;
+    REAL t3 = v3 - 2 * v4 + v5, u3 = 3 * v3 - 4 * v4 + v5;
+    REAL s1 = c * (t1 * t1) + q * (u1 * u1) + eps, s2 = c * (t2 * t2) + q * (u2 * u2) + eps;
+    REAL s3 = c * (t3 * t3) + q * (u3 * u3) + eps;
+    REAL a1 = (REAL)0.1 / (s1 * s1), a2 = (REAL)0.6 / (s2 * s2), a3 = (REAL)0.3 / (s3 * s3);
+    REAL p1 = 2 * v1 - 7 * v2 + 11 * v3, p2 = -v2 + 5 * v3 + 2 * v4, p3 = 2 * v3 + 5 * v4 - v5;
+    return (a1 * p1 + a2 * p2 + a3 * p3) / (6 * (a1 + a2 + a3));
+}
+
+/* Left and right derivatives at len points from the 2g difference streams d[k][t] (d at half-node
+   i - g + k for point i): left uses k = o + g, right the mirror k = g - o - 1 (derivatives._stencils). */
+static void combine_SFX(int64_t scheme, const REAL* const* d, int64_t len, REAL* restrict left, REAL* restrict right) {
+    const REAL *restrict d0 = d[0], *restrict d1 = d[1], *restrict d2 = d[2], *restrict d3 = d[3];
+    const REAL *restrict d4 = d[4], *restrict d5 = d[5];
+    switch (scheme) {
+    case 0: for (int64_t t = 0; t < len; t++) { left[t] = d0[t]; right[t] = d1[t]; } break;
+    case 1: for (int64_t t = 0; t < len; t++) {
+                left[t] = eno2_SFX(d0[t], d1[t], d2[t]); right[t] = eno2_SFX(d3[t], d2[t], d1[t]); } break;
+    case 2: for (int64_t t = 0; t < len; t++) {
+                left[t] = eno3_SFX(d0[t], d1[t], d2[t], d3[t], d4[t]);
+                right[t] = eno3_SFX(d5[t], d4[t], d3[t], d2[t], d1[t]); } break;
+    case 3: for (int64_t t = 0; t < len; t++) {
+                left[t] = weno3_SFX(d0[t], d1[t], d2[t]); right[t] = weno3_SFX(d3[t], d2[t], d1[t]); } break;
+    default: for (int64_t t = 0; t < len; t++) {
+                left[t] = weno5_SFX(d0[t], d1[t], d2[t], d3[t], d4[t]);
+                right[t] = weno5_SFX(d5[t], d4[t], d3[t], d2[t], d1[t]); } break;
+    }
+}
+
+/* A block of len contiguous points at coordinate c of axis i (not the last axis): the neighbours along
+   the axis are whole rows s apart, so every stream is a contiguous row. */
+static void block_SFX(const layout_t* L, int64_t i, int64_t c, int64_t base, int64_t len, const REAL* w,
+                      double inv_dx, REAL* buf, REAL* pm, REAL* pp) {
+    int64_t g = GHOST[L->scheme], N = L->shape[i], s = L->stride[i];
+    const REAL* d[6] = {0, 0, 0, 0, 0, 0};
+    for (int64_t k = 0; k < 2 * g; k++) {
+        int64_t a, b; int keep;
+        map_diff(c - g + k, N, L->per[i], L->cbc, &a, &b, &keep);
+        REAL* out = buf + k * len;
+        const REAL *ra = w + base + (a - c) * s, *rb = w + base + (b - c) * s;
+        REAL f = keep ? (REAL)inv_dx : (REAL)0;
+        for (int64_t t = 0; t < len; t++) out[t] = (rb[t] - ra[t]) * f;
+        d[k] = out;
+    }
+    combine_SFX(L->scheme, d, len, pm + base, pp + base);
+}
+
+/* One row along the last axis: its padded differences, then the streams are shifted views of them. */
+static void row_SFX(const layout_t* L, int64_t base, const REAL* w, double inv_dx, REAL* dl, REAL* pm, REAL* pp) {
+    int64_t i = L->n - 1, g = GHOST[L->scheme], N = L->shape[i];
+    const REAL* row = w + base;
+    for (int64_t q = 0; q < N - 1 + 2 * g; q++) {
+        int64_t j = q - g;
+        if (j >= 0 && j <= N - 2) continue;
+        int64_t a, b; int keep;
+        map_diff(j, N, L->per[i], L->cbc, &a, &b, &keep);
+        dl[q] = keep ? (row[b] - row[a]) * (REAL)inv_dx : (REAL)0;
+    }
+    REAL f = (REAL)inv_dx;
+    for (int64_t j = 0; j <= N - 2; j++) dl[j + g] = (row[j + 1] - row[j]) * f;
+    const REAL* d[6] = {0, 0, 0, 0, 0, 0};
+    for (int64_t k = 0; k < 2 * g; k++) d[k] = dl + k;
+    combine_SFX(L->scheme, d, N, pm + base, pp + base);
+}
+
+int rr_derivs_SFX(const int64_t* I, const double* D, void* const* P, int64_t c0_begin, int64_t c0_end) {
+    layout_t L; read_layout(I, &L);
+    const REAL* w = (const REAL*)P[0];
+    REAL *pm = (REAL*)P[3], *pp = (REAL*)P[4];
+    const double* inv_dx = D + 2;
+    int64_t n = L.n, s0 = L.stride[0], last = n - 1, Nl = L.shape[last];
+    int64_t maxblock = n > 1 ? s0 : 1;
+    REAL* buf = (REAL*)malloc(sizeof(REAL) * (6 * maxblock + Nl + 8));
+    if (!buf) return 1;
+    for (int64_t i = 0; i < n; i++) {
+        REAL *pmi = pm + i * L.N, *ppi = pp + i * L.N;
+        if (i == last) {
+            int64_t r0 = n > 1 ? c0_begin * (s0 / Nl) : 0, r1 = n > 1 ? c0_end * (s0 / Nl) : 1;
+            for (int64_t r = r0; r < r1; r++) row_SFX(&L, r * Nl, w, inv_dx[i], buf, pmi, ppi);
+        } else {
+            int64_t s = L.stride[i], Ni = L.shape[i];
+            for (int64_t c0 = c0_begin; c0 < c0_end; c0++)
+                for (int64_t q = 0; q < s0 / s; q++) {  /* blocks of s points inside the axis-0 slab */
+                    int64_t base = c0 * s0 + q * s, c = i == 0 ? c0 : q % Ni;
+                    block_SFX(&L, i, c, base, s, w, inv_dx[i], buf, pmi, ppi);
+                }
+        }
+    }
+    free(buf);
+    return 0;
+}
+
+int rr_update_SFX(const int64_t* I, const double* D, void* const* P, int64_t c0_begin, int64_t c0_end, double* diag) {
+    layout_t L; read_layout(I, &L);
+    int64_t n = L.n, m = L.m, N = L.N;
+    const REAL *w = (const REAL*)P[0], *v0 = (const REAL*)P[1];
+    REAL* restrict out = (REAL*)P[2];
+    const REAL *pm = (const REAL*)P[3], *pp = (const REAL*)P[4], *f1 = (const REAL*)P[5], *f2 = (const REAL*)P[6];
+    const REAL *D1 = (const REAL*)P[7], *D2 = (const REAL*)P[8], *al = (const REAL*)P[9], *lv = (const REAL*)P[10];
+    const REAL b = (REAL)D[0], h = (REAL)D[1], half = (REAL)0.5;
+    const double *ulo = D + 2 + n, *uhi = D + 2 + n + m, *ag = D + 2 + n + 2 * m;
+    int64_t s0 = n > 1 ? L.stride[0] : N;
+    int64_t begin = n > 1 ? c0_begin * s0 : 0, end = n > 1 ? c0_end * s0 : N;
+    double rise = -INFINITY, change = 0.0;
+    REAL pa[MAXD][TB], S1[TB], S2[TB], S3[TB], A[TB], S[TB], lf[TB];
+    for (int64_t t0 = begin; t0 < end; t0 += TB) {
+        int64_t len = end - t0 < TB ? end - t0 : TB;
+        for (int64_t i = 0; i < n; i++)
+            for (int64_t t = 0; t < len; t++) pa[i][t] = half * (pm[i * N + t0 + t] + pp[i * N + t0 + t]);
+        for (int64_t t = 0; t < len; t++) { S1[t] = 0; S2[t] = 0; S3[t] = 0; lf[t] = 0; }
+        for (int64_t i = 0; i < n; i++) {
+            if (L.f1nz[i]) { const REAL* f = f1 + i * N + t0; for (int64_t t = 0; t < len; t++) S1[t] += pa[i][t] * f[t]; }
+            if (L.d1nz[i]) { const REAL* f = D1 + i * N + t0; for (int64_t t = 0; t < len; t++) S2[t] += ABSR(pa[i][t]) * f[t]; }
+        }
+        for (int64_t j = 0; j < m; j++) {
+            for (int64_t t = 0; t < len; t++) { A[t] = 0; S[t] = 0; }
+            for (int64_t i = 0; i < n; i++) {
+                if (L.f2nz[i * m + j]) { const REAL* f = f2 + (i * m + j) * N + t0; for (int64_t t = 0; t < len; t++) A[t] += pa[i][t] * f[t]; }
+                if (L.d2nz[i * m + j]) { const REAL* f = D2 + (i * m + j) * N + t0; for (int64_t t = 0; t < len; t++) S[t] += ABSR(pa[i][t]) * f[t]; }
+            }
+            const REAL lo = (REAL)ulo[j], hi = (REAL)uhi[j];
+            for (int64_t t = 0; t < len; t++) {
+                REAL x = hi * (A[t] - S[t]), y = lo * (A[t] + S[t]);
+                REAL best = x > y ? x : y;
+                S3[t] += best > 0 ? best : 0;
+            }
+        }
+        for (int64_t i = 0; i < n; i++) {
+            const REAL *l_ = pm + i * N + t0, *r_ = pp + i * N + t0;
+            if (L.local) { const REAL* a = al + i * N + t0; for (int64_t t = 0; t < len; t++) lf[t] += a[t] * (r_[t] - l_[t]); }
+            else { const REAL a = (REAL)ag[i]; for (int64_t t = 0; t < len; t++) lf[t] += a * (r_[t] - l_[t]); }
+        }
+        const REAL lb = (REAL)1 - b;
+        for (int64_t t = 0; t < len; t++) {
+            REAL hhat = (S1[t] - S2[t] + S3[t]) + half * lf[t];
+            REAL rate = L.tube && hhat > 0 ? (REAL)0 : hhat;
+            REAL e = w[t0 + t] + h * rate, v = v0[t0 + t], o;
+            if (b == (REAL)1) o = e;
+            else if (b < half) o = v + b * (e - v);          /* torch.lerp's two branches */
+            else o = e - (e - v) * lb;
+            if (lv) o = o < lv[t0 + t] ? o : lv[t0 + t];
+            out[t0 + t] = o;
+        }
+        if (lv)
+            for (int64_t t = 0; t < len; t++) {
+                double dv = (double)out[t0 + t] - (double)v0[t0 + t];
+                if (dv > rise) rise = dv;
+                if (fabs(dv) > change) change = fabs(dv);
+            }
+    }
+    if (diag) { diag[0] = rise; diag[1] = change; }
+    return 0;
+}
+"""
+
+
+def source() -> str:
+    """The full C translation unit: the shared header, then the float and the double versions."""
+    body32 = BODY.replace("ABSR(", "fabsf(").replace("REAL", "float").replace("_SFX", "_f32")
+    body64 = BODY.replace("ABSR(", "fabs(").replace("REAL", "double").replace("_SFX", "_f64")
+    return HEADER + body32 + body64

@@ -1,0 +1,183 @@
+"""How one time step runs: the fused C kernel, ``torch.compile`` or eager torch, and the rule that picks.
+
+Every backend computes ``V -> min(RK(V), l)`` with the same formulas and reports the step's largest rise
+and largest change of V. The choice for ``SolverSettings.compile = "auto"`` follows measured costs on the
+2-core development CPU (``scripts/bench_grid.py --crossover`` re-measures them):
+
+- CPU: the fused kernel whenever a C compiler exists. Its solve is about as fast as the inductor-compiled
+  step and it loads in milliseconds once built, where ``torch.compile`` spends 2.5-8 s a process with a
+  warm cache (dynamo traces the step every time) and 15-30 s cold. Building it costs ~1.5 s of CPU once
+  per machine, so before it is cached it is built only when the eager solve would take longer than that
+  (tiny grids and short horizons stay eager); convergence runs, whose length is unknown, build it once
+  the eager steps have cost as much (so at worst twice the better choice is spent: the ski-rental rule).
+- CUDA: ``torch.compile`` (inductor cache in robustreach's cache directory) when the solve has enough
+  stages to repay a warm-cache compile, eager otherwise. Not measured on a GPU in this repository: the
+  threshold is an estimate (about 100 kernel launches of ~8 us a stage eager against ~3 s of compile).
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+import warnings
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from . import fused
+from .grid import Grid
+from .settings import SolverSettings
+from .time_integration import Euler, tvd_rk
+
+# Eager torch on the 2-core CPU, one thread: a stage costs about EAGER_STAGE_S + EAGER_POINT_S * points
+# (WENO5 + RK3, 2-D to 4-D grids; measured with scripts/bench_grid.py --crossover).
+EAGER_STAGE_S = 1.5e-3
+EAGER_POINT_S = 1.5e-7
+FUSED_BUILD_S = 1.5  # building the fused kernel once: ~1.5 s of CPU (cc -O3 on ~300 lines of C)
+# CUDA: compile when the solve has at least this many stages (see the module docstring).
+CUDA_COMPILE_STAGES = 4000
+# Eager mode: below this many grid points op overhead dominates and stacking the stencils wins; above
+# it the copies into the stacks cost more than the ops they save (measured, 2-core CPU).
+STACK_BELOW_POINTS = 10_000
+
+
+def use_persistent_inductor_cache() -> str:
+    """Point inductor's cache at ``<robustreach cache>/inductor`` unless the user chose one (the default
+    lives in /tmp, which a reboot empties: every boot would pay the cold compile again)."""
+    if "TORCHINDUCTOR_CACHE_DIR" not in os.environ:
+        os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(fused.cache_dir() / "inductor")
+    return os.environ["TORCHINDUCTOR_CACHE_DIR"]
+
+
+def eager_estimate(num_points: int, stages: int) -> float:
+    """Seconds an eager solve of ``stages`` RK stages on ``num_points`` nodes is expected to take (CPU)."""
+    return stages * (EAGER_STAGE_S + EAGER_POINT_S * num_points)
+
+
+class TorchStep:
+    """The step in torch: eager, or with only the forward-Euler step compiled (``torch.compile``).
+
+    Every RK stage is one Euler step combined with the step's start by a single ``lerp`` in eager mode,
+    so tracing and compiling costs a third of a whole RK3 step. ``compile_at``: the step index at which to
+    compile (0: before the first, inf: never). A failure to compile in auto mode keeps the eager step.
+    """
+
+    def __init__(self, build: Callable[[bool], Euler], weights: tuple[float, ...], failure: Tensor,
+                 num_points: int, compile_at: float, auto: bool, track_change: bool) -> None:
+        self.build, self.weights, self.failure, self.auto, self.track = build, weights, failure, auto, track_change
+        self.euler = build(num_points < STACK_BELOW_POINTS)
+        self.compile_at, self.compile_time, self.backend = compile_at, 0.0, "eager"
+        self._rise = torch.full((), -math.inf, dtype=failure.dtype, device=failure.device)
+        self.last_change: Tensor | float = math.inf
+        self._dt: tuple[float, Tensor] | None = None
+
+    def __call__(self, v: Tensor, h: float, steps_done: int) -> Tensor:
+        if self._dt is None or self._dt[0] != h:
+            self._dt = (h, torch.tensor(h, dtype=v.dtype, device=v.device))
+        dt = self._dt[1]
+        if steps_done >= self.compile_at and self.backend == "eager":
+            self.compile_at = math.inf
+            self._compile(v, dt)
+        new = torch.minimum(tvd_rk(self.euler, v, dt, self.weights), self.failure)
+        lo, hi = torch.aminmax(new - v)
+        torch.maximum(self._rise, hi, out=self._rise)
+        if self.track:
+            self.last_change = torch.maximum(hi, -lo)
+        return new
+
+    def max_increase(self) -> float:
+        return float(self._rise)
+
+    def _compile(self, v: Tensor, dt: Tensor) -> None:
+        """Compile the unstacked Euler step (fuses best) and time its first, compiling call."""
+        use_persistent_inductor_cache()
+        start = time.perf_counter()  # torch.compile's first use imports inductor (~1 s): count it too
+        compiled = torch.compile(self.build(False), fullgraph=True, dynamic=False)
+        try:
+            compiled(v, dt)
+        except Exception as err:  # noqa: BLE001  (inductor raises many types)
+            if not self.auto:
+                raise
+            warnings.warn(f"torch.compile failed ({type(err).__name__}: {err}); solving in eager mode")
+            return
+        if v.is_cuda:
+            torch.cuda.synchronize(v.device)
+        self.compile_time = time.perf_counter() - start
+        self.euler, self.backend = compiled, "compiled"
+
+
+class FusedStepper:
+    """The fused C step (:mod:`.fused`) behind the solver's step interface; it may start eager and switch
+    to the kernel at step ``build_at`` (auto mode, kernel not yet built)."""
+
+    def __init__(self, make_fused: Callable[[], "fused.FusedStep"], eager: TorchStep, build_at: float,
+                 strict: bool) -> None:
+        self.make_fused, self.eager, self.build_at, self.strict = make_fused, eager, build_at, strict
+        self.kernel: fused.FusedStep | None = None
+        self.compile_time, self._rise, self.last_change = 0.0, -math.inf, math.inf
+        self.backend = "eager"
+        if build_at <= 0:
+            self._switch()
+
+    def _switch(self) -> None:
+        """Build (or load) the kernel; without ``strict`` (auto mode) a failure keeps the eager step."""
+        self.build_at = math.inf
+        start = time.perf_counter()
+        try:
+            self.kernel = self.make_fused()
+        except RuntimeError as err:
+            if self.strict:
+                raise
+            warnings.warn(f"the fused kernel is unavailable ({err}); solving in eager mode")
+            return
+        self.compile_time, self.backend = time.perf_counter() - start, "fused"
+
+    def __call__(self, v: Tensor, h: float, steps_done: int) -> Tensor:
+        if self.kernel is None and steps_done >= self.build_at:
+            self._switch()
+        if self.kernel is None:
+            new = self.eager(v, h, steps_done)
+            self.last_change = self.eager.last_change
+            return new
+        new, rise, change = self.kernel(v.contiguous(), h)
+        self._rise, self.last_change = max(self._rise, rise), change
+        return new
+
+    def max_increase(self) -> float:
+        return max(self._rise, self.eager.max_increase())
+
+    def close(self) -> None:
+        if self.kernel is not None:
+            self.kernel.close()
+
+
+def make_stepper(settings: SolverSettings, grid: Grid, device: torch.device, build_eager: Callable[[bool], Euler],
+                 make_fused: Callable[[], "fused.FusedStep"], failure: Tensor, known_steps: int | None):
+    """The step for ``settings.compile`` on ``device`` (see the module docstring for ``"auto"``)."""
+    mode, weights, num = settings.compile, settings.schemes.weights, grid.num_points
+    stages_per_step = len(weights)
+    track = known_steps is None
+
+    def torch_step(compile_at: float) -> TorchStep:
+        return TorchStep(build_eager, weights, failure, num, compile_at, mode == "auto", track)
+
+    if mode == "fused":
+        if device.type != "cpu":
+            raise ValueError("compile='fused' runs on the CPU only; use compile=True (torch.compile) on CUDA")
+        return FusedStepper(make_fused, torch_step(math.inf), 0.0, strict=True)
+    if mode is True or mode is False:
+        return torch_step(0.0 if mode else math.inf)
+    if device.type != "cpu":  # auto on CUDA
+        stages = math.inf if known_steps is None else known_steps * stages_per_step
+        return torch_step(0.0 if stages >= CUDA_COMPILE_STAGES else math.inf)
+    if fused.library_path() is None:  # no C compiler: inductor cannot build CPU code either
+        return torch_step(math.inf)
+    if fused.is_cached():
+        return FusedStepper(make_fused, torch_step(math.inf), 0.0, strict=False)
+    per_step = eager_estimate(num, stages_per_step)
+    if known_steps is None:  # ski rental: build once the eager steps cost what the build does
+        build_at = math.ceil(FUSED_BUILD_S / per_step)
+    else:
+        build_at = 0.0 if known_steps * per_step >= FUSED_BUILD_S else math.inf
+    return FusedStepper(make_fused, torch_step(math.inf), build_at, strict=False)
