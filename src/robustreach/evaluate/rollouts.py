@@ -36,7 +36,7 @@ def _nominal_fn(nominal: Nominal | None, m: int) -> Callable[[Tensor], Tensor] |
     return lambda x: u.expand(x.shape[0], m)
 
 
-def _act(policy, nominal, x: Tensor, m: int) -> tuple[Tensor, Tensor | None]:
+def _act(policy, nominal, x: Tensor, m: int, t: float = 0.0) -> tuple[Tensor, Tensor | None]:
     from ..filter import SafetyFilter  # the filter imports value machinery; keep this module light
 
     if isinstance(policy, SafetyFilter):
@@ -44,7 +44,8 @@ def _act(policy, nominal, x: Tensor, m: int) -> tuple[Tensor, Tensor | None]:
             return policy.safe_control(x), torch.ones(x.shape[0], dtype=torch.bool)
         u, intervened = policy.filter(x, nominal(x))
         return u, intervened
-    u = torch.as_tensor(policy(x), dtype=torch.float32)
+    # A time-varying policy (e.g. the finite-horizon safety controller) also gets the time since the start.
+    u = torch.as_tensor(policy(x, t) if getattr(policy, "time_varying", False) else policy(x), dtype=torch.float32)
     if u.shape != (x.shape[0], m):
         raise ValueError(f"the policy returned controls of shape {tuple(u.shape)}, expected ({x.shape[0]}, {m})")
     return u, None
@@ -72,7 +73,7 @@ def rollout(plant: ControlAffineSystem, policy: Policy | "SafetyFilter", x0, dt:
     is_filter = isinstance(policy, SafetyFilter)
 
     def advance(xa: Tensor, t: float) -> tuple[Tensor, Tensor, Tensor | None]:
-        ua, iva = _act(policy, nominal_fn, xa, m)
+        ua, iva = _act(policy, nominal_fn, xa, m, t)
         ua = torch.as_tensor(ua, dtype=torch.float32)
         return _advance(plant, xa, ua, dt, t, integrator, dist_fn, generator), ua, iva
 

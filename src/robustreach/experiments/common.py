@@ -33,25 +33,31 @@ class GridSolve:
 
 def solve_on_grid(model: UncertainModel, failure: Callable[[Tensor], Tensor], grid: Grid, system: dict,
                   accuracy: str, horizon: float, check_fraction: float | None = 0.8,
-                  config: dict | None = None) -> GridSolve:
+                  config: dict | None = None, snapshots: int = 0) -> GridSolve:
     """``V`` over ``horizon`` seconds and, with ``check_fraction``, the convergence check.
 
     ``set_change``: the share of nodes whose sign flipped between ``check_fraction * horizon`` and the
     horizon, relative to the final safe set (0: the set had stopped changing). A tolerance on ``max |dV|``
-    does not serve here: outside the safe set ``V`` keeps falling for ever.
+    does not serve here: outside the safe set ``V`` keeps falling for ever. ``snapshots``: also keep that
+    many evenly spaced ``V(., tau)`` in the value (for the time-varying safety controller).
     """
     settings = SolverSettings.preset(accuracy)
-    times = None if check_fraction is None else [check_fraction * horizon, horizon]
-    sol: GridSolution = solve_brt(model, failure, grid, settings, horizon, save_times=times, device="cpu",
+    times = sorted(set(np.linspace(0.0, horizon, snapshots).tolist()) if snapshots > 1 else set())
+    if check_fraction is not None:
+        times = sorted(set(times) | {check_fraction * horizon, horizon})
+    sol: GridSolution = solve_brt(model, failure, grid, settings, horizon, save_times=times or None, device="cpu",
                                   progress=False)
     check = {"horizon_s": horizon, "safe_share": float((sol.value > 0).float().mean()), "steps": sol.steps,
              "wall_time_s": sol.wall_time, "compile_time_s": sol.compile_time, "grid_shape": list(grid.shape)}
-    if times is not None:
-        before, after = sol.values[0] > 0, sol.values[-1] > 0
-        check.update(compared_at_s=times[0], safe_share_before=float(before.float().mean()),
+    if check_fraction is not None:
+        early = int(np.argmin(np.abs(sol.times.cpu().numpy() - check_fraction * horizon)))
+        before, after = sol.values[early] > 0, sol.values[-1] > 0
+        check.update(compared_at_s=check_fraction * horizon, safe_share_before=float(before.float().mean()),
                      set_change=float((before != after).sum()) / max(1, int(after.sum())))
+    keep = snapshots > 1
     value = GridValue(sol.value, grid, sol.fields, system, model.controls, model.domain,
-                      {**(config or {}), "model": model.name, "accuracy": accuracy, "check": check}, horizon=horizon)
+                      {**(config or {}), "model": model.name, "accuracy": accuracy, "check": check}, horizon=horizon,
+                      values=sol.values if keep else None, times=sol.times if keep else None)
     return GridSolve(value, sol.value.cpu().numpy(), check)
 
 

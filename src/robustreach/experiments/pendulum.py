@@ -15,14 +15,14 @@ from ..data import RolloutConfig, collect_rollouts
 from ..ensemble.config import EnsembleConfig
 from ..evaluate.metrics import compare_sets, iou
 from ..evaluate.rollouts import rollout
-from ..filter import SafetyFilter
+from ..filter import SafetyFilter, TimeVaryingSafetyController
 from ..files import save_figure, write_json
 from ..grid import Grid, GridValue
 from ..neural.config import ValueTrainingConfig
 from ..systems import ControlAffineSystem
 from ..uncertainty import BoundsConfig, build_uncertain_model, coverage_report
 from ..uncertainty.model import UncertainModel
-from .common import device_arguments, solve_on_grid
+from .common import device_arguments, solve_on_grid, starts_inside
 
 METHODS = ("ours", "mean", "conformal", "partial")
 LABELS = {"truth": "ground truth", "ours": "ours", "mean": "B1 mean dynamics", "conformal": "B2 conformal",
@@ -47,6 +47,8 @@ class PendulumStudyConfig:
         value: the neural solver's training config.
         ablation_sizes, ablation_seeds: the ablation over M (each size trained with every seed).
         seed: the main run's seed.
+        snapshots: ``V(., tau)`` snapshots kept per grid solve, for the time-varying safety controller of
+            the closed-loop check (0: the stationary ``grad V(x, T)``).
         trainer: how Lightning trains the ensembles and the value network (accelerator, devices,
             strategy; default: one CPU device, the setting of the recorded results).
     """
@@ -68,6 +70,7 @@ class PendulumStudyConfig:
     ablation_seeds: int = 3
     seed: int = 0
     trainer: TrainerConfig | None = None
+    snapshots: int = 71
 
     def quick(self) -> "PendulumStudyConfig":
         """The reduced run (`--quick`): coarser grid, fewer M, one seed, a short neural fit."""
@@ -97,19 +100,21 @@ def grid_value(model: UncertainModel, system: ControlAffineSystem, grid: Grid, c
     """The grid value function (``V(x, 0)`` and the model's fields) for one uncertain model, with the
     convergence check over the last 20% of the horizon in its config."""
     return solve_on_grid(model, system.failure, grid, system.describe(), cfg.accuracy, cfg.horizon, 0.8,
-                         {"bounds": model.name, "horizon": cfg.horizon}).value
+                         {"bounds": model.name, "horizon": cfg.horizon}, snapshots=cfg.snapshots).value
 
 
 def closed_loop_failures(value: GridValue, system: ControlAffineSystem, cfg: PendulumStudyConfig,
                          starts: int = 2000, seed: int = 0) -> dict:
-    """The true plant under the method's own safety controller from ``starts`` states inside its safe set."""
+    """The true plant under the method's own finite-horizon safety controller ``u*(x, t)`` (from
+    ``grad V(x, T - t)``, the controller the BRT's promise is about) from ``starts`` states inside its set."""
     safe = value.value_grid > 0
     if not safe.any():
         return {"starts": 0, "failures": 0, "failure_rate": None}
-    x = system.domain.sample(50 * starts, torch.Generator().manual_seed(seed))
-    x = x[torch.as_tensor(value.value_np(x.numpy())) > 0][:starts]
-    result = rollout(system, SafetyFilter(value), x, dt=0.005, horizon=cfg.horizon, integrator="rk4")
-    return {"starts": int(len(x)), "failures": int(result.failed.sum()), "failure_rate": result.failure_rate}
+    x = starts_inside(value, system.domain.sample(50 * starts, torch.Generator().manual_seed(seed)), starts)
+    controller = TimeVaryingSafetyController(value) if value.times is not None else SafetyFilter(value)
+    result = rollout(system, controller, x, dt=0.005, horizon=cfg.horizon, integrator="rk4")
+    return {"starts": int(len(x)), "failures": int(result.failed.sum()), "failure_rate": result.failure_rate,
+            "controller": "time-varying" if value.times is not None else "stationary"}
 
 
 def set_metrics(value: np.ndarray, truth_safe: np.ndarray) -> dict:

@@ -7,6 +7,7 @@ from ..checkpoints import CheckpointError, check_system
 from ..projection import closest_feasible_control
 from .inputs import FilterInputError, InputChecker
 from .safety_filter import FilterDecision, SafetyFilter
+from .time_varying import TimeVaryingSafetyController
 
 __all__ = ["SafetyFilter", "FilterDecision", "FilterInputError", "CheckpointError", "InputChecker",
-           "closest_feasible_control", "check_system"]
+           "closest_feasible_control", "check_system", "TimeVaryingSafetyController"]
