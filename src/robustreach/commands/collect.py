@@ -21,8 +21,16 @@ def collect(system: SystemConfig, data: RolloutConfig, trajectories: TrajectoryF
 
         dataset = collect_transitions(plant, gym)
     elif trajectories.path:
+        from dataclasses import replace
+
         from ..data import load_trajectories
 
+        # A declared system names its states and controls: by default those are the file's columns.
+        declared = getattr(plant, "declaration", None) is not None
+        if declared and not trajectories.states:
+            trajectories = replace(trajectories, states=list(plant.domain.names))
+        if declared and not trajectories.controls:
+            trajectories = replace(trajectories, controls=list(plant.control_names))
         dataset = load_trajectories(trajectories, plant.domain)
         dataset.meta["system"] = plant.describe()
     else:
