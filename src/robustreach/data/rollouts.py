@@ -1,12 +1,14 @@
 """Data collection in simulation: rollouts under uniformly random controls, as in the paper."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 import torch
 
+from ..errors import ConfigError
 from ..systems.base import ControlAffineSystem
 from .dataset import TransitionDataset
 from .trajectories import finite_difference_transitions
@@ -37,6 +39,33 @@ class RolloutConfig:
     start_box_hi: list[float] | None = None
 
 
+def check_rollout_config(config: RolloutConfig, system: ControlAffineSystem) -> None:
+    """Raise :class:`~robustreach.errors.ConfigError` naming the first bad setting of ``config``."""
+    def bad(key: str, why: str) -> ConfigError:
+        return ConfigError(f"data.{key}: {why}, got {getattr(config, key)!r}")
+
+    for key in ("num_samples", "max_steps"):
+        v = getattr(config, key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise bad(key, "must be a positive integer")
+    if config.labels not in ("exact", "finite_difference"):
+        raise bad("labels", "must be exact or finite_difference")
+    if config.labels == "finite_difference" and config.max_steps < 2:
+        raise bad("max_steps", "must be at least 2 for finite_difference labels (3 samples a rollout)")
+    if not (math.isfinite(config.dt) and config.dt > 0):
+        raise bad("dt", "must be a finite positive number of seconds")
+    if not (math.isfinite(config.state_noise_std) and config.state_noise_std >= 0):
+        raise bad("state_noise_std", "must be a finite number >= 0")
+    for key in ("start_box_lo", "start_box_hi"):
+        v = getattr(config, key)
+        if v is not None and (len(v) != system.state_dim or not all(math.isfinite(float(a)) for a in v)):
+            raise bad(key, f"must list {system.state_dim} finite numbers (one a state)")
+    lo = config.start_box_lo if config.start_box_lo is not None else system.domain.lo
+    hi = config.start_box_hi if config.start_box_hi is not None else system.domain.hi
+    if any(float(a) > float(b) for a, b in zip(lo, hi)):
+        raise ConfigError(f"data.start_box_lo {list(lo)} exceeds data.start_box_hi {list(hi)} in some state")
+
+
 def collect_rollouts(system: ControlAffineSystem, config: RolloutConfig) -> TransitionDataset:
     """Roll the plant out from uniform random states with a fresh uniform random control each step.
 
@@ -44,10 +73,7 @@ def collect_rollouts(system: ControlAffineSystem, config: RolloutConfig) -> Tran
     Rollouts run in parallel batches until at least ``num_samples`` transitions exist; a seeded random
     subset of exactly ``num_samples`` of them is returned.
     """
-    if config.num_samples < 1:
-        raise ValueError(f"num_samples must be positive, got {config.num_samples}")
-    if config.dt <= 0:
-        raise ValueError(f"dt must be positive, got {config.dt}")
+    check_rollout_config(config, system)
     gen = torch.Generator().manual_seed(config.seed)
     lo, hi = system.domain.tensors()
     if config.start_box_lo is not None:
@@ -87,6 +113,9 @@ def _transitions(system: ControlAffineSystem, S: torch.Tensor, U: torch.Tensor, 
         xdot = system.dynamics(x.reshape(-1, x.shape[-1]), u.reshape(-1, u.shape[-1])).reshape(x.shape)
         if config.state_noise_std > 0:
             x = x + config.state_noise_std * torch.randn(x.shape, generator=gen)
+        if not bool(keep.any()):
+            raise ConfigError("no rollout stayed inside the domain for one step; shorten data.dt or move "
+                              "data.start_box_lo/hi inside the domain")
         return TransitionDataset(x[keep].numpy(), u[keep].numpy(), xdot[keep].numpy())
     parts = []
     for b in range(S.shape[0]):
@@ -100,5 +129,6 @@ def _transitions(system: ControlAffineSystem, S: torch.Tensor, U: torch.Tensor, 
         parts.append(finite_difference_transitions(times, traj, U[b, :steps - 1].numpy(),
                                                    periodic=system.domain.periodic, domain=system.domain))
     if not parts:
-        raise RuntimeError("no rollout stayed inside the domain for 3 steps; shorten dt or enlarge the domain")
+        raise ConfigError("no rollout stayed inside the domain for 3 steps; shorten data.dt or move "
+                          "data.start_box_lo/hi inside the domain")
     return TransitionDataset.concatenate(parts)

@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from ..errors import ConfigError
 from ..systems.base import ControlAffineSystem
 from .dataset import TransitionDataset
 from .trajectories import finite_difference_transitions
@@ -58,7 +59,8 @@ def collect_trajectories(system: ControlAffineSystem, cfg: VehicleTrajectoryConf
     one inside the failure set; a run with fewer than 3 such samples is skipped.
     """
     if cfg.trajectories < 1 or cfg.hold_steps < 1 or cfg.dt <= 0 or cfg.duration <= 0:
-        raise ValueError("trajectories, hold_steps, dt and duration must be positive")
+        raise ConfigError("data: trajectories, hold_steps, dt and duration must be positive, got "
+                          f"{cfg.trajectories}, {cfg.hold_steps}, {cfg.dt}, {cfg.duration}")
     if system.state_dim < 4:
         raise ValueError(f"collect_trajectories needs a vehicle state (px, py, theta, omega, ...), "
                          f"{system.name} has {system.state_dim} states")
@@ -89,7 +91,7 @@ def collect_trajectories(system: ControlAffineSystem, cfg: VehicleTrajectoryConf
             parts.append(finite_difference_transitions(times[:keep], S[b, :keep], U[b, :keep - 1],
                                                        periodic=system.domain.periodic, domain=system.domain))
     if not parts:
-        raise RuntimeError("no run stayed inside the arena for 3 samples; shorten dt or start further inside")
+        raise ConfigError("no run stayed inside the arena for 3 samples; shorten dt or start further inside")
     data = TransitionDataset.concatenate(parts)
     data.meta.update({"system": system.describe(), "source": "simulation", "trajectories": len(parts),
                       "collection": asdict(cfg)})

@@ -21,6 +21,7 @@ code, for which the paper's alpha = gamma = 3 were chosen).
 from __future__ import annotations
 
 import inspect
+import math
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -70,6 +71,12 @@ class EnsembleModule(pl.LightningModule):
         super().__init__()
         if state_dim < 1 or control_dim < 1:
             raise ValueError(f"state_dim and control_dim must be positive, got {state_dim}, {control_dim}")
+        if not (math.isfinite(lr) and lr > 0):
+            raise ValueError(f"lr must be a finite positive learning rate, got {lr!r}")
+        if not (math.isfinite(weight_decay) and weight_decay >= 0):
+            raise ValueError(f"weight_decay must be a finite number >= 0, got {weight_decay!r}")
+        if isinstance(num_members, bool) or not isinstance(num_members, int) or num_members < 1:
+            raise ValueError(f"num_members must be a positive integer, got {num_members!r}")
         if std_ddof not in (0, 1):
             raise ValueError(f"std_ddof must be 0 (population) or 1 (sample), got {std_ddof}")
         if std_ddof >= num_members:

@@ -7,10 +7,12 @@ from typing import Any, Sequence
 
 import lightning.pytorch as pl
 from lightning.fabric.plugins.io.checkpoint_io import CheckpointIO
+from lightning.fabric.utilities.exceptions import MisconfigurationException
 
 from ..config import TrainerConfig, quiet_lightning
 from ..data.datamodule import TransitionDataModule
 from ..data.dataset import TransitionDataset
+from ..errors import ConfigError
 from ..trusted_load import CheckpointReadError, check_resumable
 from .checkpointing import SafeCheckpointIO
 from .config import EnsembleConfig, SplitConfig
@@ -89,7 +91,12 @@ def fit_ensemble(data: TransitionDataset | TransitionDataModule | str | Path,
     plugins = list(tkw.pop("plugins", None) or [])
     if not any(isinstance(p, CheckpointIO) for p in plugins):
         plugins.append(SafeCheckpointIO())
-    trainer = pl.Trainer(**tkw, plugins=plugins)
+    try:
+        trainer = pl.Trainer(**tkw, plugins=plugins)
+    except (MisconfigurationException, ValueError, TypeError) as exc:
+        # Lightning's own checks of accelerator, devices, precision, max_epochs...: a config error.
+        msg = " ".join(str(exc).split())[:300]
+        raise ConfigError(f"invalid trainer settings: {msg}") from None
     trainer.fit(model, datamodule=datamodule, ckpt_path=None if ckpt_path is None else str(ckpt_path),
                 weights_only=True)
     return model, trainer
