@@ -19,7 +19,8 @@ def metrics(tmp_path_factory):
                   ensemble=EnsembleConfig(hidden=[64, 64], max_epochs=40),
                   value=replace(base.value, steps=60, batch_points=512, pool_size=5000, table_resolution=31,
                                 validation_interval=30, compile=False),
-                  ablation_sizes=[100, 200], ablation_seeds=1, conformal_samples=500)
+                  ablation_sizes=[100, 200], ablation_seeds=1, conformal_samples=500,
+                  calibration_samples=500)
     result = run_pendulum_study(cfg, out, log=lambda *_: None)
     on_disk = json.loads((out / "metrics.json").read_text())
     on_disk["out"] = str(out)
@@ -46,6 +47,10 @@ def test_reported_set_metrics_recompute_from_the_saved_grid_values(metrics, tmp_
         assert m["recovered"] == pytest.approx((safe & truth).sum() / truth.sum())
         assert m["false_safe"] == pytest.approx((safe & ~truth).sum() / max(1, safe.sum()))
         assert m["contained"] == bool(not (safe & ~truth).any())
+    # The calibrated grid checkpoint keeps its calibration record (level, kappa, n) and its numbers.
+    record = load_value(out / "calibrated_grid.npz").config["calibration"]
+    assert record == on_disk["methods"]["calibrated"]["calibration"]
+    assert record["level"] == 0.99 and record["samples"] == 500 and len(record["kappa"]) == 2
     # B1 (no uncertainty) claims states the truth rejects at this tiny M; ours must not claim more than B1.
     ours = load_value(out / "ours_grid.npz").value_grid > 0
     mean = load_value(out / "mean_grid.npz").value_grid > 0

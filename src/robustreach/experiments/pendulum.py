@@ -21,12 +21,15 @@ from ..grid import Grid, GridValue
 from ..neural.config import ValueTrainingConfig
 from ..systems import ControlAffineSystem
 from ..uncertainty import BoundsConfig, build_uncertain_model, coverage_report
+from ..uncertainty.coverage import coverage_table
 from ..uncertainty.model import UncertainModel
 from .common import device_arguments, solve_on_grid, starts_inside
 
-METHODS = ("ours", "mean", "conformal", "partial")
+METHODS = ("ours", "mean", "conformal", "partial", "calibrated")
 LABELS = {"truth": "ground truth", "ours": "ours", "mean": "B1 mean dynamics", "conformal": "B2 conformal",
-          "partial": "B3 partial game", "ours_neural": "ours (neural)"}
+          "partial": "B3 partial game", "calibrated": "calibrated (split conformal on the spread)",
+          "ours_neural": "ours (neural)"}
+CLOSED_LOOP = ("ours", "mean", "calibrated")  # the ablation's closed-loop rows
 
 
 @dataclass
@@ -43,6 +46,8 @@ class PendulumStudyConfig:
         grid_shape: grid of every grid solve (ground truth included).
         accuracy: grid solver preset (``very_high`` = WENO5 + TVD-RK3).
         conformal_samples, coverage: baseline 2's calibration states and level.
+        calibration_samples, calibration_level: the calibrated bounds' held-out rollout samples (drawn
+            like the training data, another seed) and level ``1 - epsilon``.
         neural: also solve ours with the neural solver.
         value: the neural solver's training config.
         ablation_sizes, ablation_seeds: the ablation over M (each size trained with every seed).
@@ -64,6 +69,8 @@ class PendulumStudyConfig:
     accuracy: str = "very_high"
     conformal_samples: int = 5000
     coverage: float = 0.95
+    calibration_samples: int = 5000
+    calibration_level: float = 0.99
     neural: bool = True
     value: ValueTrainingConfig = field(default_factory=ValueTrainingConfig)
     ablation_sizes: list[int] = field(default_factory=lambda: [100, 200, 300, 500, 1000, 2000])
@@ -89,7 +96,16 @@ def train_ensemble(system: ControlAffineSystem, cfg: PendulumStudyConfig, sample
     return module, data
 
 
-def method_model(system: ControlAffineSystem, kind: str, ensemble, cfg: PendulumStudyConfig, seed: int) -> UncertainModel:
+def method_model(system: ControlAffineSystem, kind: str, ensemble, cfg: PendulumStudyConfig, seed: int,
+                 training=None) -> UncertainModel:
+    """The uncertain model of one method; ``calibrated`` draws its own held-out calibration rollouts."""
+    if kind == "calibrated":
+        from ..uncertainty.calibrated import calibrated_bounds
+
+        calibration = collect_rollouts(system, replace(cfg.collection, num_samples=cfg.calibration_samples,
+                                                       seed=seed + 20_000))
+        return calibrated_bounds(ensemble, system, calibration, cfg.calibration_level, training=training,
+                                 description=f"{cfg.calibration_samples} rollout samples, seed {seed + 20_000}")
     bounds = BoundsConfig(kind=kind, ensemble=None, alpha=cfg.alpha, gamma=cfg.gamma, coverage=cfg.coverage,
                           calibration_samples=cfg.conformal_samples, seed=seed)
     return build_uncertain_model(system, bounds, ensemble)
@@ -100,7 +116,9 @@ def grid_value(model: UncertainModel, system: ControlAffineSystem, grid: Grid, c
     """The grid value function (``V(x, 0)`` and the model's fields) for one uncertain model, with the
     convergence check over the last 20% of the horizon in its config."""
     return solve_on_grid(model, system.failure, grid, system.describe(), cfg.accuracy, cfg.horizon, 0.8,
-                         {"bounds": model.name, "horizon": cfg.horizon}, snapshots=cfg.snapshots).value
+                         {"bounds": model.name, "horizon": cfg.horizon,
+                          **({"calibration": model.info["calibration"]} if "calibration" in model.info else {})},
+                         snapshots=cfg.snapshots).value
 
 
 def closed_loop_failures(value: GridValue, system: ControlAffineSystem, cfg: PendulumStudyConfig,
@@ -144,16 +162,25 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
     metrics: dict = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "methods": {}}
     solved_values: dict[str, GridValue] = {}
     heldout = collect_rollouts(system, replace(cfg.collection, num_samples=5000, seed=cfg.seed + 10_000))
+    # Off the training distribution: long rollouts from near upright (coverage is promised only on the
+    # calibration distribution; this shows what happens off it).
+    off = collect_rollouts(system, replace(cfg.collection, num_samples=5000, seed=cfg.seed + 30_000, max_steps=300,
+                                           start_box_lo=[-0.3, -1.0], start_box_hi=[0.3, 1.0]))
+    models: dict[str, UncertainModel] = {}
     for kind in METHODS:
-        model = method_model(system, kind, ensemble, cfg, cfg.seed)
+        model = models[kind] = method_model(system, kind, ensemble, cfg, cfg.seed, training=data)
         solved = grid_value(model, system, grid, cfg)
         solved.save(out / f"{kind}_grid.npz")
         solved_values[kind] = solved
         values[kind] = solved.value_grid
         metrics["methods"][kind] = set_metrics(values[kind], truth_safe)
         metrics["methods"][kind]["bounds_coverage"] = coverage_report(model, heldout).per_component
+        if "calibration" in model.info:
+            metrics["methods"][kind]["calibration"] = model.info["calibration"]
         metrics["methods"][kind]["closed_loop"] = closed_loop_failures(solved, system, cfg, seed=cfg.seed)
         log(f"{LABELS[kind]:>20}: {json.dumps(metrics['methods'][kind])}")
+    metrics["coverage"] = coverage_table(models, {"rollouts like training (in distribution)": heldout,
+                                                  "long rollouts from near upright (off distribution)": off})
     if cfg.neural:
         from ..neural.fit import fit_value
         model = method_model(system, "ours", ensemble, cfg, cfg.seed)
@@ -175,17 +202,23 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
     rows = []
     for samples in cfg.ablation_sizes:
         for seed in range(cfg.ablation_seeds):
-            ens, _ = (ensemble, None) if (samples == cfg.train_samples and seed == cfg.seed) else \
+            ens, data_m = (ensemble, data) if (samples == cfg.train_samples and seed == cfg.seed) else \
                 train_ensemble(system, cfg, samples, seed)
+            heldout_m = collect_rollouts(system, replace(cfg.collection, num_samples=5000, seed=seed + 10_000))
             row = {"M": samples, "seed": seed}
             for kind in METHODS:
                 if ens is ensemble:
                     row[kind] = {k: metrics["methods"][kind][k] for k in ("recovered", "false_safe", "contained",
                                                                            "safe_share", "closed_loop")}
+                    if kind == "calibrated":
+                        row[kind]["coverage"] = metrics["methods"][kind]["bounds_coverage"]
                     continue
-                solved = grid_value(method_model(system, kind, ens, cfg, seed), system, grid, cfg)
+                model = method_model(system, kind, ens, cfg, seed, training=data_m)
+                solved = grid_value(model, system, grid, cfg)
                 row[kind] = set_metrics(solved.value_grid, truth_safe)
-                if kind in ("ours", "mean"):
+                if kind == "calibrated":
+                    row[kind]["coverage"] = coverage_report(model, heldout_m).per_component
+                if kind in CLOSED_LOOP:
                     row[kind]["closed_loop"] = closed_loop_failures(solved, system, cfg, starts=500, seed=seed)
             rows.append(row)
             log(f"ablation M={samples} seed={seed}: " + ", ".join(
