@@ -7,6 +7,7 @@ import math
 import re
 import shlex
 from pathlib import Path
+from typing import Callable, Union
 
 import numpy as np
 import pytest
@@ -38,25 +39,39 @@ def commands(markdown: str) -> list[list[str]]:
     return out
 
 
-def run_commands(markdown: str, extra: dict[str, list[str]] | None = None) -> list[list[str]]:
-    """Run the commands through the CLI's ``main`` (flags in ``extra[command]`` appended); returns them."""
+Extra = Union[dict, Callable[[list], list], None]
+
+
+def run_commands(markdown: str, extra: Extra = None) -> list[list[str]]:
+    """Run the commands through the CLI's ``main`` with flags appended (``extra[command]``, or
+    ``extra(args)``); returns the commands as run."""
     ran = []
     for args in commands(markdown):
-        args = args + list((extra or {}).get(args[0], []))
+        more = extra(args) if callable(extra) else (extra or {}).get(args[0], [])
+        args = args + list(more)
         assert main(args) == 0
         ran.append(args)
     return ran
 
 
+FILE_HEADER = r"#\s*([\w./-]+\.{suffix})\b"
+
+
 def write_files(markdown: str, folder: Path) -> list[Path]:
-    """YAML blocks whose first line is ``# <file>.yaml...`` are written to that file."""
+    """YAML and Python blocks whose first line is ``# <file>.yaml`` / ``# <file>.py`` are written to that file."""
     written = []
-    for block in blocks(markdown, "yaml"):
-        match = re.match(r"#\s*(\S+\.ya?ml)", block)
-        if match:
-            (folder / match.group(1)).write_text(block)
-            written.append(folder / match.group(1))
+    for language, suffix in (("yaml", r"ya?ml"), ("python", "py")):
+        for block in blocks(markdown, language):
+            match = re.match(FILE_HEADER.format(suffix=suffix), block)
+            if match:
+                (folder / match.group(1)).write_text(block)
+                written.append(folder / match.group(1))
     return written
+
+
+def snippets(markdown: str) -> list[str]:
+    """The Python blocks that are not files: the ones a reader would run."""
+    return [b for b in blocks(markdown, "python") if not re.match(FILE_HEADER.format(suffix="py"), b)]
 
 
 def write_log(path: Path, runs: int, seed: int, samples: int = 60, log_dt: float = 0.02) -> None:
@@ -93,7 +108,7 @@ def test_the_tutorial_runs_as_written(tmp_path, monkeypatch):
     assert [a[0] for a in ran] == ["collect", "collect", "fit-ensemble", "coverage", "solve-grid"]
     assert all("configs/" not in " ".join(a) for a in ran)  # no pendulum configs borrowed
     namespace: dict = {}
-    (python,) = blocks(text, "python")
+    (python,) = snippets(text)
     exec(compile(python, str(TUTORIAL), "exec"), namespace)
     f = namespace["f"]
     assert f.value_function.system["name"] == "cart" and f.value_function.system["params"]["declaration"]
