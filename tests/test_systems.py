@@ -57,3 +57,29 @@ def test_arena_failure_and_registry():
     assert s.failure(x).tolist()[0] > 0 > s.failure(x).tolist()[1]
     with pytest.raises(ValueError, match="unknown system"):
         make_system("segway")
+
+
+def test_registry_builds_every_system_without_arguments_and_refuses_clashes():
+    from robustreach.systems import SYSTEMS, FailureSetSystem, register_system
+
+    for name, cls in SYSTEMS.items():
+        s = make_system(name)
+        assert isinstance(s, cls) and s.describe()["name"] == name and "import" not in s.describe()
+        assert isinstance(s, FailureSetSystem)  # l and grad l from the failure primitives, no twins
+    register_system("inverted_pendulum", InvertedPendulum)  # the same class again: a no-op
+    with pytest.raises(ValueError, match="already registered"):
+        register_system("inverted_pendulum", Dubins3D)
+    with pytest.raises(TypeError, match="ControlAffineSystem subclass"):
+        register_system("thing", dict)
+    assert make_system("inverted_pendulum", max_torque=0.3).controls.hi == (0.3,)
+
+
+def test_failure_set_torch_and_numpy_are_one_function():
+    """The torch failure (float64) and the numpy value come from the same primitive code: equal bit for bit."""
+    import numpy as np
+
+    for s in (InvertedPendulum(), PayloadTurtleBot(), Dubins3D()):
+        x = np.random.default_rng(0).uniform(-4, 4, size=(1000, s.state_dim))
+        l_np, _ = s.failure_np(x)
+        l_t = s.failure(torch.tensor(x, dtype=torch.float64)).numpy()
+        np.testing.assert_array_equal(l_np, l_t)

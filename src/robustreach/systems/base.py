@@ -113,7 +113,8 @@ class StateDomain:
 class ControlAffineSystem(ABC):
     """``xdot = f1(x) + f2(x) u`` with a control box, a state domain and a failure function.
 
-    Subclasses implement :meth:`f1`, :meth:`f2` and :meth:`failure` on batched tensors ``(B, n)``.
+    Subclasses implement :meth:`f1`, :meth:`f2` and :meth:`failure` on batched tensors ``(B, n)``
+    (or derive from :class:`FailureSetSystem` and build the failure from primitives).
     ``failure(x) < 0`` exactly on the failure set (a signed distance is best).
     """
 
@@ -151,10 +152,11 @@ class ControlAffineSystem(ABC):
         """``l(x)`` ``(B,)`` and ``grad l(x)`` ``(B, n)`` for a float64 numpy batch ``(B, n)``, without a graph.
 
         The filter's hot path calls this once a state. This default differentiates :meth:`failure` by
-        autograd in float64 (exact, but torch's per-call overhead); systems override it with a closed form
-        that ``tests/test_neural_numpy.py`` checks against this autograd reference on random states.
-        At kinks the overrides follow autograd's conventions (``d|t|/dt = 0`` at 0, ties of a minimum
-        split the gradient in half).
+        autograd in float64 (exact, but torch's per-call overhead). :class:`FailureSetSystem` overrides it
+        with the closed form of its failure primitives (one formula for torch and numpy), which
+        ``tests/test_neural_numpy.py`` checks against this autograd reference on random states. At kinks
+        the closed form follows autograd's conventions (``d|t|/dt = 0`` at 0, ties of a minimum share
+        the gradient equally).
         """
         with torch.enable_grad():
             xt = torch.as_tensor(np.asarray(x, dtype=np.float64)).clone().requires_grad_(True)
