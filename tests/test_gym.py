@@ -278,3 +278,16 @@ def test_evaluate_refuses_a_declared_system_without_an_env(cartpole_value, tmp_p
         main(["evaluate", f"--checkpoint={cartpole_value}", f"--gym.env={ENV}", "--policy=no_such_module:policy",
               "--episodes=2", "--steps=5", f"--out={tmp_path / 'm.json'}"])
     assert "does not import" in capsys.readouterr().err
+
+
+def test_the_core_never_imports_gymnasium(monkeypatch):
+    import subprocess
+    import sys
+
+    code = ("import sys\nimport robustreach.commands.collect, robustreach.commands.evaluate, robustreach.filter, "
+            "robustreach.systems, robustreach.evaluate.closed_loop, robustreach.gym\n"
+            "from robustreach.gym import GymCollectConfig\nassert 'gymnasium' not in sys.modules, 'imported'\n")
+    subprocess.run([sys.executable, "-c", code], check=True)
+    monkeypatch.setitem(sys.modules, "gymnasium", None)  # as if the gym extra were not installed
+    with pytest.raises(GymError, match=r"pip install 'robustreach\[gym\]'"):
+        make_env(ENV)
