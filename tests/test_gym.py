@@ -264,6 +264,10 @@ def test_evaluate_a_builtin_plant_without_gym(tmp_path):
     m = compare_filtered(plant, f, lambda x: system.failure_np(x)[0], "push", episodes=20, steps=70, seed=0)
     assert m["filtered"]["failures"] == 0 and m["unfiltered"]["failures"] > 0
     assert m["settings"]["value_horizon"] == pytest.approx(0.7)
+    assert (np.asarray(f.value(np.array(m["filtered"]["starts"]))) > 0).all()
+    assert m["filtered"]["starts"] == m["unfiltered"]["starts"]
+    env_starts = compare_filtered(plant, f, lambda x: system.failure_np(x)[0], "random", 4, 5, start="env", seed=3)
+    assert env_starts["filtered"]["starts"] == env_starts["unfiltered"]["starts"]  # seeded resets: the same starts
     out = tmp_path / "pendulum.json"
     main(["evaluate", f"--checkpoint={ckpt}", "--policy=random", "--episodes=3", "--steps=20", f"--out={out}"])
     assert json.loads(out.read_text())["plant"] == "inverted_pendulum (own dynamics)"

@@ -41,10 +41,10 @@ def evaluate_command(gym: GymEnvConfig, checkpoint: str, policy: str, episodes: 
         if dt is not None:
             raise ValueError("--dt applies to built-in plants only; a gym env steps by its own dt")
         env = make_env(gym.env, gym.kwargs)
-        plant = GymPlant(env, EnvState(env, gym.state, system.state_dim), seed)
+        plant = GymPlant(env, EnvState(env, gym.state, system.state_dim))
         where = f"gym {gym.env}"
     else:
-        plant = SystemPlant(system, 0.01 if dt is None else dt, seed)
+        plant = SystemPlant(system, 0.01 if dt is None else dt)
         where = f"{system.name} (own dynamics)"
     metrics = compare_filtered(plant, safety_filter, lambda x: system.failure_np(x)[0], policy, episodes, steps,
                                start, seed)

@@ -1,6 +1,6 @@
 """Closed-loop episodes of a plant under a policy, with and without the safety filter.
 
-A plant is anything with ``dt``, ``can_set_state``, ``reset(x0 | None) -> x`` and
+A plant is anything with ``dt``, ``can_set_state``, ``reset(x0 | None, seed) -> x`` and
 ``step(u) -> (x, terminated, truncated)``: :class:`SystemPlant` steps a built-in system with its own
 dynamics; :class:`robustreach.gym.GymPlant` steps a gymnasium env. The policy sees the state and
 returns an action; each action is held for one plant step (sample and hold), and the filter decides
@@ -27,7 +27,7 @@ class Plant(Protocol):
     dt: float
     can_set_state: bool
 
-    def reset(self, x0: np.ndarray | None = None) -> np.ndarray: ...
+    def reset(self, x0: np.ndarray | None = None, seed: int | None = None) -> np.ndarray: ...
 
     def step(self, u: np.ndarray) -> tuple[np.ndarray, bool, bool]: ...
 
@@ -35,22 +35,24 @@ class Plant(Protocol):
 class SystemPlant:
     """A system with known dynamics as a plant: ``system.step`` (its own simulator) every ``dt``.
 
-    ``reset(None)`` draws a uniform random state of the domain.
+    ``reset(None, seed)`` draws a uniform random state of the domain (seeded: the same start each time).
     """
 
     can_set_state = True
 
-    def __init__(self, system: ControlAffineSystem, dt: float, seed: int = 0) -> None:
+    def __init__(self, system: ControlAffineSystem, dt: float) -> None:
         if not system.known_dynamics:
             raise ConfigError(f"system {system.name!r} is declared (its dynamics are unknown): evaluate it on its "
                               "real plant, e.g. --gym.env=<gymnasium id>")
         if not dt > 0:
             raise ConfigError(f"the plant's step dt must be positive, got {dt}")
         self.system, self.dt = system, float(dt)
-        self._gen = torch.Generator().manual_seed(seed)
+        self._gen = torch.Generator().manual_seed(0)
         self._x: torch.Tensor | None = None
 
-    def reset(self, x0: np.ndarray | None = None) -> np.ndarray:
+    def reset(self, x0: np.ndarray | None = None, seed: int | None = None) -> np.ndarray:
+        if seed is not None:
+            self._gen.manual_seed(seed)  # also seeds the plant's own noise (e.g. the TurtleBot's)
         x = self.system.domain.sample(1, self._gen).double() if x0 is None else torch.as_tensor(x0, dtype=torch.float64)[None]
         self._x = x
         return x[0].numpy().copy()
@@ -111,6 +113,7 @@ def inside_starts(safety_filter: Any, count: int, rng: np.random.Generator, trie
 class Episode:
     """One episode: whether and when it failed, and what the filter did."""
 
+    start: list[float]
     steps: int
     failed: bool
     time_to_failure: float | None
@@ -120,9 +123,10 @@ class Episode:
 
 
 def run_episode(plant: Plant, policy: Policy, failure: Callable[[np.ndarray], np.ndarray], steps: int,
-                x0: np.ndarray | None, safety_filter: Any = None) -> Episode:
-    """Up to ``steps`` plant steps from ``x0`` (``None``: the plant's own reset)."""
-    x = plant.reset(x0)
+                x0: np.ndarray | None, safety_filter: Any = None, seed: int | None = None) -> Episode:
+    """Up to ``steps`` plant steps from ``x0`` (``None``: the plant's own reset, seeded by ``seed``)."""
+    x = plant.reset(x0, seed)
+    start = x.tolist()
     interventions = outside = 0
     values: list[float] = []
     for k in range(steps):
@@ -135,10 +139,10 @@ def run_episode(plant: Plant, policy: Policy, failure: Callable[[np.ndarray], np
             values.append(float(d.value))
         x, terminated, truncated = plant.step(u)
         if terminated or float(failure(x[None])[0]) < 0:
-            return Episode(k + 1, True, (k + 1) * plant.dt, interventions, outside, values)
+            return Episode(start, k + 1, True, (k + 1) * plant.dt, interventions, outside, values)
         if truncated:
-            return Episode(k + 1, False, None, interventions, outside, values)
-    return Episode(steps, False, None, interventions, outside, values)
+            return Episode(start, k + 1, False, None, interventions, outside, values)
+    return Episode(start, steps, False, None, interventions, outside, values)
 
 
 def summarise(episodes: Sequence[Episode], dt: float) -> dict:
@@ -151,7 +155,7 @@ def summarise(episodes: Sequence[Episode], dt: float) -> dict:
             "outside_rate": sum(e.outside for e in episodes) / max(1, steps),
             "mean_time_to_failure": float(np.mean(ttf)) if ttf else None,
             "median_time_to_failure": float(np.median(ttf)) if ttf else None,
-            "times_to_failure": ttf, "dt": dt}
+            "times_to_failure": ttf, "starts": [e.start for e in episodes], "dt": dt}
 
 
 def compare_filtered(plant: Plant, safety_filter: Any, failure: Callable[[np.ndarray], np.ndarray], policy: str,
@@ -171,7 +175,8 @@ def compare_filtered(plant: Plant, safety_filter: Any, failure: Callable[[np.nda
         runs = []
         for i, x0 in enumerate(starts):
             policy_fn = make_policy(policy, safety_filter, np.random.default_rng([seed, i]))
-            runs.append(run_episode(plant, policy_fn, failure, steps, x0, safety_filter if mode == "filtered" else None))
+            runs.append(run_episode(plant, policy_fn, failure, steps, x0, safety_filter if mode == "filtered" else None,
+                                    seed=seed * 100_003 + i))
         out[mode] = summarise(runs, plant.dt)
     horizon = getattr(safety_filter.value_function, "horizon", None)  # the guarantee's length (None: converged)
     out["settings"] = {"policy": policy, "episodes": episodes, "steps": steps, "start": start, "seed": seed,

@@ -135,18 +135,16 @@ class GymPlant:
     in the closed-loop metrics (MuJoCo's control tasks terminate exactly when they fail).
     """
 
-    def __init__(self, env: Any, state: EnvState, seed: int = 0) -> None:
+    def __init__(self, env: Any, state: EnvState) -> None:
         self.env, self.state = env, state
         self.dt = env_dt(env)
         self.can_set_state = state.can_set
         self._dtype = env.action_space.dtype
-        self._seed = seed
         self._obs: Any = None
 
-    def reset(self, x0: np.ndarray | None = None) -> np.ndarray:
-        """Reset the env (seeded on the first call); then, if given, set it to ``x0``."""
-        self._obs, _ = self.env.reset(seed=self._seed)
-        self._seed = None  # later resets continue the env's own random stream
+    def reset(self, x0: np.ndarray | None = None, seed: int | None = None) -> np.ndarray:
+        """Reset the env (with ``seed``: the same reset state each time); then, if given, set it to ``x0``."""
+        self._obs, _ = self.env.reset(seed=seed)
         if x0 is not None:
             self.state.write(x0)
         return self.state.read(self._obs)
