@@ -322,7 +322,7 @@ def fuzz_configs(t: Tally, args: argparse.Namespace, rng: random.Random, tmp: Pa
                          "split.fractions": ["[0.5]", "[1, 1, 0]", "[0, 1, 0]", "[nan, 0.5, 0.5]"],
                          "checkpoints.every_n_epochs": ["-1"],
                          "data": [str(tmp / "log.csv"), "/nonexistent.npz", str(tmp)],
-                         "resume": ["/nonexistent.ckpt", str(tmp / "log.csv"), str(CKPTS / "ensemble.ckpt")]  # the last: no optimiser state,
+                         "resume": ["/nonexistent.ckpt", str(tmp / "log.csv"), str(CKPTS / "ensemble.ckpt")],  # the last: no optimiser state
                          "trainer.accelerator": ["gpu", "nope"], "trainer.devices": ["0", "abc"],
                          "trainer.precision": ["nope"], "logger.kind": ["nope"]},
         "solve-grid": {"grid.shape": ["[1, 1]", "[0, 11]", "[11]", "[-3, 11]", "abc", "[11, 11, 11]"],

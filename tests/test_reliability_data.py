@@ -6,9 +6,11 @@ from __future__ import annotations
 import csv
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import lightning.pytorch as pl
@@ -139,6 +141,35 @@ def test_load_ensemble_refuses_non_finite_or_inconsistent_contents(tmp_path, one
         torch.save(ckpt, tmp_path / f"{name}.ckpt")
         with pytest.raises(CheckpointReadError, match=f"{name}.ckpt: .*{match}"):
             load_ensemble(tmp_path / f"{name}.ckpt")
+
+
+def _tensors(obj):
+    """Every tensor in a nested checkpoint, in a fixed order."""
+    if isinstance(obj, torch.Tensor):
+        yield obj
+    elif isinstance(obj, dict):
+        for v in obj.values():
+            yield from _tensors(v)
+    elif isinstance(obj, (list, tuple)):
+        for v in obj:
+            yield from _tensors(v)
+
+
+def test_a_flipped_bit_inside_a_tensor_is_refused(tmp_path, one_thread):
+    _, tr = fit_ensemble(pendulum_data(), {"num_members": 2, "hidden": (4,)}, quiet(1))
+    good, bad = tmp_path / "good.ckpt", tmp_path / "flipped.ckpt"
+    tr.save_checkpoint(good)
+    with zipfile.ZipFile(good) as archive:  # torch stores tensors uncompressed, one record a storage
+        record = max((i for i in archive.infolist() if "/data/" in i.filename), key=lambda i: i.file_size)
+    blob = bytearray(good.read_bytes())
+    name_len, extra_len = struct.unpack("<HH", blob[record.header_offset + 26: record.header_offset + 30])
+    blob[record.header_offset + 30 + name_len + extra_len + record.file_size // 2] ^= 0x40
+    bad.write_bytes(bytes(blob))
+    # torch.load alone does not notice: a stored tensor silently changes.
+    before, after = (list(_tensors(torch.load(p, weights_only=True))) for p in (good, bad))
+    assert len(before) == len(after) and sum(not torch.equal(a, b) for a, b in zip(before, after)) == 1
+    with pytest.raises(CheckpointReadError, match=r"flipped.ckpt: damaged ensemble checkpoint: record .* fails its CRC-32"):
+        load_ensemble(bad)
 
 
 # ------------------------------------------------------------------ atomic saves
