@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from .errors import UserError
+from .grid.discrete_value import DiscreteGridValue
 from .grid.value import GridValue
 from .neural.value import NeuralValue
 from .value import ValueFunction
@@ -31,6 +32,7 @@ FORMATS: dict[str, type[ValueFunction]] = {
     GridValue.format: GridValue,
     NeuralValue.format: NeuralValue,
     ProductValue.format: ProductValue,
+    DiscreteGridValue.format: DiscreteGridValue,
 }
 
 NPZ_SUFFIXES = (".npz",)

@@ -1,0 +1,292 @@
+"""Discrete-time (sample-and-hold) robust reachability on a grid: the robust Bellman recursion.
+
+The plant holds each control for ``dt`` (an env step). With ``Box(x, u)`` a box that holds every state
+the grid-tabulated uncertain model reaches from ``x`` in ``dt`` with ``u`` held, against any
+uncertainty inside its bounds (:func:`~robustreach.grid.discrete_boxes.hold_boxes`), the solver iterates
+on the grid nodes
+
+    ``V_0 = l``,   ``V_{k+1}(x) = min( l(x), max_{u in candidates} min_{y in Box(x, u)} W_k(y) )``
+
+where ``W_k`` is the multilinear interpolant of ``V_k`` and the inner minimum is taken over the whole
+box, never above ``W_k`` anywhere in it (:func:`~robustreach.grid.discrete_minimum.box_minimum`:
+``separable`` by default, ``multilinear`` exact, ``nodes`` the minimum over the touched cells' nodes). ``V_k(x) > 0`` at a node: some candidate control, held,
+keeps every next state where ``W_{k-1} > 0``, and so on for ``k`` steps. Candidates are a finite set
+of the control box (its vertices, 0 and a per-component grid), so the maximum is a lower bound of the
+maximum over the box. The boxes do not depend on ``V``: they are computed once, then every iteration is
+one gather-and-minimum pass over (node, candidate) pairs, in chunks of bounded memory.
+
+Edges (``edges="conservative"``, default): a hold whose enclosure leaves a non-periodic edge of the grid
+at any moment counts as failure: that candidate's value is ``min(min l, 0) - excess``. ``"clip"`` clamps
+the boxes into the grid instead (optimistic at the edges; flagged in the caveats).
+
+The recursion is monotone (``V_{k+1} <= V_k``) in exact arithmetic; the largest rise that round-off
+produced is recorded as ``max_increase`` and removed (``V_{k+1} = min(V_{k+1}, V_k)``), so the safe set
+never grows with the horizon. It stops at ``steps`` or, with ``steps=None``, when the largest change
+is at most ``tolerance``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Literal, Sequence
+
+import torch
+from torch import Tensor
+
+from ..uncertainty.model import ModelFields, UncertainModel
+from .discrete_boxes import FieldTable, candidate_controls, hold_boxes, hold_matrices
+from .discrete_minimum import MODES, PaddedGrid, block_minimum, cell_span, index_boxes
+from .grid import Grid
+
+EDGES = ("conservative", "clip")
+# Outward widening (cells) of the boxes when stored in float32 index coordinates.
+INDEX_PAD = 1e-5
+
+
+@dataclass(frozen=True)
+class DiscreteSettings:
+    """Settings of :func:`solve_discrete`.
+
+    dt: the hold (seconds). substeps: sub-steps of the box integration over the hold. controls_per_axis:
+    candidate values per control component (``lo .. hi`` evenly, plus 0). interpolation: ``separable``,
+    ``multilinear`` or ``nodes`` (see :mod:`.discrete_minimum`). edges: ``conservative`` or ``clip``. tolerance: the
+    largest change that ends a convergence run. max_steps: cap of a convergence run. dtype: of ``V``
+    during the iteration. memory: bytes one chunk of the iteration may use (boxes are stored beside it:
+    about ``4 (2 n + 3)`` bytes per node and candidate).
+    """
+
+    dt: float
+    substeps: int = 4
+    controls_per_axis: int | tuple[int, ...] = 3
+    interpolation: Literal["separable", "multilinear", "nodes"] = "separable"
+    edges: Literal["conservative", "clip"] = "conservative"
+    tolerance: float = 1e-6
+    max_steps: int = 2000
+    dtype: Literal["float32", "float64"] = "float32"
+    memory: int = 256 * 2 ** 20
+
+    def __post_init__(self) -> None:
+        if not (self.dt > 0 and self.substeps >= 1):
+            raise ValueError(f"need dt > 0 and substeps >= 1, got dt={self.dt}, substeps={self.substeps}")
+        if self.interpolation not in MODES:
+            raise ValueError(f"interpolation must be one of {MODES}, got {self.interpolation!r}")
+        if self.edges not in EDGES:
+            raise ValueError(f"edges must be one of {EDGES}, got {self.edges!r}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be float32 or float64, got {self.dtype!r}")
+
+    def caveats(self) -> list[str]:
+        """Ways this solve is less than the documented guarantee."""
+        if self.edges == "clip":
+            return ["edges=clip: a hold that leaves the grid through a non-periodic edge is clamped into it, not "
+                    "counted as failure; the safe set may be optimistic near the edges"]
+        return []
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class DiscreteSolution:
+    """The result of :func:`solve_discrete` (tensors on the solve device).
+
+    value: ``V_K`` (grid shape) after ``steps`` iterations of ``dt``. changes: ``max |V_{k+1} - V_k|`` per
+    iteration; max_increase: the largest ``V_{k+1} - V_k`` seen (0 or below: monotone). converged: the
+    last change was at most the tolerance. box_time: seconds to compute the held-step boxes; wall_time:
+    seconds of iterating; values, times: optional snapshots ``V_k`` at ``k dt`` (time-to-go).
+    """
+
+    value: Tensor
+    failure: Tensor
+    fields: ModelFields
+    candidates: Tensor
+    settings: DiscreteSettings
+    steps: int
+    converged: bool
+    changes: list[float]
+    max_increase: float
+    edge_value: float
+    box_time: float
+    wall_time: float
+    leaving_share: float
+    span: tuple[int, ...]
+    values: Tensor | None = None
+    times: Tensor | None = None
+    info: dict = field(default_factory=dict)
+
+    @property
+    def dt(self) -> float:
+        return self.settings.dt
+
+    @property
+    def horizon(self) -> float | None:
+        """Seconds solved for; None when the iteration reached a fixed point (the set holds for ever)."""
+        return None if self.converged else self.steps * self.settings.dt
+
+    @property
+    def time_per_step(self) -> float:
+        return self.wall_time / max(self.steps, 1)
+
+
+class HeldPairs:
+    """Every (node, candidate) pair's held-step box, as the block of nodes it spans and its end fractions.
+
+    Built once per solve (the boxes do not depend on ``V``); pairs are grouped by the number of nodes
+    their box spans per axis, so :meth:`candidate_values` is one padding-free gather pass per group.
+    Stored per pair: a flat base index (8 bytes), the end fractions (``8 n``) and the edge cap (4).
+    """
+
+    def __init__(self, grid: Grid, table: FieldTable, candidates: Tensor, settings: DiscreteSettings,
+                 edge_value: float, device: torch.device) -> None:
+        self.grid, self.settings = grid, settings
+        n, C, N = grid.ndim, candidates.shape[0], grid.num_points
+        self.num_candidates = C
+        size = torch.tensor(grid.shape, device=device)
+        per = torch.tensor(grid.periodic, device=device)
+        points = grid.points(device, torch.float64)
+        first = torch.empty(N * C, n, dtype=torch.int64, device=device)
+        span = torch.empty(N * C, n, dtype=torch.int16, device=device)
+        ta = torch.empty(N * C, n, dtype=torch.float32, device=device)
+        tb = torch.empty_like(ta)
+        cap = torch.full((N * C,), float("inf"), dtype=torch.float32, device=device)
+        leaving = 0
+        chunk = 65536
+        for c in range(C):  # pair p = node * C + c
+            u = candidates[c].to(device, torch.float64)
+            rates = table.rate_table(u)
+            M, Ainv = hold_matrices(table, u.abs()[None], settings.dt / settings.substeps)
+            for a in range(0, N, chunk):
+                b = min(N, a + chunk)
+                box = hold_boxes(table, points[a:b], u.expand(b - a, -1), settings.dt, settings.substeps,
+                                 start_rates=rates[a:b], rates=rates, matrices=(M, Ainv))
+                sl, sh = index_boxes(box.lo, box.hi, table.lo, table.h, size, per, pad=INDEX_PAD)
+                f, q, fa, fb = cell_span(sl, sh, size, per)
+                rows = torch.arange(a, b, device=device) * C + c
+                first[rows], span[rows], ta[rows], tb[rows] = f, q.to(torch.int16), fa.float(), fb.float()
+                out = box.excess > 0
+                leaving += int(out.sum())
+                if settings.edges == "conservative":
+                    cap[rows] = torch.where(out, edge_value - box.excess, torch.full_like(box.excess, float("inf"))).float()
+        self.leaving_share = leaving / (N * C)
+        self.span = tuple(int(v) for v in span.amax(0).tolist())
+        self.padded = PaddedGrid(grid.shape, grid.periodic, self.span)
+        key = torch.zeros(N * C, dtype=torch.int64, device=device)
+        for d in range(n):
+            key = key * 4096 + span[:, d].long()
+        key, order = torch.sort(key, stable=True)
+        self.order = order
+        self.base = self.padded.base(first[order])
+        del first
+        self.ta, self.tb, self.cap = ta[order], tb[order], cap[order]
+        spans = span[order]
+        del ta, tb, cap, span
+        groups, counts = torch.unique_consecutive(key, return_counts=True)
+        self.chunks: list[tuple[int, int, tuple[int, ...]]] = []
+        start = 0
+        for cnt in counts.tolist():
+            sp = tuple(int(v) for v in spans[start].tolist())
+            block = 1
+            for v in sp:
+                block *= v
+            per_chunk = max(1, settings.memory // (block * 48))  # index (8), values and temporaries (~40)
+            for c0 in range(start, start + cnt, per_chunk):
+                self.chunks.append((c0, min(start + cnt, c0 + per_chunk), sp))
+            start += cnt
+
+    def candidate_values(self, v_flat: Tensor) -> Tensor:
+        """``min over Box(x, u) of W`` (with the edge rule) for every pair, as ``(N, C)``."""
+        v_pad = self.padded.values(v_flat)
+        out = torch.empty(self.order.shape[0], dtype=v_flat.dtype, device=v_flat.device)
+        mode = self.settings.interpolation
+        for a, b, span in self.chunks:
+            out[a:b] = block_minimum(v_pad, self.padded.offsets(span, v_flat.device), self.base[a:b],
+                                     self.ta[a:b], self.tb[a:b], span, mode)
+        out = torch.minimum(out, self.cap.to(out.dtype))
+        vals = torch.empty_like(out)
+        vals[self.order] = out
+        return vals.reshape(-1, self.num_candidates)
+
+
+def _resolve_device(device: str | torch.device | None) -> torch.device:
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+@torch.no_grad()
+def solve_discrete(model: UncertainModel | ModelFields, failure: Callable[[Tensor], Tensor], grid: Grid,
+                   settings: DiscreteSettings, steps: int | None, save_every: int | None = None,
+                   candidates: Tensor | Sequence[Sequence[float]] | None = None,
+                   device: str | torch.device | None = None, progress: bool = False) -> DiscreteSolution:
+    """The discrete-time robust safe set ``{V_K > 0}`` of ``{failure < 0}`` under holds of ``settings.dt``.
+
+    model: the uncertain model (evaluated once on the grid nodes) or its node fields. steps: number of
+    holds (the horizon is ``steps * dt``), or None to iterate until the largest change is at most
+    ``settings.tolerance`` (at most ``settings.max_steps``). save_every: keep ``V_k`` every this many
+    steps (and the last). candidates: held controls ``(C, m)`` (default: :func:`candidate_controls`).
+    """
+    if steps is not None and steps < 1:
+        raise ValueError(f"steps must be at least 1 (or None for convergence), got {steps}")
+    device = _resolve_device(device)
+    dtype = getattr(torch, settings.dtype)
+    points = grid.points(device, torch.float32)
+    if isinstance(model, UncertainModel):
+        if grid.ndim != model.state_dim or tuple(grid.periodic) != tuple(model.domain.periodic):
+            raise ValueError("the grid's dimensions or periodic axes differ from the model's domain")
+        fields = model.fields(points)
+        controls = model.controls
+    else:
+        fields, controls = model, None
+    # The tabulated model is the float32 node tables (what the checkpoint stores), read in float64.
+    fields = fields.map(lambda t: t.to(device=device, dtype=torch.float32))
+    t0 = time.perf_counter()
+    table = FieldTable(grid, fields, device)
+    if candidates is None:
+        if controls is None:
+            raise ValueError("pass candidates when the model is given as fields")
+        candidates = candidate_controls(controls, settings.controls_per_axis)
+    candidates = torch.as_tensor(candidates, dtype=torch.float64).reshape(-1, table.m)
+    l_values = failure(points.to(torch.float64) if settings.dtype == "float64" else points).to(device, dtype)
+    if l_values.shape != (grid.num_points,) or not torch.isfinite(l_values).all():
+        raise ValueError("the failure function must give one finite value per grid node")
+    edge_value = min(float(l_values.min()), 0.0)
+    pairs = HeldPairs(grid, table, candidates, settings, edge_value, device)
+    box_time = time.perf_counter() - t0
+
+    v = l_values.clone()
+    changes: list[float] = []
+    max_increase = float("-inf")
+    saved: list[tuple[float, Tensor]] = [(0.0, v.clone())] if save_every else []
+    limit = steps if steps is not None else settings.max_steps
+    converged = False
+    t1 = time.perf_counter()
+    k = 0
+    for k in range(1, limit + 1):
+        new = torch.minimum(l_values, pairs.candidate_values(v).amax(1))
+        diff = new - v
+        max_increase = max(max_increase, float(diff.max()))  # 0 in exact arithmetic; round-off otherwise
+        new = torch.minimum(new, v)  # so the set never grows, even by round-off
+        change = float((v - new).max())
+        changes.append(change)
+        v = new
+        if save_every and (k % save_every == 0 or k == limit):
+            saved.append((k * settings.dt, v.clone()))
+        if progress:
+            print(f"step {k}/{limit}: max change {change:.3g}", flush=True)
+        if change == 0.0 or (steps is None and change <= settings.tolerance):
+            converged = True
+            break
+    wall = time.perf_counter() - t1
+    if save_every and saved[-1][0] != k * settings.dt:
+        saved.append((k * settings.dt, v.clone()))
+    times = values = None
+    if saved:
+        times = torch.tensor([t for t, _ in saved], dtype=torch.float64)
+        values = torch.stack([s.reshape(grid.shape) for _, s in saved])
+    return DiscreteSolution(value=v.reshape(grid.shape), failure=l_values.reshape(grid.shape), fields=fields,
+                            candidates=candidates, settings=settings, steps=k, converged=converged, changes=changes,
+                            max_increase=max_increase, edge_value=edge_value, box_time=box_time, wall_time=wall,
+                            leaving_share=pairs.leaving_share, span=pairs.span, values=values, times=times)
+
+
+__all__ = ["DiscreteSettings", "DiscreteSolution", "HeldPairs", "solve_discrete", "EDGES"]

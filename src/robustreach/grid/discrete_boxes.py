@@ -1,0 +1,257 @@
+"""One held control step of the grid-tabulated uncertain model, bounded by a box (sample-and-hold).
+
+The model is ``xdot = f1(x) + d1 + (f2(x) + d2) u`` with ``|d1| <= D1(x)``, ``|d2| <= D2(x)``, the four
+fields given on the grid nodes and interpolated multilinearly between them (exactly what a grid
+checkpoint stores and the filters query): the *tabulated model*. The control ``u`` is held for ``dt``;
+``d1, d2`` may vary arbitrarily in time (any measurable signal inside the state-dependent boxes).
+
+:func:`hold_boxes` returns, for each state ``x`` and control ``u``, an axis-aligned box that holds every
+state the tabulated model can reach at ``dt``. How (an interval Euler method with a priori enclosures,
+in float64): split ``dt`` into ``substeps`` of ``h``. With every state at the sub-step's start inside
+``c +- r``, the rate at ``y`` is ``g(y) + d`` with ``g = f1 + f2 u`` and ``|d| <= delta(y) = D1 + D2 |u|``.
+The tabulated fields are Lipschitz with the per-axis constants of :class:`FieldTable` (the largest node
+difference along each axis over the spacing: exact constants of a multilinear interpolant), so
+``|g(y) - g(c)| <= Lg |y - c|`` and ``delta(y) <= delta(c) + Ld |y - c|`` componentwise. Then
+``rho = (I - h M)^{-1} (r + h (|g(c)| + delta(c)) + eta)`` (``M = Lg + Ld``, ``eta > 0`` tiny) satisfies
+``rho > r + h (|g(c)| + delta(c) + M rho)``, so no trajectory leaves ``c +- rho`` during the sub-step
+(first-exit argument), so the rate stays within ``g(c) +- (delta(c) + M rho)`` and the state at time
+``t`` of the sub-step lies in ``c + t g(c) +- (r + t (delta(c) + M rho))``; at its end in
+``c + h g(c) +- (r + h (delta(c) + M rho))``. What is over-approximated: the field variation over each
+sub-step (Lipschitz, not the exact range) and the shape of the reachable set (its box hull). These
+boxes also cover the states *between* samples; how far their hull reaches beyond a non-periodic edge
+of the grid is recorded as ``excess``.
+Not covered: the learned model between grid nodes where it differs from its interpolation
+(:func:`interpolation_gap` measures that gap on samples).
+"""
+from __future__ import annotations
+
+import itertools
+from typing import NamedTuple, Sequence
+
+import torch
+from torch import Tensor
+
+from ..systems.base import ControlBox
+from ..uncertainty.model import ModelFields, UncertainModel
+from .grid import Grid
+
+_FIELDS = ("f1", "f2", "D1", "D2")
+
+
+class HoldBox(NamedTuple):
+    """Boxes of next states ``[lo, hi]`` ``(B, n)`` (float64) and ``excess`` ``(B,)``: how far (state units,
+    largest over the non-periodic axes) any enclosure of the hold reached beyond the grid; 0 if none."""
+
+    lo: Tensor
+    hi: Tensor
+    excess: Tensor
+
+
+def candidate_controls(controls: ControlBox, per_axis: int | Sequence[int] = 3) -> Tensor:
+    """Held-control candidates ``(C, m)`` float64: per component ``per_axis`` evenly spaced values from
+    ``lo`` to ``hi`` (the box's vertices included) plus 0, and every combination of them."""
+    m = controls.dim
+    counts = (int(per_axis),) * m if isinstance(per_axis, int) else tuple(int(k) for k in per_axis)
+    if len(counts) != m or min(counts) < 2:
+        raise ValueError(f"per_axis needs one count >= 2 per control component ({m}), got {per_axis}")
+    axes = []
+    for lo, hi, k in zip(controls.lo, controls.hi, counts):
+        vals = torch.linspace(lo, hi, k, dtype=torch.float64)
+        axes.append(torch.unique(torch.cat([vals, torch.zeros(1, dtype=torch.float64)])))
+    return torch.tensor(list(itertools.product(*[a.tolist() for a in axes])), dtype=torch.float64)
+
+
+def _np_like(t) -> Tensor:
+    return t if isinstance(t, Tensor) else torch.as_tensor(t)
+
+
+class FieldTable:
+    """The four fields on the grid nodes (float64 torch), their multilinear interpolation and Lipschitz bounds.
+
+    fields: ``ModelFields`` or a dict of ``f1, D1 (N, n)``, ``f2, D2 (N, n, m)`` (C-order nodes; leading
+    grid-shaped axes are flattened). ``lipschitz[k]``: per field ``k``, ``(..., n)`` with the last axis the
+    state axis ``d`` along which the constant holds (``f1, D1: (n, n)``, ``f2, D2: (n, m, n)``).
+    """
+
+    def __init__(self, grid: Grid, fields: ModelFields | dict, device: str | torch.device = "cpu") -> None:
+        self.grid, self.device = grid, torch.device(device)
+        n, num = grid.ndim, grid.num_points
+        raw = {k: getattr(fields, k) for k in _FIELDS} if isinstance(fields, ModelFields) else fields
+        f = {k: _np_like(raw[k]).to(self.device, torch.float64) for k in _FIELDS}
+        f = {"f1": f["f1"].reshape(num, n), "D1": f["D1"].reshape(num, n),
+             "f2": f["f2"].reshape(num, n, -1), "D2": f["D2"].reshape(num, n, -1)}
+        if not all(torch.isfinite(v).all() for v in f.values()):
+            raise ValueError("the model's fields are not finite on the whole grid")
+        if (f["D1"] < 0).any() or (f["D2"] < 0).any():
+            raise ValueError("uncertainty half-widths D1, D2 must be non-negative")
+        self.n, self.m = n, f["f2"].shape[-1]
+        self.table = torch.cat([f["f1"], f["f2"].reshape(num, -1), f["D1"], f["D2"].reshape(num, -1)], 1).contiguous()
+        self.lipschitz = {k: self._lipschitz(v) for k, v in f.items()}
+        self.lo = torch.tensor(grid.lo, dtype=torch.float64, device=self.device)
+        self.hi = torch.tensor(grid.hi, dtype=torch.float64, device=self.device)
+        self.h = torch.tensor(grid.spacing, dtype=torch.float64, device=self.device)
+        self.size = torch.tensor(grid.shape, dtype=torch.int64, device=self.device)
+        self.periodic = torch.tensor(grid.periodic, dtype=torch.bool, device=self.device)
+        self.strides = torch.tensor([int(torch.prod(torch.tensor(grid.shape[i + 1:]))) for i in range(n)],
+                                    dtype=torch.int64, device=self.device)
+
+    def _lipschitz(self, values: Tensor) -> Tensor:
+        """Largest ``|difference| / spacing`` between neighbouring nodes along each axis (wrapping on periodic
+        axes): the interpolant's exact per-axis Lipschitz constants, ``(*value_shape, n)``."""
+        shaped = values.reshape(*self.grid.shape, *values.shape[1:])
+        out = []
+        for d, (h, periodic) in enumerate(zip(self.grid.spacing, self.grid.periodic)):
+            diff = (torch.roll(shaped, -1, d) - shaped) if periodic else torch.diff(shaped, dim=d)
+            out.append(diff.abs().amax(dim=tuple(range(self.grid.ndim))) / h)
+        return torch.stack(out, -1)
+
+    @classmethod
+    def from_model(cls, model: UncertainModel, grid: Grid, device: str | torch.device = "cpu") -> "FieldTable":
+        """Evaluate ``model`` on the grid nodes and tabulate it."""
+        points = grid.points(device, torch.float64)
+        with torch.no_grad():
+            return cls(grid, model.fields(points.to(torch.float32)).map(lambda t: t.to(torch.float64)), device)
+
+    def node_fields(self) -> ModelFields:
+        """The node tables as ``ModelFields`` (``(N, n)`` / ``(N, n, m)``, float64)."""
+        return self.split(self.table)
+
+    def split(self, rows: Tensor) -> ModelFields:
+        n, m = self.n, self.m
+        a, b, c = n, n + n * m, 2 * n + n * m
+        lead = rows.shape[:-1]
+        return ModelFields(rows[..., :a], rows[..., a:b].reshape(*lead, n, m), rows[..., b:c],
+                           rows[..., c:].reshape(*lead, n, m))
+
+    def locate(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Flat indices and weights ``(B, 2^n)`` of the nodes around states ``(B, n)`` (clamped at
+        non-periodic edges, wrapped on periodic axes)."""
+        s = (x - self.lo) / self.h
+        last = (self.size - 1).to(s.dtype)
+        s = torch.where(self.periodic, s, torch.minimum(torch.maximum(s, torch.zeros_like(last)), last))
+        i0 = torch.floor(s)
+        i0 = torch.where(self.periodic, i0, torch.minimum(i0, last - 1))
+        frac = s - i0
+        i0 = torch.remainder(i0.long(), self.size)
+        # The upper neighbour is one stride on, or back to node 0 across a periodic seam.
+        step = torch.where(self.periodic & (i0 == self.size - 1), self.strides * (1 - self.size), self.strides)
+        flat = (i0 * self.strides).sum(1, keepdim=True)
+        w = torch.ones_like(frac[:, :1])
+        for d in range(self.n):
+            flat = torch.cat([flat, flat + step[:, d:d + 1]], 1)
+            w = torch.cat([w * (1 - frac[:, d:d + 1]), w * frac[:, d:d + 1]], 1)
+        return flat, w
+
+    def interpolate(self, table: Tensor, x: Tensor) -> Tensor:
+        """Multilinear interpolation of a node table ``(N, F)`` at states ``(B, n)``: ``(B, F)``."""
+        flat, w = self.locate(x)
+        rows = table.index_select(0, flat.reshape(-1)).reshape(*flat.shape, table.shape[1])
+        return torch.bmm(w.unsqueeze(1), rows).squeeze(1)
+
+    def at(self, x: Tensor) -> ModelFields:
+        """The interpolated fields at states ``(B, n)``."""
+        return self.split(self.interpolate(self.table, x))
+
+    def rate_table(self, u: Tensor) -> Tensor:
+        """``[g, delta]`` ``(N, 2n)`` on the nodes for one held control ``u`` ``(m,)``: ``g = f1 + f2 u``,
+        ``delta = D1 + D2 |u|`` (interpolating this table is interpolating the fields, as both are linear)."""
+        f = self.node_fields()
+        u = u.to(self.device, torch.float64)
+        return torch.cat([f.f1 + f.f2 @ u, f.D1 + f.D2 @ u.abs()], 1).contiguous()
+
+    def rate_lipschitz(self, u_abs: Tensor) -> Tensor:
+        """``M = Lg + Ld`` ``(B, n, n)`` for ``|u|`` ``(B, m)``: row ``i`` bounds the change of rate component
+        ``i``'s nominal part and of its uncertainty half-width per unit move along each axis."""
+        L = self.lipschitz
+        Lg = L["f1"] + torch.einsum("ijd,bj->bid", L["f2"], u_abs)
+        Ld = L["D1"] + torch.einsum("ijd,bj->bid", L["D2"], u_abs)
+        return Lg + Ld
+
+    def beyond(self, lo: Tensor, hi: Tensor) -> Tensor:
+        """How far ``[lo, hi]`` ``(B, n)`` reaches beyond the grid on non-periodic axes, ``(B,)`` (0 inside;
+        a round-off tolerance of 1e-9 of the axis length is forgiven)."""
+        tol = 1e-9 * (self.hi - self.lo)
+        out = torch.maximum(self.lo - tol - lo, hi - self.hi - tol).clamp(min=0.0)
+        return torch.where(self.periodic, torch.zeros_like(out), out).amax(-1)
+
+
+def hold_matrices(table: FieldTable, u_abs: Tensor, h: float) -> tuple[Tensor, Tensor]:
+    """``M`` and ``(I - h M)^{-1}`` ``(B, n, n)`` for controls ``|u|`` ``(B, m)`` and sub-steps of ``h``."""
+    M = table.rate_lipschitz(u_abs)
+    eye = torch.eye(table.n, dtype=torch.float64, device=table.device)
+    Ainv = torch.linalg.inv(eye - h * M)
+    # I - hM is a non-singular M-matrix (a valid enclosure exists) exactly when its inverse is >= 0.
+    if not (torch.isfinite(Ainv).all() and (Ainv >= 0).all()):
+        raise ValueError(f"a sub-step of {h:.3g} s is too long for the model's Lipschitz constants "
+                         f"(largest {float(M.amax()):.3g} per second): use more substeps")
+    return M, Ainv
+
+
+def _apply(A: Tensor, v: Tensor) -> Tensor:
+    """``A v`` per row: ``A`` ``(B, n, n)`` or ``(1, n, n)`` (shared), ``v`` ``(B, n)``."""
+    return v @ A[0].T if A.shape[0] == 1 else (A @ v.unsqueeze(-1)).squeeze(-1)
+
+
+@torch.no_grad()
+def hold_boxes(table: FieldTable, x: Tensor, u: Tensor, dt: float, substeps: int = 4,
+               start_rates: Tensor | None = None, rates: Tensor | None = None,
+               matrices: tuple[Tensor, Tensor] | None = None) -> HoldBox:
+    """A box holding every state the tabulated model reaches from ``x`` ``(B, n)`` with ``u`` ``(B, m)``
+    held for ``dt`` against any uncertainty inside its bounds (see the module docstring for the method).
+
+    rates: :meth:`FieldTable.rate_table` when every row holds the same control (faster look-ups);
+    start_rates: ``[g, delta]`` ``(B, 2n)`` at ``x`` if already known (grid nodes need no interpolation).
+    matrices: :func:`hold_matrices` for these controls (rows, or one row for all), if already known.
+    Raises ``ValueError`` when a sub-step is too long for the fields' Lipschitz constants
+    (``h M`` must have spectral radius below 1): pass more ``substeps``.
+    """
+    if not (dt > 0 and substeps >= 1):
+        raise ValueError(f"need dt > 0 and substeps >= 1, got dt={dt}, substeps={substeps}")
+    n = table.n
+    c = x.to(table.device, torch.float64)
+    u = u.to(table.device, torch.float64)
+    h = dt / substeps
+    u_abs = u.abs()
+    M, Ainv = matrices if matrices is not None else hold_matrices(table, u_abs, h)
+
+    def rates_at(z: Tensor) -> Tensor:
+        if rates is not None:
+            return table.interpolate(rates, z)
+        f = table.at(z)
+        return torch.cat([f.f1 + (f.f2 @ u.unsqueeze(-1)).squeeze(-1),
+                          f.D1 + (f.D2 @ u_abs.unsqueeze(-1)).squeeze(-1)], 1)
+
+    r = torch.zeros_like(c)
+    low, high = c.clone(), c.clone()  # the hull of the states during the whole hold
+    for j in range(substeps):
+        gd = start_rates if (j == 0 and start_rates is not None) else rates_at(c)
+        g, delta = gd[:, :n], gd[:, n:]
+        b = r + h * (g.abs() + delta)
+        rho = _apply(Ainv, b * (1 + 1e-9) + 1e-12)  # strictly beyond the fixed point
+        # During the sub-step the state is in c + t g(c) +- (r + t e), t in [0, h]: affine in t, so the
+        # hull of its ends holds the whole tube.
+        r_end = r + h * (delta + _apply(M, rho))
+        c_end = c + h * g
+        low = torch.minimum(low, torch.minimum(c - r, c_end - r_end))
+        high = torch.maximum(high, torch.maximum(c + r, c_end + r_end))
+        r, c = r_end, c_end
+    pad = r * 1e-12 + 1e-15  # float64 round-off of the sums, outward
+    lo, hi = c - r - pad, c + r + pad
+    return HoldBox(lo, hi, table.beyond(torch.minimum(low - pad, lo), torch.maximum(high + pad, hi)))
+
+
+@torch.no_grad()
+def interpolation_gap(model: UncertainModel, table: FieldTable, samples: int = 4096, seed: int = 0) -> ModelFields:
+    """Largest ``|model - tabulated model|`` per field component over random states in the grid box.
+
+    A measurement, not a bound: the held-step boxes are exact for the tabulated model, and this says how
+    far the learned model itself is from it between nodes (add it to ``D1``/``D2`` to cover it).
+    """
+    gen = torch.Generator().manual_seed(seed)
+    x = table.lo + (table.hi - table.lo) * torch.rand(samples, table.n, generator=gen, dtype=torch.float64)
+    exact = model.fields(x.to(torch.float32)).map(lambda t: t.to(torch.float64))
+    approx = table.at(x)
+    return ModelFields(*((getattr(exact, k) - getattr(approx, k)).abs().amax(0) for k in _FIELDS))
+
+
+__all__ = ["HoldBox", "FieldTable", "hold_boxes", "hold_matrices", "candidate_controls", "interpolation_gap"]

@@ -1,0 +1,346 @@
+"""Discrete-time (sample-and-hold) robust reachability: held-step boxes, the robust Bellman recursion against
+exact discrete-time safe sets, conservative edges, the checkpoint, and the one-step look-ahead filter."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from robustreach.checkpoints import CheckpointError, load_value
+from robustreach.filter import SafetyFilter
+from robustreach.filter.discrete import DiscreteSafetyFilter
+from robustreach.grid import Grid
+from robustreach.grid.discrete import DiscreteSettings, solve_discrete
+from robustreach.grid.discrete_boxes import FieldTable, candidate_controls, hold_boxes
+from robustreach.grid.discrete_certify import certify_sample_and_hold
+from robustreach.grid.discrete_minimum import box_minimum, index_boxes
+from robustreach.grid.discrete_value import DiscreteGridValue
+from robustreach.systems import ControlBox, DoubleIntegrator, StateDomain
+from robustreach.uncertainty.model import ModelFields, UncertainModel, system_model
+
+CPU = dict(device="cpu")
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """These problems are tiny: per-op overhead dominates and a second thread only adds contention."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+# ---- exact discrete-time safe sets of x+ = A x + B u by polygon reasoning --------------------------
+def hull(points: np.ndarray) -> np.ndarray:
+    """Convex hull, counter-clockwise (Andrew's monotone chain)."""
+    pts = sorted(set(map(tuple, np.round(points, 12))))
+
+    def half(seq):
+        out: list = []
+        for p in seq:
+            while len(out) >= 2 and np.cross(np.subtract(out[-1], out[-2]), np.subtract(p, out[-2])) <= 1e-15:
+                out.pop()
+            out.append(p)
+        return out[:-1]
+
+    return np.array(half(pts) + half(pts[::-1]))
+
+
+def clip(poly: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray:
+    """``poly & {y : normal . y <= offset}`` (Sutherland-Hodgman on one half-plane)."""
+    out = []
+    for p, q in zip(poly, np.roll(poly, -1, 0)):
+        fp, fq = normal @ p - offset, normal @ q - offset
+        if fp <= 0:
+            out.append(p)
+        if fp * fq < 0:
+            out.append(p + fp / (fp - fq) * (q - p))
+    return np.array(out)
+
+
+def exact_kernel(A: np.ndarray, B: np.ndarray, u_max: float, box: tuple[float, float], steps: int) -> np.ndarray:
+    """Vertices of ``{x : some u_0..u_{K-1} in [-u_max, u_max] keep x_0..x_K in the box |x_i| <= box_i}``:
+    ``S_0 = X``, ``S_{k+1} = X & A^{-1} (S_k + (-B) [-u_max, u_max])`` (exact for linear maps and polygons)."""
+    c1, c2 = box
+    X = np.array([[-c1, -c2], [c1, -c2], [c1, c2], [-c1, c2]])
+    S, Ainv = X, np.linalg.inv(A)
+    for _ in range(steps):
+        moved = np.concatenate([S - B * u_max, S + B * u_max])
+        S = hull(moved) @ Ainv.T
+        for normal, offset in (((1, 0), c1), ((-1, 0), c1), ((0, 1), c2), ((0, -1), c2)):
+            S = clip(S, np.asarray(normal, float), offset)
+    return S
+
+
+def depth(poly: np.ndarray, x: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """Signed distance (in cells, ``scale`` = spacing) from states ``(B, 2)`` to the polygon's edges,
+    positive inside: the minimum over edges of the distance to each edge's line."""
+    p, q = poly / scale, np.roll(poly, -1, 0) / scale
+    y = x / scale
+    edge = q - p
+    normal = np.stack([edge[:, 1], -edge[:, 0]], 1) / np.linalg.norm(edge, axis=1, keepdims=True)  # outward (CCW)
+    return -(np.einsum("ed,bed->be", normal, y[:, None, :] - p[None])).max(1)
+
+
+# ---- models -------------------------------------------------------------------------------------------
+def pendulum_like() -> UncertainModel:
+    """``x1' = x2``, ``x2' = 2 sin x1 + (1 + d2) u + d1`` with state-dependent bounds (a nonlinear test model)."""
+    domain = StateDomain((-1.5, -3.0), (1.5, 3.0), (False, False), ("q", "qdot"))
+
+    def fields(x: torch.Tensor) -> ModelFields:
+        f1 = torch.stack([x[:, 1], 2.0 * torch.sin(x[:, 0])], 1)
+        f2 = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
+        f2[:, 1, 0] = 1.0
+        D1 = torch.zeros_like(f1)
+        D1[:, 1] = 0.2 + 0.2 * x[:, 0].abs()
+        D2 = torch.zeros_like(f2)
+        D2[:, 1, 0] = 0.1
+        return ModelFields(f1, f2, D1, D2)
+
+    return UncertainModel(fields, ControlBox((-2.0,), (2.0,)), domain, "pendulum-like")
+
+
+def keep_in_q(x: torch.Tensor) -> torch.Tensor:
+    return 1.0 - x[:, 0].abs()
+
+
+def solve_pendulum(steps: int | None = 25, **kw) -> tuple[DiscreteGridValue, UncertainModel]:
+    model = pendulum_like()
+    grid = Grid.from_domain(model.domain, (41, 41))
+    settings = DiscreteSettings(dt=0.1, substeps=4, controls_per_axis=5, **kw)
+    sol = solve_discrete(model, keep_in_q, grid, settings, steps=steps, **CPU)
+    system = {"name": "pendulum_like_test"}
+    return DiscreteGridValue.from_solution(sol, grid, system, model.controls, model.domain), model
+
+
+# ---- held-step boxes and the box minimum --------------------------------------------------------------
+def test_hold_box_holds_every_state_the_tabulated_model_reaches():
+    model = pendulum_like()
+    grid = Grid.from_domain(model.domain, (21, 21))
+    table = FieldTable.from_model(model, grid)
+    gen = torch.Generator().manual_seed(0)
+    x0 = torch.tensor([[0.3, 0.5], [-0.7, -1.2], [0.05, 2.0], [0.9, -0.1]], dtype=torch.float64)
+    u = torch.tensor([[2.0], [-2.0], [0.5], [0.0]], dtype=torch.float64)
+    dt, box = 0.1, hold_boxes(table, x0, u, 0.1, substeps=4)
+    # Many disturbance signals (random corners switching 50 times in the hold; the first two rollouts hold
+    # the all-upper and all-lower corners), fine RK4 on the tabulated model.
+    R, fine = 400, 50
+    x = x0.repeat(R, 1)
+    uu = u.repeat(R, 1)
+    h = dt / fine
+    fixed = torch.zeros(R * 4, 1, dtype=torch.float64)
+    fixed[:4], fixed[4:8] = 1.0, -1.0
+    for _ in range(fine):
+        s1 = torch.randint(0, 2, x.shape, generator=gen).double() * 2 - 1
+        s2 = torch.randint(0, 2, (x.shape[0], 2, 1), generator=gen).double() * 2 - 1
+        s1 = torch.where(fixed != 0, fixed, s1)
+        s2 = torch.where(fixed[:, :, None] != 0, (fixed * torch.sign(uu))[:, :, None], s2)
+
+        def rate(z):
+            f = table.at(z)
+            return f.f1 + s1 * f.D1 + ((f.f2 + s2 * f.D2) @ uu[:, :, None]).squeeze(-1)
+
+        k1 = rate(x); k2 = rate(x + h / 2 * k1); k3 = rate(x + h / 2 * k2); k4 = rate(x + h * k3)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    lo, hi = box.lo.repeat(R, 1), box.hi.repeat(R, 1)
+    assert ((x >= lo) & (x <= hi)).all()
+    # Tight: the reached spread fills most of the box in the disturbed component.
+    spread = x.reshape(R, 4, 2).amax(0) - x.reshape(R, 4, 2).amin(0)
+    assert (spread[:, 1] > 0.7 * (box.hi - box.lo)[:, 1]).all()
+    assert (box.excess == 0).all()
+
+
+def test_box_minimum_is_never_above_the_interpolant_and_close_to_its_minimum():
+    gen = torch.Generator().manual_seed(1)
+    shape, periodic = (9, 8, 7), (False, True, False)
+    grid = Grid((0.0, 0.0, -1.0), (1.0, 2 * math.pi, 1.0), shape, periodic)
+    values = torch.randn(grid.num_points, generator=gen, dtype=torch.float64)
+    table = FieldTable(grid, {"f1": values[:, None].repeat(1, 3), "D1": torch.zeros(grid.num_points, 3),
+                              "f2": torch.zeros(grid.num_points, 3, 1), "D2": torch.zeros(grid.num_points, 3, 1)})
+    lo = torch.tensor(grid.lo, dtype=torch.float64) + torch.rand(300, 3, generator=gen, dtype=torch.float64) * 0.8 * (
+        torch.tensor(grid.hi) - torch.tensor(grid.lo))
+    lo[:, 1] += 5.0  # unwrapped periodic coordinates
+    hi = lo + torch.rand(300, 3, generator=gen, dtype=torch.float64) * torch.tensor([0.3, 1.5, 0.1])
+    size, per = torch.tensor(shape), torch.tensor(periodic)
+    s_lo, s_hi = index_boxes(lo, hi, table.lo, table.h, size, per)
+    exact = box_minimum(values, shape, periodic, s_lo, s_hi, "multilinear")
+    low = box_minimum(values, shape, periodic, s_lo, s_hi)  # separable
+    nodes = box_minimum(values, shape, periodic, s_lo, s_hi, "nodes")
+    t = torch.rand(300, 2000, 3, generator=gen, dtype=torch.float64)
+    inside = lo[:, None] + t * (hi - lo)[:, None]
+    sampled = table.interpolate(values[:, None], inside.reshape(-1, 3)).reshape(300, 2000).amin(1)
+    assert (exact <= sampled + 1e-12).all() and (low <= exact + 1e-12).all() and (nodes <= low + 1e-12).all()
+    corners = torch.stack(torch.meshgrid(*[torch.tensor([0.0, 1.0])] * 3, indexing="ij"), -1).reshape(-1, 3)
+    at_corners = table.interpolate(values[:, None], (lo[:, None] + corners * (hi - lo)[:, None]).reshape(-1, 3))
+    assert (exact <= at_corners.reshape(300, 8).amin(1) + 1e-12).all()
+    # Attained: brute force over the per-axis candidates (box ends and the nodes strictly inside).
+    axes = [torch.tensor(a) for a in grid.axes_np()]
+    for i in range(40):
+        cands = []
+        for d in range(3):
+            a, b = float(lo[i, d]), float(hi[i, d])
+            nodes_d = torch.cat([axes[d] + k * (grid.hi[d] - grid.lo[d]) for k in range(-1, 3)]) if periodic[d] else axes[d]
+            cands.append(torch.cat([torch.tensor([a, b], dtype=torch.float64), nodes_d[(nodes_d > a) & (nodes_d < b)]]))
+        pts = torch.stack(torch.meshgrid(*cands, indexing="ij"), -1).reshape(-1, 3).double()
+        assert float(table.interpolate(values[:, None], pts).min()) == pytest.approx(float(exact[i]), abs=1e-9)
+    # On a smooth function the separable reduction is (nearly) exact.
+    smooth = torch.sin(grid.points(dtype=torch.float64) @ torch.tensor([1.0, 1.0, 2.0], dtype=torch.float64))
+    gap = box_minimum(smooth, shape, periodic, s_lo, s_hi, "multilinear") - box_minimum(smooth, shape, periodic, s_lo, s_hi)
+    assert (gap >= -1e-12).all() and float(gap.mean()) < 0.01
+
+
+def test_candidates_hold_the_vertices_and_zero():
+    c = candidate_controls(ControlBox((-1.0, -2.0), (1.0, 3.0)), 2)
+    assert c.shape == (9, 2) and {tuple(r) for r in c.tolist()} >= {(-1, -2), (1, 3), (0, 0), (-1, 3)}
+
+
+# ---- the recursion against exact discrete-time sets ---------------------------------------------------
+def test_double_integrator_matches_the_exact_discrete_kernel_and_is_never_larger():
+    dt, steps = 0.2, 12
+    system = DoubleIntegrator()  # x1' = x2, x2' = u, |u| <= 1 on [-2, 2]^2
+    model = system_model(system)
+    grid = Grid.from_domain(system.domain, (61, 61))
+
+    def failure(x):  # keep |x1| <= 1; the x2 edges are the grid's and count as failure too
+        return torch.minimum(1.0 - x[:, 0].abs(), 2.0 - x[:, 1].abs())
+
+    settings = DiscreteSettings(dt=dt, substeps=8, controls_per_axis=9, dtype="float64")
+    sol = solve_discrete(model, failure, grid, settings, steps=steps, **CPU)
+    A = np.array([[1.0, dt], [0.0, 1.0]])
+    B = np.array([dt * dt / 2, dt])  # the exact zero-order hold of the double integrator
+    S = exact_kernel(A, B, 1.0, (1.0, 2.0), steps)
+    pts = grid.points(dtype=torch.float64).numpy()
+    d = depth(S, pts, np.asarray(grid.spacing))
+    ours = sol.value.reshape(-1).numpy() > 0
+    assert not (ours & (d < -1e-9)).any()              # never larger than the exact set
+    assert ours[d > 1.5].all()                          # everything deeper than 1.5 cells is found
+    assert ours.sum() >= 0.9 * (d > 0).sum()
+    assert sol.max_increase < 1e-12 and len(sol.changes) == steps
+
+
+def test_single_integrator_against_a_stronger_disturbance_matches_the_exact_value():
+    # x' = u + d, |u| <= 1, |d| <= 1.5, keep-in |x| <= 1: the hold spreads the state by 0.15 either way and
+    # the control moves it back by at most 0.1, so V_K(x) = 0.9 - 0.05 K - max(|x| - 0.1, 0) (concave) where
+    # V_K >= 0 (past the edge the solver charges how far the hold left, not the unbounded continuation).
+    domain = StateDomain((-1.0, -1.0), (1.0, 1.0), (False, False))
+
+    def fields(x):
+        f2 = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
+        f2[:, 0, 0] = 1.0
+        D1 = torch.zeros_like(x)
+        D1[:, 0] = 1.5
+        return ModelFields(torch.zeros_like(x), f2, D1, torch.zeros_like(f2))
+
+    model = UncertainModel(fields, ControlBox((-1.0,), (1.0,)), domain, "single")
+    grid = Grid.from_domain(domain, (81, 5))
+    dt, steps = 0.1, 10
+    sol = solve_discrete(model, lambda x: 1.0 - x[:, 0].abs(), grid,
+                         DiscreteSettings(dt=dt, dtype="float64", controls_per_axis=21), steps=steps, **CPU)
+    x1 = grid.axes_np()[0]
+    exact = 0.9 - 0.05 * steps - np.maximum(np.abs(x1) - 0.1, 0.0)
+    v = sol.value.numpy()[:, 2]
+    moving = (exact >= 0) & (np.abs(x1) >= 0.1)  # u = -sign(x) is optimal there (and a candidate)
+    assert np.allclose(v[moving], exact[moving], atol=1e-5)
+    assert (v <= exact + 1e-5)[exact >= 0].all()  # the candidate grid loses a little on the flat top
+    assert np.array_equal(v > 1e-5, exact > 1e-5)
+
+
+def test_a_hold_that_leaves_through_an_artificial_edge_is_unsafe():
+    # x2 drifts up at 1 +- 0.2 and nothing can stop it; only |x1| <= 1 fails, so the top edge is artificial.
+    domain = StateDomain((-1.0, -1.0), (1.0, 1.0), (False, False))
+
+    def fields(x):
+        f1 = torch.zeros_like(x)
+        f1[:, 1] = 1.0
+        D1 = torch.zeros_like(x)
+        D1[:, 1] = 0.2
+        f2 = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
+        return ModelFields(f1, f2, D1, torch.zeros_like(f2))
+
+    model = UncertainModel(fields, ControlBox((-1.0,), (1.0,)), domain, "drift")
+    grid = Grid.from_domain(domain, (11, 41))
+    failure = lambda x: 1.0 - x[:, 0].abs()  # noqa: E731
+    sol = solve_discrete(model, failure, grid, DiscreteSettings(dt=0.1), steps=1, **CPU)
+    x2 = grid.axes_np()[1]
+    v = sol.value.numpy()[5]  # x1 = 0: never fails by l
+    assert (v[x2 > 1.0 - 0.1 * 1.2 + 1e-6] < 0).all() and (v[x2 < 1.0 - 0.1 * 1.2 - 0.06] > 0).all()
+    clipped = solve_discrete(model, failure, grid, DiscreteSettings(dt=0.1, edges="clip"), steps=1, **CPU)
+    assert (clipped.value.numpy()[5] > 0).all() and clipped.settings.caveats()
+    value = DiscreteGridValue.from_solution(sol, grid, {"name": "drift"}, model.controls, model.domain)
+    d = DiscreteSafetyFilter(value).decide(np.array([0.0, 0.95]), np.array([0.0]))
+    assert d.intervened and not d.certified and d.next_value < 0
+
+
+# ---- checkpoint and filters ---------------------------------------------------------------------------
+def test_checkpoint_round_trips_through_load_value_and_both_filters(tmp_path):
+    value, _ = solve_pendulum(steps=5)
+    path = value.save(tmp_path / "discrete.npz")
+    loaded = load_value(path)
+    assert isinstance(loaded, DiscreteGridValue) and loaded.format == "robustreach-discrete-grid-v1"
+    assert loaded.dt == value.dt and np.array_equal(loaded.candidates, value.candidates)
+    assert np.array_equal(loaded.value_grid, value.value_grid) and loaded.horizon == pytest.approx(0.5)
+    x = np.random.default_rng(0).uniform([-1, -3], [1, 3], (64, 2))
+    u = np.random.default_rng(1).uniform(-2, 2, (64, 1))
+    a, b = DiscreteSafetyFilter(value).decide(x, u), DiscreteSafetyFilter.from_checkpoint(path).decide(x, u)
+    assert np.array_equal(a.control, b.control) and np.array_equal(a.next_value, b.next_value)
+    q = SafetyFilter.from_checkpoint(path).value(x)
+    assert np.allclose(q, value.value_np(x))
+    payload = dict(np.load(path))
+    for key, bad in (("dt", np.array(-0.1)), ("dt", np.array(np.nan)), ("candidates", np.array([[9.0]]))):
+        broken = {**payload, key: bad}
+        np.savez(tmp_path / "broken.npz", **broken)
+        with pytest.raises(CheckpointError):
+            load_value(tmp_path / "broken.npz")
+    np.savez(tmp_path / "nodt.npz", **{k: v for k, v in payload.items() if k != "dt"})
+    with pytest.raises(CheckpointError, match="dt"):
+        load_value(tmp_path / "nodt.npz")
+
+
+def test_filter_keeps_worst_case_held_rollouts_of_the_model_inside_the_set():
+    value, _ = solve_pendulum(steps=None, tolerance=1e-3)
+    filt = DiscreteSafetyFilter(value)
+    table = FieldTable(value.grid, value.fields_grid_flat())
+    rng, gen = np.random.default_rng(2), torch.Generator().manual_seed(2)
+    x = rng.uniform([-1, -3], [1, 3], (4000, 2))
+    x = x[value.value_np(x) > 0][:300]
+    dt, fine, uncertified, failures = value.dt, 10, 0, 0
+    for step in range(40):
+        nominal = rng.uniform(-2, 2, (len(x), 1)) if step % 2 else np.sign(x[:, :1]) * 2.0  # random / push out
+        d = filt.decide(x, nominal)
+        uncertified += int((~d.certified).sum())
+        z = torch.as_tensor(x)
+        u = torch.as_tensor(d.control)
+        p = torch.as_tensor(value.gradient_np(x))
+        h = dt / fine
+        for _ in range(fine):  # the adversary: the sign rule at grad V, or random corners for half the starts
+            s1 = torch.where(torch.arange(len(x))[:, None] % 2 == 0, -torch.sign(p),
+                             torch.randint(0, 2, p.shape, generator=gen).double() * 2 - 1)
+            s2 = -torch.sign(p[:, :, None] * u[:, None, :])
+
+            def rate(y):
+                f = table.at(y)
+                return f.f1 + s1 * f.D1 + ((f.f2 + s2 * f.D2) @ u[:, :, None]).squeeze(-1)
+
+            k1 = rate(z); k2 = rate(z + h / 2 * k1); k3 = rate(z + h / 2 * k2); k4 = rate(z + h * k3)
+            z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        nxt = z.numpy()
+        after = value.value_np(np.clip(nxt, [-1.5, -3], [1.5, 3]))
+        # The one-step guarantee: a certified decision keeps the next state in the set, whatever the adversary.
+        assert (after[d.certified] > 0).all()
+        failures += int((np.abs(nxt[:, 0]) > 1).sum())
+        x = nxt
+    print(f"uncertified decisions: {uncertified} of {len(x) * 40}")
+    assert failures == 0 and uncertified <= 0.01 * 300 * 40
+
+
+def test_certify_sample_and_hold_finds_a_level_the_rollouts_respect():
+    value, model = solve_pendulum(steps=None, tolerance=1e-3)
+    cert = certify_sample_and_hold(value, model, value.dt, 300, steps=15, levels=8, require="failure",
+                                   failure=keep_in_q)
+    assert cert.certified and cert.level >= value.level and cert.refuted[cert.levels.index(cert.level)] == 0
+    # A hold ten times longer than solved for refutes low levels of the same value.
+    slow = certify_sample_and_hold(value, model, 10 * value.dt, 300, steps=5, levels=[0.0], require="failure",
+                                   failure=keep_in_q, policy=lambda x: torch.zeros(x.shape[0], 1))
+    assert not slow.certified and slow.refuted[0] > 0
