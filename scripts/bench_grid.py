@@ -1,21 +1,25 @@
-"""Benchmark the grid solver against hj_reachability 0.7.0 on the paper's true inverted pendulum.
+"""Whole-process benchmark: ``robustreach solve-grid`` against hj_reachability 0.7.0 ``very_high`` (issue 14).
 
-Problem (DESIGN.md sec. 2): theta periodic on [-pi, pi), thetadot in [-10, 10], l = 0.6 pi - |theta|,
-horizon 0.7 s, WENO5 + TVD-RK3 + Lax-Friedrichs, CFL 0.8, HJI-VI (``V = min(V, l)`` after each step,
-for hj too, as its ``value_postprocessor``). Each solver runs in a fresh process, pinned to the same
-``--threads`` cores, so whole-process time (Python start, imports, compile/JIT, solve) is measured
-too; solve times are the best of ``--repeat`` solves after compilation. Both 201 x 201 safe sets are
-compared with our 401 x 401 solution interpolated onto the 201 grid (share of cells whose sign differs).
+Every number is a whole process timed from outside (Python start, imports, kernel build or JIT, solve,
+writing the result), both programs pinned to the same ``--threads`` cores, in one run:
 
-Dissipation: ours "global" is the authors' global LF (one alpha per axis, the max over the grid);
-hj_reachability's "global_lax_friedrichs" is global only in the co-state, its coefficients are per
-grid point for affine dynamics, which matches our "local" LF. Both of ours are timed.
+- ours cold: ``robustreach solve-grid`` with an empty robustreach cache and an empty inductor cache (a
+  user's first run on a fresh machine: the fused kernel is built); ours warm: the same command again;
+- hj: a small script on hj_reachability's public API (``hj.solve`` with ``backwards_reachable_tube``),
+  run twice (JAX keeps no compile cache between processes by default, so both runs JIT).
 
-hj_reachability is benchmark-only, never a runtime dependency: it is timed when importable here or
-through ``--hj-python`` (a separate venv with jax + hj_reachability==0.7.0), otherwise skipped and the
-DESIGN.md reference figure is printed instead.
+Both solve the same problem: truth dynamics, WENO5 + TVD-RK3, CFL 0.8, the tube form, and the failure
+function with our conservative edge margin folded in (computed here and handed to hj as its target).
+Dissipation: ours is ``solve-grid``'s default (global LF); hj's ``global_lax_friedrichs`` is per node for
+affine dynamics. The safe sets are compared with ours on a finer grid (local LF, least dissipative),
+interpolated onto the coarse nodes: the share of nodes whose sign differs. Peak memory is each process's
+maximum resident set (``wait4``).
 
-    python scripts/bench_grid.py [--hj-python /work/hjvenv/bin/python] [--threads 1] [--also-eager]
+hj_reachability is never a runtime dependency: give its interpreter with ``--hj-python`` (a separate
+venv: ``python3 -m venv /tmp/hjvenv && /tmp/hjvenv/bin/pip install hj_reachability==0.7.0 jax``); without
+it the hj columns are skipped. ``--crossover`` re-measures the costs behind ``solver.compile: auto``.
+
+    python scripts/bench_grid.py --hj-python /tmp/hjvenv/bin/python [--problems pendulum201,dubins3d]
 """
 from __future__ import annotations
 
@@ -29,193 +33,275 @@ import tempfile
 import time
 from pathlib import Path
 
-# The hj worker runs under another interpreter without torch or robustreach: keep imports here light.
-import numpy as np
+import numpy as np  # the hj worker runs without torch or robustreach: keep module imports light
 
-HORIZON = 0.7
 CFL = 0.8
-HJ_REFERENCE_S = 2.3  # DESIGN.md sec. 5: hj_reachability very_high, 201^2, solve after JIT warm-up
-HJ_REFERENCE_PROCESS_S = 5.0
+# name -> (system, grid shape, horizon, finer reference shape)
+PROBLEMS = {
+    "pendulum201": ("inverted_pendulum", [201, 201], 0.7, [401, 401]),
+    "pendulum401": ("inverted_pendulum", [401, 401], 0.7, [801, 801]),
+    "dubins3d": ("dubins3d", [61, 61, 48], 5.0, [91, 91, 72]),
+    "turtlebot4d": ("payload_turtlebot", [41, 41, 32, 15], 10.0, [51, 51, 40, 17]),
+}
+LABELS = {"pendulum201": "true pendulum 201^2, 0.7 s", "pendulum401": "true pendulum 401^2, 0.7 s",
+          "dubins3d": "Dubins3D arena 61x61x48, 5 s", "turtlebot4d": "TurtleBot 4-D truth 41x41x32x15, 10 s"}
 
 
-def pin(threads: int) -> None:
-    """Restrict this process to the first ``threads`` cores (0: leave it alone)."""
-    if threads and hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, set(range(min(threads, os.cpu_count() or 1))))
+def run_process(cmd: list[str], threads: int, env: dict | None = None) -> tuple[float, float, str]:
+    """Run ``cmd`` pinned to the first ``threads`` cores: (wall seconds, peak RSS in MB, its stdout)."""
+    cores = set(range(min(threads, os.cpu_count() or 1))) if threads else None
+    pin = (lambda: os.sched_setaffinity(0, cores)) if cores and hasattr(os, "sched_setaffinity") else None
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:  # no pipe to fill up
+        start = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=out, stderr=err, text=True, env=env, preexec_fn=pin)
+        _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak memory
+        wall = time.perf_counter() - start
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0), err.seek(0)
+        text, errors = out.read(), err.read()
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd[:6])} ... failed ({proc.returncode}):\n{errors[-3000:]}")
+    return wall, usage.ru_maxrss / 1024, text
 
 
-# ---- workers (each runs in its own process) ------------------------------------------------------
-def worker_ours(args: argparse.Namespace) -> dict:
-    t_start = time.perf_counter()
-    pin(args.threads)
-    import torch
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    from robustreach.grid import Grid, SolverSettings, solve_brt
-    from robustreach.grid.value import GridValue
-    from robustreach.systems import InvertedPendulum
-    from robustreach.uncertainty.model import system_model
-
-    t_import = time.perf_counter() - t_start
-    pendulum = InvertedPendulum()
-    grid = Grid.from_domain(pendulum.domain, (args.n, args.n))
-    compile_value = {"true": True, "false": False}.get(args.compile, args.compile)
-    settings = SolverSettings.preset("very_high", cfl=CFL, dissipation=args.dissipation, compile=compile_value)
-    model = system_model(pendulum)
-    runs = [solve_brt(model, pendulum.failure, grid, settings, HORIZON, device="cpu", progress=False)
-            for _ in range(args.repeat)]
-    first = runs[0]
-    GridValue.from_solution(first, grid, pendulum.describe(), pendulum.controls, pendulum.domain,
-                            {"settings": settings.to_dict(), "horizon": HORIZON}).save(args.out)
-    return {"import_s": t_import, "compile_s": first.compile_time, "solve_s": min(r.wall_time for r in runs),
-            "steps": first.steps, "compiled": first.compiled, "threads": torch.get_num_threads(),
-            "process_to_first_solve_s": t_import + first.compile_time + first.wall_time}
+def ours_cmd(system: str, shape: list[int], horizon: float, out: Path, threads: int, dissipation: str = "global"):
+    return [sys.executable, "-m", "robustreach", "--threads", str(max(threads, 1)), "solve-grid",
+            f"--system.name={system}", "--model.kind=truth", f"--grid.shape={json.dumps(shape)}",
+            f"--grid.horizon={horizon}", "--grid.accuracy=very_high", "--grid.progress=false",
+            f"--solver.cfl={CFL}", f"--solver.dissipation={dissipation}", f"--out={out}"]
 
 
-def worker_hj(args: argparse.Namespace) -> dict:
-    t_start = time.perf_counter()
-    pin(args.threads)
+# ---- the hj_reachability worker (runs under --hj-python, no torch) ---------------------------------
+def hj_worker(spec_path: str) -> None:
+    spec = json.loads(Path(spec_path).read_text())
     import hj_reachability as hj
     import jax.numpy as jnp
 
-    t_import = time.perf_counter() - t_start
-    m, length, b, g, umax = 0.5, 1.0, 0.1, 9.8, 0.25
-    inertia = m * length**2 / 3.0
+    p, name = spec["params"], spec["system"]
 
-    class Pendulum(hj.ControlAndDisturbanceAffineDynamics):
+    class Truth(hj.ControlAndDisturbanceAffineDynamics):
         def __init__(self):
-            super().__init__("max", "min", hj.sets.Box(jnp.array([-umax]), jnp.array([umax])),
-                             hj.sets.Box(jnp.array([0.0]), jnp.array([0.0])))
+            lo, hi = jnp.array(spec["u_lo"]), jnp.array(spec["u_hi"])
+            super().__init__("max", "min", hj.sets.Box(lo, hi), hj.sets.Box(jnp.zeros(1), jnp.zeros(1)))
 
-        def open_loop_dynamics(self, state, time):
-            theta, thetadot = state
-            return jnp.array([thetadot, (-b * thetadot + 0.5 * m * g * length * jnp.sin(theta)) / inertia])
+        def open_loop_dynamics(self, x, time):
+            if name == "inverted_pendulum":
+                inertia = p["mass"] * p["length"] ** 2 / 3.0
+                accel = (-p["friction"] * x[1] + 0.5 * p["mass"] * p["gravity"] * p["length"] * jnp.sin(x[0])) / inertia
+                return jnp.array([x[1], accel])
+            if name == "dubins3d":
+                return jnp.array([p["speed"] * jnp.cos(x[2]), p["speed"] * jnp.sin(x[2]), 0.0])
+            return jnp.array([p["speed"] * jnp.cos(x[2]), p["speed"] * jnp.sin(x[2]), x[3] + p["yaw_bias"],
+                              -x[3] / p["lag"]])
 
-        def control_jacobian(self, state, time):
-            return jnp.array([[0.0], [-1.0 / inertia]])
+        def control_jacobian(self, x, time):
+            if name == "inverted_pendulum":
+                return jnp.array([[0.0], [-3.0 / (p["mass"] * p["length"] ** 2)]])
+            if name == "dubins3d":
+                return jnp.array([[0.0], [0.0], [1.0]])
+            return jnp.array([[0.0], [0.0], [0.0], [p["gain"] / p["lag"]]])
 
-        def disturbance_jacobian(self, state, time):
-            return jnp.zeros((2, 1))
+        def disturbance_jacobian(self, x, time):
+            return jnp.zeros((len(spec["shape"]), 1))
 
+    periodic = tuple(i for i, q in enumerate(spec["periodic"]) if q)
     grid = hj.Grid.from_lattice_parameters_and_boundary_conditions(
-        hj.sets.Box(np.array([-math.pi, -10.0]), np.array([math.pi, 10.0])), (args.n, args.n), periodic_dims=0)
-    l0 = 0.6 * math.pi - jnp.abs(grid.states[..., 0])
+        hj.sets.Box(np.array(spec["lo"]), np.array(spec["hi"])), tuple(spec["shape"]), periodic_dims=periodic)
+    target = jnp.asarray(np.load(spec["target"]))
     settings = hj.SolverSettings.with_accuracy("very_high", CFL_number=CFL,
-                                               value_postprocessor=lambda t, v: jnp.minimum(v, l0))
-    times = np.array([0.0, -HORIZON])
-    dynamics = Pendulum()  # one instance: hj.solve treats dynamics as a static (hashed) jit argument
-    durations = []
-    for _ in range(1 + args.repeat):  # the first call JIT-compiles
-        t0 = time.perf_counter()
-        values = hj.solve(settings, dynamics, grid, times, l0, progress_bar=False).block_until_ready()
-        durations.append(time.perf_counter() - t0)
-    np.save(args.out, np.asarray(values[-1]))
-    solve = min(durations[1:])
-    return {"import_s": t_import, "compile_s": durations[0] - solve, "solve_s": solve,
-            "process_to_first_solve_s": t_import + durations[0]}
+                                               hamiltonian_postprocessor=hj.solver.backwards_reachable_tube)
+    values = hj.solve(settings, Truth(), grid, np.array([0.0, -spec["horizon"]]), target, progress_bar=False)
+    np.save(spec["out"], np.asarray(values[-1]))
 
 
-# ---- parent ------------------------------------------------------------------------------------------
-def run_worker(python: str, args: list[str]) -> tuple[dict | None, float, str]:
-    """Run this script as a worker; ``(result, whole-process seconds, error text)``."""
-    start = time.perf_counter()
-    proc = subprocess.run([python, __file__, *args], capture_output=True, text=True)
-    elapsed = time.perf_counter() - start
-    if proc.returncode != 0:
-        return None, elapsed, proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "failed"
-    return json.loads(proc.stdout.strip().splitlines()[-1]), elapsed, ""
+# ---- parent ---------------------------------------------------------------------------------------
+def edge_target(system: str, shape: list[int]) -> tuple[np.ndarray, dict]:
+    """The failure function with the conservative edge margin, on the grid's nodes, and the problem's data."""
+    import torch
+
+    from robustreach.grid import Grid
+    from robustreach.grid.edges import fold_edges
+    from robustreach.systems import make_system
+
+    plant = make_system(system)
+    grid = Grid.from_domain(plant.domain, shape)
+    pts = grid.points(dtype=torch.float32)
+    l = fold_edges(plant.failure(pts).float(), pts, grid).reshape(grid.shape).numpy()
+    info = {"system": system, "params": plant.describe()["params"], "shape": shape, "lo": list(grid.lo),
+            "hi": list(grid.hi), "periodic": list(grid.periodic), "u_lo": list(plant.controls.lo),
+            "u_hi": list(plant.controls.hi)}
+    return l, info
 
 
-def hj_interpreter(explicit: str | None) -> str | None:
-    if explicit:
-        return explicit
-    try:
-        import importlib.util
-        return sys.executable if importlib.util.find_spec("hj_reachability") else None
-    except (ImportError, ValueError):
-        return None
+def disagreement(values: np.ndarray, reference, shape: list[int]) -> float:
+    """Share of the coarse nodes where ``values`` and the finer ``reference`` (a GridValue) differ in sign."""
+    import torch
+
+    from robustreach.grid import Grid
+
+    grid = Grid.from_domain(reference.domain, shape)
+    ref = reference.value_np(grid.points(dtype=torch.float64).numpy()).reshape(grid.shape) > 0
+    return float(((values > 0) != ref).mean())
+
+
+def bench_problem(key: str, args: argparse.Namespace, tmp: Path) -> dict:
+    from robustreach.checkpoints import load_value
+
+    system, shape, horizon, ref_shape = PROBLEMS[key]
+    caches = tmp / f"cache_{key}"
+    env = {**os.environ, "ROBUSTREACH_CACHE_DIR": str(caches), "TORCHINDUCTOR_CACHE_DIR": str(caches / "inductor")}
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    row: dict = {"problem": key}
+    out = tmp / f"{key}_ours.npz"
+    for run in ("cold", "warm"):
+        wall, rss, text = run_process(ours_cmd(system, shape, horizon, out, args.threads), args.threads, env)
+        row[f"ours_{run}"], row[f"ours_{run}_mb"] = wall, rss
+        row[f"ours_{run}_log"] = text.strip().splitlines()[0]
+    ours = load_value(out).value_grid
+    if not args.no_reference:  # kept in --reference-dir between runs (it does not depend on what is timed)
+        ref_dir = Path(args.reference_dir) if args.reference_dir else tmp
+        ref_out = ref_dir / f"{key}_reference_{'x'.join(map(str, ref_shape))}.npz"
+        wall = math.nan
+        if not ref_out.exists():
+            ref_dir.mkdir(parents=True, exist_ok=True)
+            wall, _, _ = run_process(ours_cmd(system, ref_shape, horizon, ref_out, args.threads, "local"),
+                                     args.threads, env)
+        reference = load_value(ref_out)
+        row["reference"] = f"ours {'x'.join(map(str, ref_shape))} local LF ({wall:.0f} s, {ref_out})"
+        row["ours_disagree"] = disagreement(ours, reference, shape)
+    if args.hj_python:
+        target, info = edge_target(system, shape)
+        np.save(tmp / f"{key}_target.npy", target)
+        spec = tmp / f"{key}_hj.json"
+        spec.write_text(json.dumps({**info, "horizon": horizon, "target": str(tmp / f"{key}_target.npy"),
+                                    "out": str(tmp / f"{key}_hj.npy")}))
+        hj_env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""), "JAX_PLATFORMS": "cpu"}
+        for run in ("cold", "warm")[: args.hj_runs]:
+            wall, rss, _ = run_process([args.hj_python, __file__, "--hj-worker", str(spec)], args.threads, hj_env)
+            row[f"hj_{run}"], row[f"hj_{run}_mb"] = wall, rss
+        if args.hj_runs == 1:  # hj keeps no compile cache between processes: one run stands for both
+            row["hj_warm"], row["hj_warm_mb"] = row["hj_cold"], row["hj_cold_mb"]
+        hj_values = np.load(tmp / f"{key}_hj.npy")
+        if not args.no_reference:
+            row["hj_disagree"] = disagreement(hj_values, reference, shape)
+        row["ours_vs_hj"] = float(((hj_values > 0) != (ours > 0)).mean())
+    return row
+
+
+# ---- crossover: the costs behind solver.compile: auto (in-process solve times, fresh processes) -------
+def crossover_worker(spec: str) -> None:
+    import torch
+
+    from robustreach.grid import Grid, SolverSettings, solve_brt
+    from robustreach.systems import make_system
+    from robustreach.uncertainty.model import system_model
+
+    system, shape, horizon, mode = json.loads(spec)
+    torch.set_num_threads(1)
+    plant = make_system(system)
+    grid = Grid.from_domain(plant.domain, shape)
+    sol = solve_brt(system_model(plant), plant.failure, grid, SolverSettings(compile=mode), horizon, progress=False,
+                    device="cpu")
+    print(json.dumps({"wall": sol.wall_time, "compile": sol.compile_time, "steps": sol.steps, "backend": sol.backend}))
+
+
+def crossover(threads: int) -> None:
+    cases = [("inverted_pendulum", [41, 41], 0.7), ("inverted_pendulum", [101, 101], 0.7),
+             ("inverted_pendulum", [201, 201], 0.7), ("dubins3d", [31, 31, 24], 5.0), ("dubins3d", [61, 61, 48], 1.0)]
+    tmp = Path(tempfile.mkdtemp(prefix="bench_crossover_"))
+    env = {**os.environ, "ROBUSTREACH_CACHE_DIR": str(tmp / "rr"), "TORCHINDUCTOR_CACHE_DIR": str(tmp / "inductor")}
+
+    def measure(case, mode):
+        cmd = [sys.executable, __file__, "--crossover-worker", json.dumps([*case, mode])]
+        return json.loads(run_process(cmd, threads, env)[2].strip().splitlines()[-1])
+
+    print("per RK stage, one thread; first rows of each backend build/compile into empty caches")
+    print(f"{'problem':28s} {'points':>8s} {'stages':>6s} {'eager ms':>9s} {'fused ms':>9s} {'compiled ms':>11s} "
+          f"{'build s':>8s} {'compile s':>9s}")
+    eager_fit = []
+    for k, case in enumerate(cases):
+        points, res = int(np.prod(case[1])), {m: measure(case, m) for m in (False, "fused", True)}
+        if k == 0:  # the same again with the caches now warm
+            warm = {m: measure(case, m) for m in ("fused", True)}
+            print(f"warm caches: fused load {warm['fused']['compile']:.3f} s, torch.compile {warm[True]['compile']:.2f} s "
+                  f"(cold: build {res['fused']['compile']:.2f} s, compile {res[True]['compile']:.2f} s)")
+        stages = res[False]["steps"] * 3
+        per = {m: 1e3 * r["wall"] / stages for m, r in res.items()}
+        eager_fit.append((points * len(case[1]), per[False] / 1e3))
+        print(f"{case[0] + ' ' + 'x'.join(map(str, case[1])):28s} {points:8d} {stages:6d} {per[False]:9.3f} "
+              f"{per['fused']:9.3f} {per[True]:11.3f} {res['fused']['compile']:8.2f} {res[True]['compile']:9.2f}")
+    x, y = np.array([p for p, _ in eager_fit], float), np.array([t for _, t in eager_fit])
+    c1, c0 = np.polyfit(x, y, 1)
+    print(f"eager stage ~ {c0 * 1e3:.2f} ms + {c1 * 1e9:.1f} ns x points x dims (steppers.EAGER_STAGE_S, EAGER_POINT_S); "
+          f"building the fused kernel pays when the eager solve would take longer than the build")
+
+
+def print_table(rows: list[dict]) -> None:
+    def cell(r, k, fmt):
+        return fmt.format(r[k]) if k in r else "skipped"
+
+    print("\n| problem | robustreach solve-grid | hj_reachability 0.7.0 very_high | ratio | "
+          "safe-set disagreement with a finer reference (ours vs hj) | peak memory (ours / hj) |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        for run, what in (("warm", "warm caches"), ("cold", "fresh machine (empty caches)")):
+            ratio = f"{r[f'ours_{run}'] / r[f'hj_{run}']:.2f}" if f"hj_{run}" in r else "-"
+            dis = f"{cell(r, 'ours_disagree', '{:.4f}')} vs {cell(r, 'hj_disagree', '{:.4f}')}"
+            mem = f"{r[f'ours_{run}_mb']:.0f} MB / " + (f"{r[f'hj_{run}_mb']:.0f} MB" if f"hj_{run}" in r else "-")
+            print(f"| {LABELS[r['problem']]}, {what} | {r[f'ours_{run}']:.2f} s | {cell(r, f'hj_{run}', '{:.2f} s')} | "
+                  f"{ratio} | {dis} | {mem} |")
+    for r in rows:
+        print(f"{r['problem']}: ours says \"{r['ours_warm_log']}\"; reference {r.get('reference', 'skipped')}; "
+              f"ours vs hj sign disagreement {cell(r, 'ours_vs_hj', '{:.4f}')}")
+    for r in rows:
+        if "hj_warm" in r:
+            warm, cold = r["ours_warm"] / r["hj_warm"], r["ours_cold"] / r["hj_cold"]
+            print(f"targets {r['problem']}: warm {warm:.2f} (<= 0.5: {'met' if warm <= 0.5 else 'NOT met'}), "
+                  f"fresh machine {cold:.2f} (<= 1.0: {'met' if cold <= 1.0 else 'NOT met'})")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--n", type=int, default=201, help="grid nodes per axis")
-    parser.add_argument("--reference-n", type=int, default=401, help="nodes per axis of the reference solve")
-    parser.add_argument("--reference-dissipation", default="local", choices=["global", "local"],
-                        help="Lax-Friedrichs variant of the reference solve (local: least dissipative)")
-    parser.add_argument("--hj-python", default=None, help="interpreter with hj_reachability 0.7.0 installed")
-    parser.add_argument("--threads", type=int, default=1,
-                        help="cores each solver is pinned to, and torch threads (0: no pinning, torch default)")
-    parser.add_argument("--repeat", type=int, default=3, help="solves per worker; the fastest is reported")
-    parser.add_argument("--also-eager", action="store_true", help="also time our solver without torch.compile")
-    parser.add_argument("--worker", choices=["ours", "hj"], help=argparse.SUPPRESS)
-    parser.add_argument("--out", help=argparse.SUPPRESS)
-    parser.add_argument("--compile", default="true", help=argparse.SUPPRESS)
-    parser.add_argument("--dissipation", default="global", help=argparse.SUPPRESS)
+    parser.add_argument("--problems", default=",".join(PROBLEMS), help=f"comma-separated subset of {list(PROBLEMS)}")
+    parser.add_argument("--hj-python", default=None, help="interpreter with hj_reachability 0.7.0 (else hj is skipped)")
+    parser.add_argument("--threads", type=int, default=1, help="cores both programs are pinned to (and our --threads)")
+    parser.add_argument("--no-reference", action="store_true", help="skip the finer reference solves")
+    parser.add_argument("--reference-dir", default=None, help="keep (and reuse) the reference solves here")
+    parser.add_argument("--hj-runs", type=int, default=2, choices=[1, 2],
+                        help="hj processes a problem (JAX keeps no compile cache between them; 1 saves time)")
+    parser.add_argument("--crossover", action="store_true", help="measure the costs behind solver.compile: auto")
+    parser.add_argument("--hj-worker", help=argparse.SUPPRESS)
+    parser.add_argument("--crossover-worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
-
-    if args.worker:
-        print(json.dumps((worker_ours if args.worker == "ours" else worker_hj)(args)))
-        return
-
-    from robustreach.grid import Grid
-    from robustreach.grid.value import GridValue
-
-    tmp = Path(tempfile.mkdtemp(prefix="bench_grid_"))
-    common = ["--threads", str(args.threads), "--repeat", str(args.repeat)]
-    print(f"true pendulum, {args.n}^2, horizon {HORIZON} s, WENO5 + TVD-RK3, CFL {CFL}; pinned to {args.threads or 'all'} "
-          f"of {os.cpu_count()} cores, best of {args.repeat} solves (a shared machine: timings are noisy)")
-    rows = []
-    runs = [("ours, global LF (compiled)", "true", "global"), ("ours, local LF (compiled)", "true", "local")]
-    runs += [("ours, global LF (eager)", "false", "global")] if args.also_eager else []
-    for label, flag, dissipation in runs:
-        out = tmp / f"ours_{flag}_{dissipation}.npz"
-        res, whole, err = run_worker(sys.executable, ["--worker", "ours", "--n", str(args.n), "--out", str(out),
-                                                      "--compile", flag, "--dissipation", dissipation, *common])
-        if res is None:
-            raise SystemExit(f"our solver failed: {err}")
-        rows.append((label, res, whole, GridValue.load(out).value_grid))
-
-    hj_python = hj_interpreter(args.hj_python)
-    hj_row = None
-    if hj_python is None:
-        print(f"hj_reachability: not importable, skipped (DESIGN.md reference: {HJ_REFERENCE_S} s of solve after JIT "
-              f"at 201^2, ~{HJ_REFERENCE_PROCESS_S:.0f} s whole process)")
-    else:
-        out = tmp / "hj.npy"
-        res, whole, err = run_worker(hj_python, ["--worker", "hj", "--n", str(args.n), "--out", str(out), *common])
-        if res is None:
-            print(f"hj_reachability: failed under {hj_python}: {err}")
+    if args.hj_worker:
+        return hj_worker(args.hj_worker)
+    if args.crossover_worker:
+        return crossover_worker(args.crossover_worker)
+    if args.crossover:
+        return crossover(args.threads)
+    if args.hj_python and not Path(args.hj_python).exists():
+        print(f"hj_reachability: {args.hj_python} does not exist; hj columns skipped")
+        args.hj_python = None
+    if args.hj_python:
+        check = subprocess.run([args.hj_python, "-c", "import hj_reachability, jax; print(hj_reachability.__version__)"],
+                               capture_output=True, text=True)
+        if check.returncode != 0:
+            print(f"hj_reachability: not importable under {args.hj_python}; hj columns skipped")
+            args.hj_python = None
         else:
-            hj_row = ("hj_reachability 0.7.0, very_high", res, whole, np.load(out))
-            rows.append(hj_row)
-
-    ref_out = tmp / "reference.npz"
-    ref, _, err = run_worker(sys.executable, ["--worker", "ours", "--n", str(args.reference_n), "--out", str(ref_out),
-                                              "--compile", "true", "--dissipation", args.reference_dissipation,
-                                              "--threads", str(args.threads), "--repeat", "1"])
-    if ref is None:
-        raise SystemExit(f"reference solve failed: {err}")
-    reference = GridValue.load(ref_out)
-    grid = Grid.from_domain(reference.domain, (args.n, args.n))
-    ref_safe = reference.value_np(grid.points().double().numpy()).reshape(grid.shape) > 0
-
-    print(f"reference: ours at {args.reference_n}^2, {args.reference_dissipation} LF "
-          f"(solve {ref['solve_s']:.2f} s, compile {ref['compile_s']:.1f} s)")
-    print(f"{'solver':34s} {'solve s':>8s} {'compile s':>9s} {'process s':>9s} {'safe %':>7s} {'disagree %':>10s}")
-    for label, res, whole, value in rows:
-        safe = value > 0
-        print(f"{label:34s} {res['solve_s']:8.3f} {res['compile_s']:9.2f} {whole:9.2f} {100 * safe.mean():7.2f} "
-              f"{100 * (safe != ref_safe).mean():10.3f}")
-    if args.also_eager:
-        print(f"compiled vs eager (global LF): max |dV| = {np.abs(rows[0][3] - rows[2][3]).max():.2e}")
-    hj_solve = hj_row[1]["solve_s"] if hj_row else HJ_REFERENCE_S
-    source = "measured" if hj_row else "DESIGN.md figure"
-    for label, res, _, _ in rows:
-        if label.startswith("ours") and res["compiled"]:
-            verdict = "met" if res["solve_s"] <= 0.5 * hj_solve else "NOT met"
-            print(f"target: {label} <= 0.5 x hj solve ({source}): {res['solve_s']:.3f} s vs {0.5 * hj_solve:.3f} s "
-                  f"-> {verdict} (ratio {res['solve_s'] / hj_solve:.2f}, {res['steps']} steps)")
+            print(f"hj_reachability {check.stdout.strip()} under {args.hj_python}")
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (math.nan,) * 3
+    print(f"{os.cpu_count()} cores, load average {load[0]:.1f} at start; both programs pinned to "
+          f"{args.threads or 'all'} core(s); whole processes, wall clock")
+    tmp = Path(tempfile.mkdtemp(prefix="bench_grid_"))
+    rows = []
+    for key in args.problems.split(","):
+        start = time.perf_counter()
+        rows.append(bench_problem(key, args, tmp))
+        print(f"{key}: measured in {time.perf_counter() - start:.0f} s", flush=True)
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (math.nan,) * 3
+    print_table(rows)
+    print(f"load average {load[0]:.1f} at the end (other users share these cores: compare ratios, not seconds)")
 
 
 if __name__ == "__main__":

@@ -14,13 +14,19 @@ from .registry import command
 
 @dataclass
 class GridConfig:
-    """The grid solve: nodes per dimension, horizon (None: until convergence), saved snapshots, device.
+    """The grid solve.
 
-    ``accuracy`` (``low | medium | high | very_high``) is the same preset as ``solver.accuracy``, kept
-    here because configs set it here. The rule: a preset fills ``solver.upwind`` and
-    ``solver.integrator`` only where those are not given; an explicit ``--solver.upwind`` or
-    ``--solver.integrator`` always wins. Setting ``grid.accuracy`` and a different ``solver.accuracy``
-    is an error."""
+    Args:
+        shape: nodes per dimension.
+        accuracy: ``low | medium | high | very_high``: the same preset as ``solver.accuracy`` (kept here
+            because configs set it here). The rule: a preset fills ``solver.upwind`` and
+            ``solver.integrator`` only where those are not given; an explicit ``--solver.upwind`` or
+            ``--solver.integrator`` always wins. A different ``solver.accuracy`` as well is an error.
+        horizon: seconds of time-to-go; null: until convergence (``solver.tolerance``).
+        save_times: evenly spaced snapshots ``V(x, tau)`` to keep in the checkpoint (null: none).
+        device: ``cpu`` or ``cuda``.
+        progress: show a progress bar.
+    """
 
     shape: list[int] = field(default_factory=lambda: [201, 201])
     accuracy: str | None = None

@@ -10,7 +10,10 @@ Boundaries: periodic axes wrap. Other axes extend the grid with ghost nodes on t
 two edge nodes (linear extrapolation); in difference form this repeats the edge difference. Linear
 extrapolation keeps the edge slope instead of forcing it to zero (constant extrapolation), which would
 invent a flat value beyond the domain and a spurious maximum or minimum at the edge; with
-Lax-Friedrichs dissipation it is stable (see tests).
+Lax-Friedrichs dissipation it is stable (see tests). Extrapolation alone does not make leaving the grid
+unsafe: the solver folds the distance to the edges into ``l`` for that (:mod:`.edges`).
+
+The fused C kernel (:mod:`.fused_source`) evaluates these same formulas; keep the two in step.
 """
 from __future__ import annotations
 

@@ -31,6 +31,7 @@ from .fused_source import source
 SCHEME_IDS = {"first_order": 0, "eno2": 1, "eno3": 2, "weno3": 3, "weno5": 4}
 FLAGS = ("-O3", "-march=native", "-std=c11", "-ffp-contract=off", "-fPIC", "-shared")
 MAX_DIMS = 16
+POINTS_PER_THREAD = 50_000
 _LOCK = threading.Lock()
 _LOADED: dict[str, ctypes.CDLL] = {}
 
@@ -145,8 +146,9 @@ class FusedStep:
         fixed = [self.pm, self.pp, self.f1, self.f2, self.D1, self.D2]
         self._fixed = [t.data_ptr() for t in fixed] + [self.alpha.data_ptr() if local else None]
         self._ptrs = (ctypes.c_void_p * 11)()
-        # Threads split each pass by the coordinate along axis 0 (a 1-D grid runs on one thread).
-        count = max(1, min(int(threads), shape[0] if n > 1 else 1))
+        # Threads split each pass by the coordinate along axis 0 (a 1-D grid runs on one thread); below
+        # ~50k nodes a stage is too short to repay waking the workers twice.
+        count = max(1, min(int(threads), shape[0] if n > 1 else 1, N // POINTS_PER_THREAD))
         edges = [round(k * shape[0] / count) for k in range(count + 1)] if n > 1 else [0, 1]
         self._ranges = [(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
         self._pool = ThreadPoolExecutor(len(self._ranges) - 1) if len(self._ranges) > 1 else None

@@ -85,60 +85,47 @@ static inline REAL weno5_SFX(REAL v1, REAL v2, REAL v3, REAL v4, REAL v5) {
     return (a1 * p1 + a2 * p2 + a3 * p3) / (6 * (a1 + a2 + a3));
 }
 
-/* Left and right derivatives at len points from the 2g difference streams d[k][t] (d at half-node
-   i - g + k for point i): left uses k = o + g, right the mirror k = g - o - 1 (derivatives._stencils). */
-static void combine_SFX(int64_t scheme, const REAL* const* d, int64_t len, REAL* restrict left, REAL* restrict right) {
-    const REAL *restrict d0 = d[0], *restrict d1 = d[1], *restrict d2 = d[2], *restrict d3 = d[3];
-    const REAL *restrict d4 = d[4], *restrict d5 = d[5];
+/* Left and right derivatives at the len points t * step of w: the difference at half-node i - g + k of
+   point q is f[k] * (w[q + B[k]] - w[q + A[k]]); left uses k = o + g, right the mirror k = g - o - 1
+   (derivatives._stencils). Interior points have A[k] = (k - g) s, B[k] = A[k] + s, f[k] = 1 / dx; edge
+   points get theirs from map_diff (wrap, repeated edge difference, or zero). GCC's -O3 versions the
+   loops for step == 1 (-fversion-loops-for-strides), so contiguous runs vectorise. */
+static void stencil_SFX(int64_t scheme, const REAL* w, int64_t len, int64_t step, const int64_t* A,
+                        const int64_t* B, const REAL* f, REAL* restrict left, REAL* restrict right) {
+    const int64_t a0 = A[0], a1 = A[1], a2 = A[2], a3 = A[3], a4 = A[4], a5 = A[5];
+    const int64_t b0 = B[0], b1 = B[1], b2 = B[2], b3 = B[3], b4 = B[4], b5 = B[5];
+    const REAL f0 = f[0], f1 = f[1], f2 = f[2], f3 = f[3], f4 = f[4], f5 = f[5];
+    #define DIFF(k) (f##k * (w[t * step + b##k] - w[t * step + a##k]))
     switch (scheme) {
-    case 0: for (int64_t t = 0; t < len; t++) { left[t] = d0[t]; right[t] = d1[t]; } break;
+    case 0: for (int64_t t = 0; t < len; t++) { left[t * step] = DIFF(0); right[t * step] = DIFF(1); } break;
     case 1: for (int64_t t = 0; t < len; t++) {
-                left[t] = eno2_SFX(d0[t], d1[t], d2[t]); right[t] = eno2_SFX(d3[t], d2[t], d1[t]); } break;
+                REAL d0 = DIFF(0), d1 = DIFF(1), d2 = DIFF(2), d3 = DIFF(3);
+                left[t * step] = eno2_SFX(d0, d1, d2); right[t * step] = eno2_SFX(d3, d2, d1); } break;
     case 2: for (int64_t t = 0; t < len; t++) {
-                left[t] = eno3_SFX(d0[t], d1[t], d2[t], d3[t], d4[t]);
-                right[t] = eno3_SFX(d5[t], d4[t], d3[t], d2[t], d1[t]); } break;
+                REAL d0 = DIFF(0), d1 = DIFF(1), d2 = DIFF(2), d3 = DIFF(3), d4 = DIFF(4), d5 = DIFF(5);
+                left[t * step] = eno3_SFX(d0, d1, d2, d3, d4); right[t * step] = eno3_SFX(d5, d4, d3, d2, d1); } break;
     case 3: for (int64_t t = 0; t < len; t++) {
-                left[t] = weno3_SFX(d0[t], d1[t], d2[t]); right[t] = weno3_SFX(d3[t], d2[t], d1[t]); } break;
+                REAL d0 = DIFF(0), d1 = DIFF(1), d2 = DIFF(2), d3 = DIFF(3);
+                left[t * step] = weno3_SFX(d0, d1, d2); right[t * step] = weno3_SFX(d3, d2, d1); } break;
     default: for (int64_t t = 0; t < len; t++) {
-                left[t] = weno5_SFX(d0[t], d1[t], d2[t], d3[t], d4[t]);
-                right[t] = weno5_SFX(d5[t], d4[t], d3[t], d2[t], d1[t]); } break;
+                REAL d0 = DIFF(0), d1 = DIFF(1), d2 = DIFF(2), d3 = DIFF(3), d4 = DIFF(4), d5 = DIFF(5);
+                left[t * step] = weno5_SFX(d0, d1, d2, d3, d4); right[t * step] = weno5_SFX(d5, d4, d3, d2, d1); } break;
     }
+    #undef DIFF
 }
 
-/* A block of len contiguous points at coordinate c of axis i (not the last axis): the neighbours along
-   the axis are whole rows s apart, so every stream is a contiguous row. */
-static void block_SFX(const layout_t* L, int64_t i, int64_t c, int64_t base, int64_t len, const REAL* w,
-                      double inv_dx, REAL* buf, REAL* pm, REAL* pp) {
+/* len points p, p + step, ... all at coordinate c of axis i: mapped (edge) or plain (interior) stencil. */
+static void run_SFX(const layout_t* L, int64_t i, int64_t c, int interior, int64_t p, int64_t len, int64_t step,
+                    const REAL* w, double inv_dx, REAL* pm, REAL* pp) {
     int64_t g = GHOST[L->scheme], N = L->shape[i], s = L->stride[i];
-    const REAL* d[6] = {0, 0, 0, 0, 0, 0};
+    int64_t A[6] = {0, 0, 0, 0, 0, 0}, B[6] = {0, 0, 0, 0, 0, 0};
+    REAL f[6] = {0, 0, 0, 0, 0, 0};
     for (int64_t k = 0; k < 2 * g; k++) {
-        int64_t a, b; int keep;
-        map_diff(c - g + k, N, L->per[i], L->cbc, &a, &b, &keep);
-        REAL* out = buf + k * len;
-        const REAL *ra = w + base + (a - c) * s, *rb = w + base + (b - c) * s;
-        REAL f = keep ? (REAL)inv_dx : (REAL)0;
-        for (int64_t t = 0; t < len; t++) out[t] = (rb[t] - ra[t]) * f;
-        d[k] = out;
+        int64_t a = c - g + k, b = a + 1; int keep = 1;
+        if (!interior) map_diff(c - g + k, N, L->per[i], L->cbc, &a, &b, &keep);
+        A[k] = (a - c) * s; B[k] = (b - c) * s; f[k] = keep ? (REAL)inv_dx : (REAL)0;
     }
-    combine_SFX(L->scheme, d, len, pm + base, pp + base);
-}
-
-/* One row along the last axis: its padded differences, then the streams are shifted views of them. */
-static void row_SFX(const layout_t* L, int64_t base, const REAL* w, double inv_dx, REAL* dl, REAL* pm, REAL* pp) {
-    int64_t i = L->n - 1, g = GHOST[L->scheme], N = L->shape[i];
-    const REAL* row = w + base;
-    for (int64_t q = 0; q < N - 1 + 2 * g; q++) {
-        int64_t j = q - g;
-        if (j >= 0 && j <= N - 2) continue;
-        int64_t a, b; int keep;
-        map_diff(j, N, L->per[i], L->cbc, &a, &b, &keep);
-        dl[q] = keep ? (row[b] - row[a]) * (REAL)inv_dx : (REAL)0;
-    }
-    REAL f = (REAL)inv_dx;
-    for (int64_t j = 0; j <= N - 2; j++) dl[j + g] = (row[j + 1] - row[j]) * f;
-    const REAL* d[6] = {0, 0, 0, 0, 0, 0};
-    for (int64_t k = 0; k < 2 * g; k++) d[k] = dl + k;
-    combine_SFX(L->scheme, d, N, pm + base, pp + base);
+    stencil_SFX(L->scheme, w + p, len, step, A, B, f, pm + p, pp + p);
 }
 
 int rr_derivs_SFX(const int64_t* I, const double* D, void* const* P, int64_t c0_begin, int64_t c0_end) {
@@ -146,25 +133,33 @@ int rr_derivs_SFX(const int64_t* I, const double* D, void* const* P, int64_t c0_
     const REAL* w = (const REAL*)P[0];
     REAL *pm = (REAL*)P[3], *pp = (REAL*)P[4];
     const double* inv_dx = D + 2;
-    int64_t n = L.n, s0 = L.stride[0], last = n - 1, Nl = L.shape[last];
-    int64_t maxblock = n > 1 ? s0 : 1;
-    REAL* buf = (REAL*)malloc(sizeof(REAL) * (6 * maxblock + Nl + 8));
-    if (!buf) return 1;
+    int64_t n = L.n, g = GHOST[L.scheme], last = n - 1;
+    /* The points of this call: the slabs c0 in [c0_begin, c0_end) of axis 0 (a 1-D grid: all of it). */
+    int64_t s0 = L.stride[0], lo = n > 1 ? c0_begin * s0 : 0, hi = n > 1 ? c0_end * s0 : L.N;
     for (int64_t i = 0; i < n; i++) {
         REAL *pmi = pm + i * L.N, *ppi = pp + i * L.N;
-        if (i == last) {
-            int64_t r0 = n > 1 ? c0_begin * (s0 / Nl) : 0, r1 = n > 1 ? c0_end * (s0 / Nl) : 1;
-            for (int64_t r = r0; r < r1; r++) row_SFX(&L, r * Nl, w, inv_dx[i], buf, pmi, ppi);
-        } else {
-            int64_t s = L.stride[i], Ni = L.shape[i];
-            for (int64_t c0 = c0_begin; c0 < c0_end; c0++)
-                for (int64_t q = 0; q < s0 / s; q++) {  /* blocks of s points inside the axis-0 slab */
-                    int64_t base = c0 * s0 + q * s, c = i == 0 ? c0 : q % Ni;
-                    block_SFX(&L, i, c, base, s, w, inv_dx[i], buf, pmi, ppi);
-                }
+        int64_t N = L.shape[i], s = L.stride[i], line = N * s;
+        if (i == last && n > 1) {
+            /* Rows along the last axis are short: one plain stencil over the whole range (reading across
+               row ends, inside the array), then the g edge points at each row's ends are redone mapped. */
+            int64_t a = lo > g ? lo : g, b = hi < L.N - g ? hi : L.N - g;
+            if (b > a) run_SFX(&L, i, g, 1, a, b - a, 1, w, inv_dx[i], pmi, ppi);
+            for (int64_t c = 0; c < N; c++)  /* edge coordinate c of every row: one run with stride N */
+                if (c < g || c > N - 1 - g) run_SFX(&L, i, c, 0, lo + c, (hi - lo) / N, N, w, inv_dx[i], pmi, ppi);
+            continue;
+        }
+        /* Lines along axis i: interior coordinates in one plain run, edge coordinates as mapped blocks. */
+        int64_t first = i == 0 ? 0 : lo, stop = i == 0 ? line : hi;
+        for (int64_t base = first; base < stop; base += line) {
+            int64_t c_lo = i == 0 ? c0_begin : 0, c_hi = i == 0 ? c0_end : N;
+            if (n == 1) { c_lo = 0; c_hi = N; }
+            int64_t in_lo = c_lo > g ? c_lo : g, in_hi = c_hi < N - g ? c_hi : N - g;
+            if (in_hi > in_lo)
+                run_SFX(&L, i, in_lo, 1, base + in_lo * s, (in_hi - in_lo) * s, 1, w, inv_dx[i], pmi, ppi);
+            for (int64_t c = c_lo; c < c_hi; c++)
+                if (c < g || c > N - 1 - g) run_SFX(&L, i, c, 0, base + c * s, s, 1, w, inv_dx[i], pmi, ppi);
         }
     }
-    free(buf);
     return 0;
 }
 

@@ -46,25 +46,29 @@ class Schemes(NamedTuple):
 class SolverSettings:
     """Scheme names and numerical parameters of :func:`robustreach.grid.solve_brt`.
 
-    accuracy: the preset (``low | medium | high | very_high``, as hj_reachability's ``with_accuracy``)
-    that picks ``upwind`` and ``integrator`` where those are not given; unset means ``very_high``. An
-    explicit ``upwind`` or ``integrator`` always wins over the preset (``preset("low", upwind="weno5")``
-    is WENO5 with RK1), so a preset never silently overrides a choice.
-    upwind: ``first_order | eno2 | eno3 | weno3 | weno5``; integrator: ``tvd_rk1 | tvd_rk2 | tvd_rk3``;
-    dissipation: ``global | local`` Lax-Friedrichs; cfl: fraction of the stable time step;
-    tolerance: convergence threshold on ``max |V_new - V_old| / dt`` (value units per second) when
-    solving to convergence; max_horizon: time-to-go cap for convergence runs; boundary: ghost-node
-    extrapolation on non-periodic axes (``linear | constant``).
-    edges: ``conservative`` (default): leaving the grid through a non-periodic edge counts as failure
-    (see :mod:`.edges`); ``extrapolate``: the edges only extrapolate V, so a trajectory that leaves is not
-    followed and the result may be optimistic there (the solution records it).
-    formulation: ``tube`` (default): ``dV/dtau = min(0, Hhat)``, V never rises with the horizon;
-    ``vi``: the variational-inequality step ``V <- min(V + h Hhat, l)`` (the same set in exact arithmetic,
-    not monotone numerically; kept to compare with older results).
-    dtype: ``float32 | float64``.
-    compile: ``"auto"`` (default), ``"fused"``, ``True`` or ``False``: how a step runs (see
-    :mod:`.steppers`): ``"fused"`` the C kernel (CPU), ``True`` ``torch.compile`` (inductor cache in
-    robustreach's cache directory), ``False`` eager torch; ``"auto"`` picks by device and measured cost.
+    Args:
+        accuracy: the preset (``low | medium | high | very_high``, as hj_reachability's
+            ``with_accuracy``) that picks ``upwind`` and ``integrator`` where those are not given; unset
+            means ``very_high``. An explicit ``upwind`` or ``integrator`` always wins over the preset
+            (``preset("low", upwind="weno5")`` is WENO5 with RK1): a preset never overrides a choice.
+        upwind: ``first_order | eno2 | eno3 | weno3 | weno5`` (unset: from ``accuracy``).
+        integrator: ``tvd_rk1 | tvd_rk2 | tvd_rk3`` (unset: from ``accuracy``).
+        dissipation: ``global | local`` Lax-Friedrichs.
+        cfl: fraction of the stable time step.
+        tolerance: convergence threshold on ``max |V_new - V_old| / dt`` (value units per second) when
+            solving to convergence.
+        max_horizon: time-to-go cap for convergence runs.
+        boundary: ghost-node extrapolation of V on non-periodic axes (``linear | constant``).
+        edges: ``conservative``: leaving the grid through a non-periodic edge counts as failure (see
+            :mod:`robustreach.grid.edges`); ``extrapolate``: the edges only extrapolate V, a trajectory
+            that leaves is not followed and the set may be optimistic there (the solution says so).
+        formulation: ``tube``: ``dV/dtau = min(0, Hhat)``, V never rises with the horizon; ``vi``: the
+            step ``V <- min(V + h Hhat, l)`` (the same set in exact arithmetic, not monotone numerically;
+            kept to compare with older results).
+        dtype: ``float32 | float64``.
+        compile: how a step runs (:mod:`robustreach.grid.steppers`): ``fused``: a C kernel built once
+            with the system's C compiler and cached (CPU); ``true``: ``torch.compile``, inductor cache in
+            robustreach's cache directory; ``false``: eager torch; ``auto``: picked by device and cost.
     """
 
     accuracy: Optional[Accuracy] = None

@@ -4,12 +4,14 @@ Every backend computes ``V -> min(RK(V), l)`` with the same formulas and reports
 and largest change of V. The choice for ``SolverSettings.compile = "auto"`` follows measured costs on the
 2-core development CPU (``scripts/bench_grid.py --crossover`` re-measures them):
 
-- CPU: the fused kernel whenever a C compiler exists. Its solve is about as fast as the inductor-compiled
-  step and it loads in milliseconds once built, where ``torch.compile`` spends 2.5-8 s a process with a
-  warm cache (dynamo traces the step every time) and 15-30 s cold. Building it costs ~1.5 s of CPU once
-  per machine, so before it is cached it is built only when the eager solve would take longer than that
-  (tiny grids and short horizons stay eager); convergence runs, whose length is unknown, build it once
-  the eager steps have cost as much (so at worst twice the better choice is spent: the ski-rental rule).
+- CPU: the fused kernel whenever a C compiler exists. Measured (one thread, shared machine): a WENO5
+  stage at 201^2 takes 0.38 ms fused, 0.58 ms inductor-compiled, 5.2 ms eager; at 61x61x48 2.7, 3.4 and
+  53 ms. The kernel loads in 1 ms once built, where ``torch.compile`` spends 4.6 s a process with a warm
+  cache (dynamo traces the step every time) and 12-18 s cold, so on a CPU compiling never wins.
+  Building the kernel costs 1.5 s once per machine, so before it is cached it is built only when the
+  eager solve is expected to take longer than that (tiny grids and short horizons stay eager);
+  convergence runs, whose length is unknown, build it once the eager steps have cost as much (at worst
+  twice the better choice: the ski-rental rule).
 - CUDA: ``torch.compile`` (inductor cache in robustreach's cache directory) when the solve has enough
   stages to repay a warm-cache compile, eager otherwise. Not measured on a GPU in this repository: the
   threshold is an estimate (about 100 kernel launches of ~8 us a stage eager against ~3 s of compile).
@@ -30,11 +32,12 @@ from .grid import Grid
 from .settings import SolverSettings
 from .time_integration import Euler, tvd_rk
 
-# Eager torch on the 2-core CPU, one thread: a stage costs about EAGER_STAGE_S + EAGER_POINT_S * points
-# (WENO5 + RK3, 2-D to 4-D grids; measured with scripts/bench_grid.py --crossover).
-EAGER_STAGE_S = 1.5e-3
-EAGER_POINT_S = 1.5e-7
-FUSED_BUILD_S = 1.5  # building the fused kernel once: ~1.5 s of CPU (cc -O3 on ~300 lines of C)
+# Eager torch on the 2-core CPU, one thread: a stage costs about EAGER_STAGE_S + EAGER_POINT_S * points *
+# dims (WENO5 + RK3; scripts/bench_grid.py --crossover: 0.44 ms at 41^2, 5.2 ms at 201^2, 53 ms at
+# 61x61x48; the fit errs low in 3-D, towards staying eager). The fused kernel runs a stage 10-20x faster.
+EAGER_STAGE_S = 3e-4
+EAGER_POINT_S = 6e-8
+FUSED_BUILD_S = 1.5  # building the fused kernel once: 1.5 s (cc -O3, ~250 lines of C); loading it: 1 ms
 # CUDA: compile when the solve has at least this many stages (see the module docstring).
 CUDA_COMPILE_STAGES = 4000
 # Eager mode: below this many grid points op overhead dominates and stacking the stencils wins; above
@@ -50,9 +53,9 @@ def use_persistent_inductor_cache() -> str:
     return os.environ["TORCHINDUCTOR_CACHE_DIR"]
 
 
-def eager_estimate(num_points: int, stages: int) -> float:
-    """Seconds an eager solve of ``stages`` RK stages on ``num_points`` nodes is expected to take (CPU)."""
-    return stages * (EAGER_STAGE_S + EAGER_POINT_S * num_points)
+def eager_estimate(num_points: int, dims: int, stages: int) -> float:
+    """Seconds an eager solve of ``stages`` RK stages on a ``dims``-D grid is expected to take (CPU)."""
+    return stages * (EAGER_STAGE_S + EAGER_POINT_S * num_points * dims)
 
 
 class TorchStep:
@@ -116,9 +119,7 @@ class FusedStepper:
         self.make_fused, self.eager, self.build_at, self.strict = make_fused, eager, build_at, strict
         self.kernel: fused.FusedStep | None = None
         self.compile_time, self._rise, self.last_change = 0.0, -math.inf, math.inf
-        self.backend = "eager"
-        if build_at <= 0:
-            self._switch()
+        self.backend = "fused" if build_at <= 0 else "eager"  # built (or loaded) on the first step: timed
 
     def _switch(self) -> None:
         """Build (or load) the kernel; without ``strict`` (auto mode) a failure keeps the eager step."""
@@ -130,6 +131,7 @@ class FusedStepper:
             if self.strict:
                 raise
             warnings.warn(f"the fused kernel is unavailable ({err}); solving in eager mode")
+            self.backend = "eager"
             return
         self.compile_time, self.backend = time.perf_counter() - start, "fused"
 
@@ -175,7 +177,7 @@ def make_stepper(settings: SolverSettings, grid: Grid, device: torch.device, bui
         return torch_step(math.inf)
     if fused.is_cached():
         return FusedStepper(make_fused, torch_step(math.inf), 0.0, strict=False)
-    per_step = eager_estimate(num, stages_per_step)
+    per_step = eager_estimate(num, grid.ndim, stages_per_step)
     if known_steps is None:  # ski rental: build once the eager steps cost what the build does
         build_at = math.ceil(FUSED_BUILD_S / per_step)
     else:
