@@ -65,7 +65,7 @@ def _check_archive(path: Path, what: str) -> None:
                                   "altered or truncated after it was written)")
 
 
-def load_trusted(path: str | Path, map_location: str | torch.device = "cpu", what: str = "checkpoint") -> dict:
+def load_trusted(path: str | Path, map_location: Any = "cpu", what: str = "checkpoint") -> dict:
     """``torch.load(path, weights_only=True)`` after a CRC-32 check of the archive; one clear error naming the file.
 
     Returns the checkpoint, which must be a dict. Raises :class:`CheckpointNotFoundError` (also a ``FileNotFoundError``) for a missing file and

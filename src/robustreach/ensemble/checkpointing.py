@@ -100,7 +100,7 @@ class TrainingCheckpoints(pl.Callback):
         done = trainer.current_epoch + 1
         # Every rank must take the same decision: save_checkpoint is collective under DDP.
         stop = bool(trainer.strategy.reduce_boolean_decision(self._requested, all=False))
-        final = trainer.max_epochs is not None and done >= trainer.max_epochs
+        final = trainer.max_epochs is not None and 0 <= trainer.max_epochs <= done  # -1: no last epoch
         if self.every_n_epochs and done % self.every_n_epochs == 0:
             trainer.save_checkpoint(self.dirpath / self.numbered_name(done), weights_only=False)
         if stop or final or (self.last_every_n_epochs and done % self.last_every_n_epochs == 0):
