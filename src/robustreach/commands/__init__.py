@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "reproduce pendulum": ("Reproduce the paper's pendulum study: safe sets, baselines, ablation over M.",
                            "reproduce"),
     "reproduce turtlebot": ("Reproduce the paper's TurtleBot study on the simulated payload vehicle.", "reproduce"),
+    "reproduce gym": ("Safety under sample and hold on an unmodified gymnasium env (MuJoCo's cart-pole).",
+                      "reproduce"),
 }
 
 

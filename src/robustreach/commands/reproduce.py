@@ -32,3 +32,22 @@ def reproduce_turtlebot(study, out: str, quick: bool, resolved_config: dict) -> 
     from ..experiments.turtlebot import run_turtlebot_study
 
     run_turtlebot_study(study.quick() if quick else study, out)
+
+
+def _gym_study_type():
+    from ..experiments.gym_config import GymStudyConfig
+    return GymStudyConfig
+
+
+@command("reproduce gym", "Safety under sample and hold on an unmodified gymnasium env (MuJoCo's cart-pole).",
+         {"study": _gym_study_type()},
+         {"env": (str, "InvertedPendulum-v5", "gymnasium id (its declared system: study.system or built in)"),
+          "out": (str, "results/gym", "output directory"),
+          "quick": (bool, False, "reduced run: 21^4 grids, a short neural fit, 50 episodes a policy")})
+def reproduce_gym(study, env: str, out: str, quick: bool, resolved_config: dict) -> None:
+    from dataclasses import replace
+
+    from ..experiments.gym_study import run_gym_study
+
+    study = replace(study, env=env)
+    run_gym_study(study.quick() if quick else study, out)

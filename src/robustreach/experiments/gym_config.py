@@ -1,0 +1,96 @@
+"""The gymnasium study's configuration: an unmodified MuJoCo env, a declared failure set, sample and hold."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from ..config import TrainerConfig
+from ..ensemble.config import EnsembleConfig
+from ..gym.config import GymCollectConfig
+from ..neural.config import ValueTrainingConfig
+
+# The declared systems of the envs the study knows (state order = MuJoCo's qpos, then qvel). The velocity
+# boxes are artificial edges: the solvers treat leaving them as failure (conservative edges).
+DECLARATIONS: dict[str, dict] = {
+    "InvertedPendulum-v5": {
+        "name": "inverted_pendulum_v5",
+        "states": [{"name": "x", "lo": -1.0, "hi": 1.0}, {"name": "theta", "lo": -0.3, "hi": 0.3},
+                   {"name": "xdot", "lo": -6.0, "hi": 6.0, "derivative_of": "x"},
+                   {"name": "thetadot", "lo": -8.0, "hi": 8.0, "derivative_of": "theta"}],
+        "controls": {"names": ["force"], "lo": [-3.0], "hi": [3.0]},
+        "keep_in": [{"state": "theta", "abs_le": 0.2}, {"state": "x", "abs_le": 0.9}],
+    },
+}
+
+
+def _default_ensemble() -> EnsembleConfig:
+    return EnsembleConfig(hidden=[256, 256, 256], lr=1e-3, max_epochs=60)
+
+
+def _default_value() -> ValueTrainingConfig:
+    return ValueTrainingConfig(steps=4000, batch_points=8192, pool_size=200_000, validation_interval=1000,
+                               table_resolution=31)
+
+
+@dataclass
+class GymStudyConfig:
+    """The sample-and-hold study on a gymnasium env (defaults: MuJoCo's cart-pole, ``InvertedPendulum-v5``).
+
+    Args:
+        env: gymnasium id; its declaration comes from ``system`` or :data:`DECLARATIONS`.
+        system: a declaration (states, controls, keep_in/keep_out) overriding the built-in one.
+        collection: exploration through the gymnasium adapter (``set_state`` resets over the box).
+        calibration_samples: held-out transitions for the calibrated bounds (another seed).
+        ensemble: the control-affine ensemble; alpha, gamma: our bounds' multiples of its spread.
+        calibration_level: ``1 - epsilon`` of the calibrated bounds.
+        grid_shape: every grid solve's nodes.
+        holds: discrete-time horizon in env steps (``holds * dt`` seconds).
+        substeps, controls_per_axis: the discrete solver's box integration and held-control candidates.
+        continuous_horizon, accuracy: the continuous-time grid solve shown for comparison.
+        neural: also solve ours with the neural solver (certified for the hold); value: its training.
+        certify_samples: starts of the neural value's sample-and-hold certification and of its margin.
+        episodes, steps: closed loop per policy and filter (the env's own dt per step).
+        policies: nominal policies (``random``, ``push``).
+        seed: data, ensemble and episodes.
+        trainer: how Lightning trains (default: one CPU device).
+    """
+
+    env: str = "InvertedPendulum-v5"
+    system: dict | None = None
+    collection: GymCollectConfig = field(default_factory=lambda: GymCollectConfig(samples=5000, hold=1, run_steps=20))
+    calibration_samples: int = 2000
+    ensemble: EnsembleConfig = field(default_factory=_default_ensemble)
+    alpha: float = 3.0
+    gamma: float = 3.0
+    calibration_level: float = 0.99
+    grid_shape: list[int] = field(default_factory=lambda: [31, 31, 31, 31])
+    holds: int = 50
+    substeps: int = 4
+    controls_per_axis: int = 5
+    continuous_horizon: float = 2.0
+    accuracy: str = "high"
+    neural: bool = True
+    value: ValueTrainingConfig = field(default_factory=_default_value)
+    certify_samples: int = 2000
+    episodes: int = 200
+    steps: int = 250
+    policies: list[str] = field(default_factory=lambda: ["random", "push"])
+    seed: int = 0
+    trainer: TrainerConfig | None = None
+
+    def declaration(self) -> dict:
+        if self.system is not None:
+            return dict(self.system)
+        if self.env not in DECLARATIONS:
+            raise ValueError(f"no built-in declaration for env {self.env!r} (known: {sorted(DECLARATIONS)}); "
+                             "give one as study.system")
+        return DECLARATIONS[self.env]
+
+    def quick(self) -> "GymStudyConfig":
+        """The reduced run (``--quick``): a coarser grid, a shorter neural fit, 50 episodes a policy."""
+        return replace(self, grid_shape=[21, 21, 21, 21], holds=30, episodes=50, certify_samples=500,
+                       ensemble=replace(self.ensemble, max_epochs=30),
+                       value=replace(self.value, steps=1500, batch_points=4096, pool_size=50_000,
+                                     validation_interval=500, table_resolution=21))
+
+
+__all__ = ["GymStudyConfig", "DECLARATIONS"]

@@ -1,0 +1,190 @@
+"""Safety under sample and hold on an unmodified gymnasium env (default: MuJoCo's cart-pole).
+
+The env holds each action for ``dt`` (0.04 s for ``InvertedPendulum-v5``). Pipeline:
+
+1. data only through the gymnasium adapter (``set_state`` resets over the declared box, random actions);
+2. the ensemble; bounds ours (alpha = gamma = 3), mean dynamics and calibrated (held-out calibration);
+3. the discrete-time robust safe set on the grid (ours: the recommended checkpoint; mean; calibrated),
+   the continuous-time grid set for comparison, and ours with the neural solver, certified for the hold
+   (its level raised until held-control worst-case rollouts on the learned model stay inside) and
+   filtered with a measured one-hold margin;
+4. closed loop in the unmodified env: ``episodes`` of ``steps`` env steps from starts inside each set,
+   set through MuJoCo's state, under each nominal policy, unfiltered and filtered.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import ConfigError
+from ..evaluate.closed_loop import inside_starts, make_policy, run_episode, summarise
+from ..files import write_json
+from ..filter import SafetyFilter
+from ..filter.discrete import DiscreteSafetyFilter
+from ..filter.hold_margin import hold_margin
+from ..grid import Grid
+from ..grid.discrete import DiscreteSettings, solve_discrete
+from ..grid.discrete_boxes import candidate_controls
+from ..grid.discrete_value import DiscreteGridValue
+from ..gym import GymPlant
+from ..gym.collect import collect_transitions
+from ..gym.env import EnvState, env_dt, make_env
+from ..systems import make_system
+from ..uncertainty import BoundsConfig, build_uncertain_model
+from ..uncertainty.calibrated import calibrated_bounds
+from ..uncertainty.coverage import coverage_table
+from .common import device_arguments, solve_on_grid
+from .gym_config import GymStudyConfig
+from .gym_figures import plot_episode_pair, plot_set_slice
+
+FILTERS = ("mean_filter", "ours_grid_filter", "ours_neural_filter", "ours_continuous_filter", "calibrated_grid_filter")
+
+
+def solve_held(model, system, grid: Grid, cfg: GymStudyConfig, dt: float) -> DiscreteGridValue:
+    """The discrete-time (sample-and-hold) robust value of ``model`` over ``cfg.holds`` holds of ``dt``."""
+    settings = DiscreteSettings(dt=dt, substeps=cfg.substeps, controls_per_axis=cfg.controls_per_axis)
+    sol = solve_discrete(model, system.failure, grid, settings, cfg.holds, device="cpu")
+    return DiscreteGridValue.from_solution(sol, grid, system.describe(), system.controls, system.domain,
+                                           {"model": model.name, "holds": cfg.holds})
+
+
+def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
+    """Run the study; write ``metrics.json``, ``sets.png``, ``episode.png`` and the value checkpoints
+    (``robust_grid.npz``, the recommended one; ``mean_grid.npz``; ``calibrated_grid.npz``;
+    ``continuous_grid.npz``; ``robust_neural.ckpt``) into ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    started, times = time.perf_counter(), {}
+
+    def lap(name: str, since: float) -> float:
+        times[name] = time.perf_counter() - since
+        return time.perf_counter()
+
+    t = time.perf_counter()
+    system = make_system(declaration=cfg.declaration())
+    collection = replace(cfg.collection, env=cfg.env, seed=cfg.seed)
+    data = collect_transitions(system, collection)
+    calibration = collect_transitions(system, replace(collection, samples=cfg.calibration_samples, seed=cfg.seed + 1))
+    heldout = collect_transitions(system, replace(collection, samples=2000, seed=cfg.seed + 2))
+    off = collect_transitions(system, replace(collection, samples=2000, seed=cfg.seed + 3, reset="env", run_steps=200))
+    env = make_env(cfg.env, collection.kwargs)
+    dt = env_dt(env)
+    log(f"data: {len(data)} transitions of {cfg.env} (hold dt = {dt} s)")
+    t = lap("data_s", t)
+
+    from ..ensemble.train import train_ensemble
+    ensemble, trainer = train_ensemble(data, cfg.ensemble, cfg.trainer, seed=cfg.seed)
+    trainer.save_checkpoint(out / "ensemble.ckpt")
+    t = lap("ensemble_s", t)
+    bounds = dict(ensemble=None, alpha=cfg.alpha, gamma=cfg.gamma)
+    models = {"ours": build_uncertain_model(system, BoundsConfig(kind="ours", **bounds), ensemble),
+              "mean": build_uncertain_model(system, BoundsConfig(kind="mean", **bounds), ensemble),
+              "calibrated": calibrated_bounds(ensemble, system, calibration, cfg.calibration_level, training=data)}
+    metrics: dict = {"config": _plain(asdict(cfg)), "env": cfg.env, "dt": dt, "data": {"samples": len(data)},
+                     "coverage": coverage_table(models, {"set_state resets over the box (as training)": heldout,
+                                                         "env resets, long runs (off distribution)": off})}
+
+    grid = Grid.from_domain(system.domain, cfg.grid_shape)
+    values = {}
+    for name, kind in (("ours_grid", "ours"), ("mean_grid", "mean"), ("calibrated_grid", "calibrated")):
+        values[name] = solve_held(models[kind], system, grid, cfg, dt)
+        values[name].save(out / ("robust_grid.npz" if name == "ours_grid" else f"{name}.npz"))
+        t = lap(f"{name}_s", t)
+        log(f"{name}: discrete-time, {cfg.holds} holds, safe share {(values[name].value_grid > 0).mean():.1%}")
+    cont = solve_on_grid(models["ours"], system.failure, grid, system.describe(), cfg.accuracy, cfg.continuous_horizon)
+    values["ours_continuous"] = cont.value
+    cont.value.save(out / "continuous_grid.npz")
+    t = lap("continuous_s", t)
+
+    gen = torch.Generator().manual_seed(cfg.seed)
+    candidates = candidate_controls(system.controls, cfg.controls_per_axis)
+    filters = {"mean_filter": DiscreteSafetyFilter(values["mean_grid"], outside="safe"),
+               "ours_grid_filter": DiscreteSafetyFilter(values["ours_grid"], outside="safe"),
+               "calibrated_grid_filter": DiscreteSafetyFilter(values["calibrated_grid"], outside="safe"),
+               "ours_continuous_filter": SafetyFilter(values["ours_continuous"], outside="safe")}
+    if cfg.neural:
+        neural = _neural(models["ours"], system, cfg, dt, cont.value, gen, candidates, metrics, log)
+        neural.save(out / "robust_neural.ckpt")
+        values["ours_neural"] = neural
+        filters["ours_neural_filter"] = SafetyFilter(neural, threshold=metrics["neural"]["hold_margin"], outside="safe")
+        t = lap("neural_s", t)
+    points = grid.points()
+    metrics["safe_share"] = {k: float((v.value(points).numpy() > v.level).mean()) for k, v in values.items()}
+
+    plant = GymPlant(env, EnvState(env, "auto", system.state_dim))
+    fail = lambda x: system.failure_np(np.asarray(x, np.float64))[0]  # noqa: E731
+    rng = np.random.default_rng(cfg.seed)
+    starts = {name: _starts(f, cfg.episodes, rng) for name, f in filters.items()}
+    metrics["starts"] = {name: len(s) for name, s in starts.items()}
+    unfiltered_from = next((n for n in ("ours_grid_filter", *filters) if len(starts[n])), None)
+    metrics["unfiltered_starts_from"] = unfiltered_from
+    metrics["policies"] = {}
+    for policy in cfg.policies:
+        row: dict = {"failure_rate": {}, "intervention_rate": {}, "mean_time_to_failure": {}}
+        runs = {"unfiltered": (None, starts[unfiltered_from] if unfiltered_from else []),
+                **{n: (f, starts[n]) for n, f in filters.items()}}
+        for name, (filt, xs) in runs.items():
+            if not len(xs):  # an empty set has no start inside it: nothing to measure
+                row["failure_rate"][name] = row["mean_time_to_failure"][name] = row["intervention_rate"][name] = None
+                continue
+            ref = filt or filters["ours_grid_filter"]  # the push policy pushes against our value
+            eps = [run_episode(plant, make_policy(policy, ref, np.random.default_rng([cfg.seed, i])), fail, cfg.steps,
+                               x0, filt, seed=cfg.seed * 100_003 + i) for i, x0 in enumerate(xs)]
+            s = summarise(eps, dt)
+            row["failure_rate"][name], row["mean_time_to_failure"][name] = s["failure_rate"], s["mean_time_to_failure"]
+            row["intervention_rate"][name] = s["intervention_rate"] if filt is not None else None
+            row.setdefault("outside_rate", {})[name] = s["outside_rate"] if filt is not None else None
+        metrics["policies"][policy] = row
+        log(f"{policy}: failure rates {row['failure_rate']}")
+    t = lap("closed_loop_s", t)
+
+    plot_set_slice(values, grid, system, out / "sets.png")
+    if len(starts["ours_grid_filter"]):
+        metrics["figure_episode"] = plot_episode_pair(plant, filters["ours_grid_filter"], system, fail, cfg, starts,
+                                                      out / "episode.png")
+    lap("figures_s", t)
+    metrics["wall_times_s"] = {**times, "total_s": time.perf_counter() - started}
+    write_json(out / "metrics.json", metrics)
+    log(f"wrote {out / 'metrics.json'} in {metrics['wall_times_s']['total_s']:.0f} s")
+    return metrics
+
+
+def _starts(safety_filter, count: int, rng: np.random.Generator) -> np.ndarray:
+    """Uniform random states inside the filter's set, or none if the set is (nearly) empty."""
+    try:
+        return inside_starts(safety_filter, count, rng)
+    except ConfigError:
+        return np.zeros((0, safety_filter.value_function.state_dim))
+
+
+def _neural(model, system, cfg: GymStudyConfig, dt: float, reference, gen, candidates, metrics: dict, log):
+    """Ours with the neural solver; level certified for the hold; the filter's measured one-hold margin."""
+    from ..grid.discrete_certify import certify_sample_and_hold
+    from ..neural.fit import fit_value
+
+    neural = fit_value(model, system, cfg.continuous_horizon, cfg.value, reference=reference,
+                       trainer_kwargs=device_arguments(cfg.trainer), system=system.describe())
+    cert = certify_sample_and_hold(neural, model, dt, cfg.certify_samples, steps=cfg.holds, substeps=cfg.substeps,
+                                   seed=cfg.seed)
+    neural.level = cert.level
+    lo, hi = (torch.as_tensor(b, dtype=torch.float32) for b in neural.solved_box())
+    x = lo + (hi - lo) * torch.rand(20 * cfg.certify_samples, system.state_dim, generator=gen)
+    v = neural.value(x)
+    near = x[(v > neural.level) & (v < neural.level + 0.1 * float(v.abs().max()))][: cfg.certify_samples]
+    margin = hold_margin(neural, model, dt, near, candidates, cfg.substeps)
+    metrics["neural"] = {"certificate": cert.describe(), "level": cert.level, "certified": cert.certified,
+                         "hold_margin": margin, "train_time_s": neural.info.get("train_time_s")}
+    log(f"neural: {cert.describe()}; one-hold margin {margin:.4f}")
+    return neural
+
+
+def _plain(obj):
+    import json
+    return json.loads(json.dumps(obj, default=str))
+
+
+__all__ = ["run_gym_study", "GymStudyConfig", "FILTERS", "solve_held"]
