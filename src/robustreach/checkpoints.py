@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -60,15 +61,18 @@ def read_payload(path: str | Path) -> dict[str, Any]:
             with np.load(path, allow_pickle=False) as data:
                 return {k: data[k] for k in data.files}
         if suffix in TORCH_SUFFIXES:
-            import torch
+            from .trusted_load import CheckpointReadError, load_trusted
 
-            payload = torch.load(path, map_location="cpu", weights_only=True)
+            try:  # CRC-checked (torch.load alone misses flipped bytes) and weights-only
+                payload = load_trusted(path, what="value-function checkpoint")
+            except CheckpointReadError as err:
+                raise CheckpointError(str(err)) from err
             if not isinstance(payload, dict):
                 raise CheckpointError(f"{path}: holds a {type(payload).__name__}, not a checkpoint dict")
             return payload
     except CheckpointError:
         raise
-    except (zipfile.BadZipFile, EOFError, OSError, KeyError, ValueError, RuntimeError, TypeError) as err:
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, KeyError, ValueError, RuntimeError, TypeError) as err:
         raise CheckpointError(f"{path}: not a readable robustreach value-function checkpoint (truncated, corrupt "
                               f"or written by something else): {type(err).__name__}: {err}") from err
     except Exception as err:  # noqa: BLE001  (torch's unpickler raises its own types for foreign objects)
