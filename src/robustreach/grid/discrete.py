@@ -15,9 +15,11 @@ of the control box (its vertices, 0 and a per-component grid), so the maximum is
 maximum over the box. The boxes do not depend on ``V``: they are computed once, then every iteration is
 one gather-and-minimum pass over (node, candidate) pairs, in chunks of bounded memory.
 
-Edges (``edges="conservative"``, default): a hold whose enclosure leaves a non-periodic edge of the grid
-at any moment counts as failure: that candidate's value is ``min(min l, 0) - excess``. ``"clip"`` clamps
-the boxes into the grid instead (optimistic at the edges; flagged in the caveats).
+Edges (``edges="conservative"``, default): a hold whose states leave a non-periodic edge of the grid
+at any moment (the boxes bound the states between samples too) counts as failure: that candidate's
+value is ``edge_value - excess`` with ``edge_value = min(min l, 0)`` and ``excess`` how far it left,
+below every value the failure function takes on the grid. ``"clip"`` clamps the boxes into the grid
+instead (optimistic at the edges; flagged in the caveats).
 
 The recursion is monotone (``V_{k+1} <= V_k``) in exact arithmetic; the largest rise that round-off
 produced is recorded as ``max_increase`` and removed (``V_{k+1} = min(V_{k+1}, V_k)``), so the safe set
@@ -131,9 +133,11 @@ class DiscreteSolution:
 class HeldPairs:
     """Every (node, candidate) pair's held-step box, as the block of nodes it spans and its end fractions.
 
-    Built once per solve (the boxes do not depend on ``V``); pairs are grouped by the number of nodes
-    their box spans per axis, so :meth:`candidate_values` is one padding-free gather pass per group.
-    Stored per pair: a flat base index (8 bytes), the end fractions (``8 n``) and the edge cap (4).
+    Built once per solve (the boxes do not depend on ``V``). A pair whose hold leaves the grid (edges
+    ``conservative``) has a fixed value, ``edge_value - excess``; the others are grouped by the number of
+    nodes their box spans per axis, so :meth:`candidate_values` is one padding-free gather pass per group.
+    Stored per pair: the edge charge (4 bytes); per pair inside: a flat base index and its pair id (16)
+    and the end fractions (``8 n``).
     """
 
     def __init__(self, grid: Grid, table: FieldTable, candidates: Tensor, settings: DiscreteSettings,
@@ -144,7 +148,7 @@ class HeldPairs:
         size = torch.tensor(grid.shape, device=device)
         per = torch.tensor(grid.periodic, device=device)
         points = grid.points(device, torch.float64)
-        first = torch.empty(N * C, n, dtype=torch.int64, device=device)
+        first = torch.empty(N * C, n, dtype=torch.int16, device=device)
         span = torch.empty(N * C, n, dtype=torch.int16, device=device)
         ta = torch.empty(N * C, n, dtype=torch.float32, device=device)
         tb = torch.empty_like(ta)
@@ -154,33 +158,38 @@ class HeldPairs:
         for c in range(C):  # pair p = node * C + c
             u = candidates[c].to(device, torch.float64)
             rates = table.rate_table(u)
+            lookup = table.rate_lookup(u)
             M, Ainv = hold_matrices(table, u.abs()[None], settings.dt / settings.substeps)
             for a in range(0, N, chunk):
                 b = min(N, a + chunk)
                 box = hold_boxes(table, points[a:b], u.expand(b - a, -1), settings.dt, settings.substeps,
-                                 start_rates=rates[a:b], rates=rates, matrices=(M, Ainv))
+                                 start_rates=rates[a:b], rates=lookup, matrices=(M, Ainv))
                 sl, sh = index_boxes(box.lo, box.hi, table.lo, table.h, size, per, pad=INDEX_PAD)
                 f, q, fa, fb = cell_span(sl, sh, size, per)
                 rows = torch.arange(a, b, device=device) * C + c
-                first[rows], span[rows], ta[rows], tb[rows] = f, q.to(torch.int16), fa.float(), fb.float()
+                first[rows], span[rows], ta[rows], tb[rows] = f.to(torch.int16), q.to(torch.int16), fa.float(), fb.float()
                 out = box.excess > 0
                 leaving += int(out.sum())
                 if settings.edges == "conservative":
                     cap[rows] = torch.where(out, edge_value - box.excess, torch.full_like(box.excess, float("inf"))).float()
         self.leaving_share = leaving / (N * C)
-        self.span = tuple(int(v) for v in span.amax(0).tolist())
+        self.cap = cap
+        inside = torch.isinf(cap).nonzero().squeeze(1)
+        span = span[inside]
+        self.span = tuple(int(v) for v in span.amax(0).tolist()) if inside.numel() else (2,) * n
         self.padded = PaddedGrid(grid.shape, grid.periodic, self.span)
-        key = torch.zeros(N * C, dtype=torch.int64, device=device)
+        key = torch.zeros(inside.shape[0], dtype=torch.int64, device=device)
         for d in range(n):
             key = key * 4096 + span[:, d].long()
         key, order = torch.sort(key, stable=True)
-        self.order = order
-        self.base = self.padded.base(first[order])
+        self.ids = inside[order]
+        del inside
+        self.base = self.padded.base(first[self.ids].long())
         del first
-        self.ta, self.tb, self.cap = ta[order], tb[order], cap[order]
+        self.ta, self.tb = ta[self.ids].T.contiguous(), tb[self.ids].T.contiguous()  # (n, P): rows read whole
         spans = span[order]
-        del ta, tb, cap, span
-        groups, counts = torch.unique_consecutive(key, return_counts=True)
+        del ta, tb, span, order
+        _, counts = torch.unique_consecutive(key, return_counts=True)
         self.chunks: list[tuple[int, int, tuple[int, ...]]] = []
         start = 0
         for cnt in counts.tolist():
@@ -194,16 +203,15 @@ class HeldPairs:
             start += cnt
 
     def candidate_values(self, v_flat: Tensor) -> Tensor:
-        """``min over Box(x, u) of W`` (with the edge rule) for every pair, as ``(N, C)``."""
+        """``min over Box(x, u) of W`` for every pair (``edge_value - excess`` where the hold leaves), ``(N, C)``."""
         v_pad = self.padded.values(v_flat)
-        out = torch.empty(self.order.shape[0], dtype=v_flat.dtype, device=v_flat.device)
+        out = torch.empty(self.ids.shape[0], dtype=v_flat.dtype, device=v_flat.device)
         mode = self.settings.interpolation
         for a, b, span in self.chunks:
-            out[a:b] = block_minimum(v_pad, self.padded.offsets(span, v_flat.device), self.base[a:b],
-                                     self.ta[a:b], self.tb[a:b], span, mode)
-        out = torch.minimum(out, self.cap.to(out.dtype))
-        vals = torch.empty_like(out)
-        vals[self.order] = out
+            out[a:b] = block_minimum(v_pad, self.padded.offsets(span), self.base[a:b],
+                                     self.ta[:, a:b], self.tb[:, a:b], span, mode)
+        vals = self.cap.to(v_flat.dtype, copy=True)
+        vals[self.ids] = out
         return vals.reshape(-1, self.num_candidates)
 
 

@@ -33,9 +33,18 @@ from torch import Tensor
 
 from ..systems.base import ControlBox
 from ..uncertainty.model import ModelFields, UncertainModel
+from .discrete_minimum import PaddedGrid, gather_block
 from .grid import Grid
 
 _FIELDS = ("f1", "f2", "D1", "D2")
+
+
+class RateTable(NamedTuple):
+    """``[g, delta]`` on the (padded) nodes for one held control, float32, and the slack ``(n,)`` float64
+    that bounds what float32 storage and interpolation can lose of ``g`` and ``delta``."""
+
+    padded: Tensor
+    slack: Tensor
 
 
 class HoldBox(NamedTuple):
@@ -92,8 +101,9 @@ class FieldTable:
         self.h = torch.tensor(grid.spacing, dtype=torch.float64, device=self.device)
         self.size = torch.tensor(grid.shape, dtype=torch.int64, device=self.device)
         self.periodic = torch.tensor(grid.periodic, dtype=torch.bool, device=self.device)
-        self.strides = torch.tensor([int(torch.prod(torch.tensor(grid.shape[i + 1:]))) for i in range(n)],
-                                    dtype=torch.int64, device=self.device)
+        self._pad = PaddedGrid(grid.shape, grid.periodic, (2,) * n)  # so the 2^n corners never wrap
+        self._corners = self._pad.offsets((2,) * n)
+        self._table_padded = self.padded(self.table)
 
     def _lipschitz(self, values: Tensor) -> Tensor:
         """Largest ``|difference| / spacing`` between neighbouring nodes along each axis (wrapping on periodic
@@ -123,34 +133,31 @@ class FieldTable:
         return ModelFields(rows[..., :a], rows[..., a:b].reshape(*lead, n, m), rows[..., b:c],
                            rows[..., c:].reshape(*lead, n, m))
 
-    def locate(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """Flat indices and weights ``(B, 2^n)`` of the nodes around states ``(B, n)`` (clamped at
-        non-periodic edges, wrapped on periodic axes)."""
+    def interpolate(self, table: Tensor, x: Tensor) -> Tensor:
+        """Multilinear interpolation of a node table ``(N, F)`` at states ``(B, n)``: ``(B, F)`` (clamped at
+        non-periodic edges, wrapped on periodic axes). ``table`` may be given already :meth:`padded`."""
+        padded = table if table.shape[0] != self.grid.num_points else self.padded(table)
         s = (x - self.lo) / self.h
         last = (self.size - 1).to(s.dtype)
         s = torch.where(self.periodic, s, torch.minimum(torch.maximum(s, torch.zeros_like(last)), last))
         i0 = torch.floor(s)
         i0 = torch.where(self.periodic, i0, torch.minimum(i0, last - 1))
         frac = s - i0
-        i0 = torch.remainder(i0.long(), self.size)
-        # The upper neighbour is one stride on, or back to node 0 across a periodic seam.
-        step = torch.where(self.periodic & (i0 == self.size - 1), self.strides * (1 - self.size), self.strides)
-        flat = (i0 * self.strides).sum(1, keepdim=True)
-        w = torch.ones_like(frac[:, :1])
-        for d in range(self.n):
-            flat = torch.cat([flat, flat + step[:, d:d + 1]], 1)
-            w = torch.cat([w * (1 - frac[:, d:d + 1]), w * frac[:, d:d + 1]], 1)
-        return flat, w
+        first = torch.remainder(i0.long(), self.size)
+        block = gather_block(padded, self._corners, self._pad.base(first))      # (2, .., 2, B, F)
+        block = block.reshape(*([2] * self.n), *block.shape[1:])
+        frac = frac.to(block.dtype)  # located in the states' precision, weights in the table's
+        for d in range(self.n):  # one axis at a time: lerp between its two corners
+            block = (block[1] - block[0]).mul_(frac[:, d, None]).add_(block[0])
+        return block
 
-    def interpolate(self, table: Tensor, x: Tensor) -> Tensor:
-        """Multilinear interpolation of a node table ``(N, F)`` at states ``(B, n)``: ``(B, F)``."""
-        flat, w = self.locate(x)
-        rows = table.index_select(0, flat.reshape(-1)).reshape(*flat.shape, table.shape[1])
-        return torch.bmm(w.unsqueeze(1), rows).squeeze(1)
+    def padded(self, table: Tensor) -> Tensor:
+        """A node table with periodic axes extended by one node, for :meth:`interpolate`."""
+        return self._pad.values(table)
 
     def at(self, x: Tensor) -> ModelFields:
         """The interpolated fields at states ``(B, n)``."""
-        return self.split(self.interpolate(self.table, x))
+        return self.split(self.interpolate(self._table_padded, x))
 
     def rate_table(self, u: Tensor) -> Tensor:
         """``[g, delta]`` ``(N, 2n)`` on the nodes for one held control ``u`` ``(m,)``: ``g = f1 + f2 u``,
@@ -158,6 +165,15 @@ class FieldTable:
         f = self.node_fields()
         u = u.to(self.device, torch.float64)
         return torch.cat([f.f1 + f.f2 @ u, f.D1 + f.D2 @ u.abs()], 1).contiguous()
+
+    def rate_lookup(self, u: Tensor) -> "RateTable":
+        """:meth:`rate_table` stored compactly for :func:`hold_boxes`: float32, padded, and the slack that
+        covers the float32 storage and interpolation round-off (added to ``delta``: still rigorous)."""
+        rates = self.rate_table(u)
+        top = rates.abs().amax(0)
+        # Storage (half an ulp) plus n lerps: a float32 weight (|b - a| <= 2 top) and three roundings each.
+        err = (6 * self.n + 2) * 2.0 ** -24 * top
+        return RateTable(self.padded(rates.float()).contiguous(), err[:self.n] + err[self.n:])
 
     def rate_lipschitz(self, u_abs: Tensor) -> Tensor:
         """``M = Lg + Ld`` ``(B, n, n)`` for ``|u|`` ``(B, m)``: row ``i`` bounds the change of rate component
@@ -194,12 +210,12 @@ def _apply(A: Tensor, v: Tensor) -> Tensor:
 
 @torch.no_grad()
 def hold_boxes(table: FieldTable, x: Tensor, u: Tensor, dt: float, substeps: int = 4,
-               start_rates: Tensor | None = None, rates: Tensor | None = None,
+               start_rates: Tensor | None = None, rates: RateTable | None = None,
                matrices: tuple[Tensor, Tensor] | None = None) -> HoldBox:
     """A box holding every state the tabulated model reaches from ``x`` ``(B, n)`` with ``u`` ``(B, m)``
     held for ``dt`` against any uncertainty inside its bounds (see the module docstring for the method).
 
-    rates: :meth:`FieldTable.rate_table` when every row holds the same control (faster look-ups);
+    rates: :meth:`FieldTable.rate_lookup` when every row holds the same control (faster look-ups);
     start_rates: ``[g, delta]`` ``(B, 2n)`` at ``x`` if already known (grid nodes need no interpolation).
     matrices: :func:`hold_matrices` for these controls (rows, or one row for all), if already known.
     Raises ``ValueError`` when a sub-step is too long for the fields' Lipschitz constants
@@ -216,7 +232,9 @@ def hold_boxes(table: FieldTable, x: Tensor, u: Tensor, dt: float, substeps: int
 
     def rates_at(z: Tensor) -> Tensor:
         if rates is not None:
-            return table.interpolate(rates, z)
+            gd = table.interpolate(rates.padded, z).double()
+            gd[:, n:] += rates.slack
+            return gd
         f = table.at(z)
         return torch.cat([f.f1 + (f.f2 @ u.unsqueeze(-1)).squeeze(-1),
                           f.D1 + (f.D2 @ u_abs.unsqueeze(-1)).squeeze(-1)], 1)
@@ -254,4 +272,4 @@ def interpolation_gap(model: UncertainModel, table: FieldTable, samples: int = 4
     return ModelFields(*((getattr(exact, k) - getattr(approx, k)).abs().amax(0) for k in _FIELDS))
 
 
-__all__ = ["HoldBox", "FieldTable", "hold_boxes", "hold_matrices", "candidate_controls", "interpolation_gap"]
+__all__ = ["HoldBox", "RateTable", "FieldTable", "hold_boxes", "hold_matrices", "candidate_controls", "interpolation_gap"]

@@ -77,75 +77,81 @@ class PaddedGrid:
         self.strides = [1] * len(self.shape)
         for d in reversed(range(len(self.shape) - 1)):
             self.strides[d] = self.strides[d + 1] * self.padded[d + 1]
-        self._offsets: dict[tuple[int, ...], Tensor] = {}
+        self._offsets: dict[tuple[int, ...], list[int]] = {}
 
     def values(self, v_flat: Tensor) -> Tensor:
-        """The padded flat node values."""
-        v = v_flat.reshape(self.shape)
+        """The padded flat node values (``(N,)`` or a table ``(N, F)``)."""
+        v = v_flat.reshape(*self.shape, *v_flat.shape[1:])
         for d, p in enumerate(self.pad):
             if p:
                 v = torch.cat([v, v.narrow(d, 0, p)], d)
-        return v.reshape(-1)
+        return v.reshape(-1, *v_flat.shape[1:])
 
     def base(self, first: Tensor) -> Tensor:
         """Flat index ``(B,)`` of each block's first node (``first``: cell indices ``(B, n)``, in range)."""
         return (first * torch.tensor(self.strides, dtype=torch.int64, device=first.device)).sum(1)
 
-    def offsets(self, span: Sequence[int], device: torch.device) -> Tensor:
-        """Flat offsets ``(prod span,)`` of a block's nodes from its first node, C order."""
+    def offsets(self, span: Sequence[int]) -> list[int]:
+        """Flat offsets of a block's nodes from its first node, C order (``prod span`` of them)."""
         key = tuple(int(q) for q in span)
         if key not in self._offsets:
             off = torch.zeros((), dtype=torch.int64)
             for q, st in zip(key, self.strides):
-                off = (off.unsqueeze(-1) + torch.arange(q) * st)
-            self._offsets[key] = off.reshape(-1)
-        return self._offsets[key].to(device)
+                off = off.unsqueeze(-1) + torch.arange(q) * st
+            self._offsets[key] = off.reshape(-1).tolist()
+        return self._offsets[key]
 
 
-def block_minimum(v_pad: Tensor, offsets: Tensor, base: Tensor, ta: Tensor, tb: Tensor, span: Sequence[int],
+def gather_block(v_pad: Tensor, offsets: list[int], base: Tensor) -> Tensor:
+    """``v_pad[base + o]`` for every offset ``o``, as ``(len(offsets), B, ...)``: each row is one gather from
+    a shifted view, so no index arithmetic is needed and the rows the reduction reads are contiguous."""
+    L = v_pad.shape[0]
+    block = torch.empty(len(offsets), base.shape[0], *v_pad.shape[1:], dtype=v_pad.dtype, device=v_pad.device)
+    for k, o in enumerate(offsets):
+        torch.index_select(v_pad.narrow(0, o, L - o), 0, base, out=block[k])
+    return block
+
+
+def block_minimum(v_pad: Tensor, offsets: list[int], base: Tensor, ta: Tensor, tb: Tensor, span: Sequence[int],
                   mode: str = "separable") -> Tensor:
     """The box minima ``(B,)`` of boxes that all span ``span`` nodes per axis (modes: module docstring).
 
-    Along each axis in turn, the candidate points (the two box ends, interpolated, and the nodes strictly
-    inside) replace the nodes; ``separable`` takes the minimum over that axis at once, ``multilinear``
-    keeps every combination until the end.
+    ta, tb: ``(n, B)``, the fractions of the box ends in their cells. Along each axis in turn, the
+    candidate points (the two box ends, interpolated, and the nodes strictly inside) replace the nodes;
+    ``separable`` takes the minimum over that axis at once, ``multilinear`` keeps every combination.
     """
-    B = base.shape[0]
-    block = v_pad[base.unsqueeze(1) + offsets].reshape(B, *span)
+    block = gather_block(v_pad, offsets, base).reshape(*span, base.shape[0])
     if mode == "nodes":
-        return block.reshape(B, -1).amin(1)
+        return block.reshape(-1, base.shape[0]).amin(0)
     if mode == "multilinear":
         return _all_points_minimum(block, ta, tb, span)
     for d, q in enumerate(span):
-        shape = [B] + [1] * (len(span) - 1 - d)
-        a, b = ta[:, d].reshape(shape).to(block.dtype), tb[:, d].reshape(shape).to(block.dtype)
-        first, second = block[:, 0], block[:, 1]
+        a, b = ta[d].to(block.dtype), tb[d].to(block.dtype)
+        first, second = block[0], block[1]
         step = second - first
         if q == 2:  # the common case: the box lies within one cell along this axis
-            block = first + torch.minimum(a * step, b * step)
+            block = torch.minimum(a * step, step.mul_(b)).add_(first)
         else:       # box ends interpolate between their neighbours; the nodes strictly inside count as they are
-            before, last = block[:, q - 2], block[:, q - 1]
-            inner = block[:, 1:q - 1].amin(1)
-            block = torch.minimum(torch.minimum(first + a * step, before + b * (last - before)), inner)
+            before, last = block[q - 2], block[q - 1]
+            low_end = step.mul_(a).add_(first)
+            high_end = (last - before).mul_(b).add_(before)
+            block = torch.minimum(low_end, high_end).minimum(block[1:q - 1].amin(0))
     return block
 
 
 def _all_points_minimum(block: Tensor, ta: Tensor, tb: Tensor, span: Sequence[int]) -> Tensor:
     """The exact minimum of the interpolant over each box: every combination of the per-axis candidates."""
-    B, n = block.shape[0], len(span)
     for d, q in enumerate(span):
-        shape = [B] + [1] * n
-        shape[1 + d] = 1
-        a, b = ta[:, d].reshape(shape).to(block.dtype), tb[:, d].reshape(shape).to(block.dtype)
-        first, second = block.narrow(1 + d, 0, 1), block.narrow(1 + d, 1, 1)
+        a, b = ta[d].to(block.dtype), tb[d].to(block.dtype)
+        first, second = block.narrow(d, 0, 1), block.narrow(d, 1, 1)
         if q == 2:
             step = second - first
-            block = torch.cat([first + a * step, first + b * step], 1 + d)
+            block = torch.cat([first + a * step, first + b * step], d)
         else:
-            before, last = block.narrow(1 + d, q - 2, 1), block.narrow(1 + d, q - 1, 1)
-            block = torch.cat([first + a * (second - first), block.narrow(1 + d, 1, q - 2),
-                               before + b * (last - before)], 1 + d)
-    return block.reshape(B, -1).amin(1)
+            before, last = block.narrow(d, q - 2, 1), block.narrow(d, q - 1, 1)
+            block = torch.cat([first + a * (second - first), block.narrow(d, 1, q - 2),
+                               before + b * (last - before)], d)
+    return block.reshape(-1, block.shape[-1]).amin(0)
 
 
 def box_minimum(values: Tensor, shape: Sequence[int], periodic: Sequence[bool], s_lo: Tensor, s_hi: Tensor,
@@ -165,8 +171,9 @@ def box_minimum(values: Tensor, shape: Sequence[int], periodic: Sequence[bool], 
     spans, group = torch.unique(q, dim=0, return_inverse=True)
     for g, span in enumerate(spans.tolist()):
         rows = (group == g).nonzero().squeeze(1)
-        out[rows] = block_minimum(v_pad, grid.offsets(span, dev), base[rows], ta[rows], tb[rows], span, mode)
+        out[rows] = block_minimum(v_pad, grid.offsets(span), base[rows], ta[rows].T.contiguous(),
+                                  tb[rows].T.contiguous(), span, mode)
     return out
 
 
-__all__ = ["MODES", "PaddedGrid", "index_boxes", "cell_span", "block_minimum", "box_minimum"]
+__all__ = ["MODES", "PaddedGrid", "index_boxes", "cell_span", "gather_block", "block_minimum", "box_minimum"]

@@ -61,7 +61,7 @@ class HeldStep:
         s_lo, s_hi = index_boxes(box.lo, box.hi, self.table.lo, self.table.h, self._size, self._periodic)
         low = box_minimum(self.v_flat, self.grid.shape, self.grid.periodic, s_lo, s_hi, self.interpolation)
         if self.edges == "conservative":
-            low = torch.where(box.excess > 0, torch.minimum(low, self.edge_value - box.excess), low)
+            low = torch.where(box.excess > 0, self.edge_value - box.excess, low)
         return low.numpy()
 
     def candidate_values(self, x: np.ndarray) -> np.ndarray:
