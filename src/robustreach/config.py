@@ -45,6 +45,9 @@ class SystemConfig:
             declared = [k for k in ("controls", "keep_in", "keep_out") if getattr(self, k) is not None]
             if declared:
                 raise ConfigError(f"system: {', '.join(declared)} given without states: a declared system lists its states")
+            if self.name is not None and not str(self.name).strip():
+                raise ConfigError("system.name is empty: give a registered name, 'package.module:Class', a "
+                                  "declaration file, or leave it out for the inverted pendulum")
             name = self.name or "inverted_pendulum"
             if name in SYSTEMS:  # other names (import paths, files) are the registry's to resolve and check
                 check_params(SYSTEMS[name], self.params, f"system.params ({name})")
