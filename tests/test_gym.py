@@ -142,6 +142,11 @@ def test_collect_through_the_cli(tmp_path):
     data = TransitionDataset.load(out)
     assert len(data) == 300 and data.meta["collection"]["env"] == ENV and data.meta["system"]["name"] == "gym_cartpole"
     assert rebuild_system(data.meta["system"]).kinematic_rows() == {0: 2, 1: 3}
+    # The same declaration inline in a config file's system: section.
+    (tmp_path / "collect.yaml").write_text(yaml.safe_dump({"system": CARTPOLE, "gym": {"env": ENV, "samples": 50}}))
+    main(["collect", "--config", str(tmp_path / "collect.yaml"), f"--out={tmp_path / 'inline.npz'}"])
+    inline = TransitionDataset.load(tmp_path / "inline.npz")
+    assert len(inline) == 50 and inline.meta["system"] == data.meta["system"]
 
 
 BAD = {
