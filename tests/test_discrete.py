@@ -17,6 +17,7 @@ from robustreach.grid.discrete_boxes import FieldTable, candidate_controls, hold
 from robustreach.grid.discrete_certify import certify_sample_and_hold
 from robustreach.grid.discrete_minimum import box_minimum, index_boxes
 from robustreach.grid.discrete_value import DiscreteGridValue
+from robustreach.grid.value import GridValue
 from robustreach.systems import ControlBox, DoubleIntegrator, StateDomain
 from robustreach.uncertainty.model import ModelFields, UncertainModel, system_model
 
@@ -273,6 +274,33 @@ def test_a_hold_that_leaves_through_an_artificial_edge_is_unsafe():
     assert d.intervened and not d.certified and d.next_value < 0
 
 
+def test_periodic_axes_wrap_in_the_hold_and_the_look_up():
+    # x1' = 1 on a periodic axis, nothing else moves: V_K(x) = min over k <= K of cos(x1 + k dt), across the seam.
+    domain = StateDomain((1.0, -1.0), (1.0 + 2 * math.pi, 1.0), (True, False))
+
+    def fields(x):
+        f1 = torch.zeros_like(x)
+        f1[:, 0] = 1.0
+        f2 = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
+        return ModelFields(f1, f2, torch.zeros_like(x), torch.zeros_like(f2))
+
+    model = UncertainModel(fields, ControlBox((-1.0,), (1.0,)), domain, "advection")
+    grid = Grid.from_domain(domain, (128, 5))
+    dt, steps = 0.3, 8
+    sol = solve_discrete(model, lambda x: torch.cos(x[:, 0]), grid, DiscreteSettings(dt=dt, dtype="float64"),
+                         steps=steps, **CPU)
+    x1 = grid.axes_np()[0]
+    exact = np.min([np.cos(x1 + k * dt) for k in range(steps + 1)], axis=0)
+    v = sol.value.numpy()[:, 2]
+    # Only interpolation errors, also for the holds that cross the seam: above the true value by at most
+    # h^2 / 8 |V''| a step where V is convex (the trough of cos), below it by a fraction of a cell's slope
+    # at the concave kinks of the minimum.
+    h, seam = grid.spacing[0], x1 + steps * dt > 1.0 + 2 * math.pi
+    assert seam.sum() > 10
+    for rows in (slice(None), seam):
+        assert (v - exact)[rows].max() < (steps + 1) * h * h / 8 and (exact - v)[rows].max() < 0.25 * h
+
+
 # ---- checkpoint and filters ---------------------------------------------------------------------------
 def test_checkpoint_round_trips_through_load_value_and_both_filters(tmp_path):
     value, _ = solve_pendulum(steps=5)
@@ -296,6 +324,30 @@ def test_checkpoint_round_trips_through_load_value_and_both_filters(tmp_path):
     np.savez(tmp_path / "nodt.npz", **{k: v for k, v in payload.items() if k != "dt"})
     with pytest.raises(CheckpointError, match="dt"):
         load_value(tmp_path / "nodt.npz")
+
+
+def test_filter_inputs_kinds_and_the_look_ahead_on_a_continuous_grid_value():
+    value, _ = solve_pendulum(steps=5)
+    filt = DiscreteSafetyFilter(value, outside="safe")
+    u, flag = filt.filter(torch.tensor([0.2, 0.1]), torch.tensor([0.5]))
+    assert isinstance(u, torch.Tensor) and u.shape == (1,) and isinstance(flag, torch.Tensor)
+    d = filt.decide(np.array([5.0, 0.0]), np.array([0.0]))  # beyond the solved box: the best control, flagged
+    assert d.outside and d.intervened and np.array_equal(d.control, filt.safe_control(np.array([1.5, 0.0])))
+    with pytest.raises(ValueError):
+        DiscreteSafetyFilter(value).filter(np.array([np.nan, 0.0]), np.array([0.0]))
+    with pytest.raises(ValueError, match="its own dt"):
+        DiscreteSafetyFilter(value, dt=0.05)
+    plain = GridValue(value.value_grid, value.grid, value.fields_grid_flat(), value.system, value.controls,
+                      value.domain)
+    with pytest.raises(ValueError, match="dt="):
+        DiscreteSafetyFilter(plain)
+    ahead = DiscreteSafetyFilter(plain, dt=value.dt, candidates=value.candidates, interpolation=value.interpolation)
+    x = np.random.default_rng(3).uniform([-1, -3], [1, 3], (32, 2))
+    u = np.random.default_rng(4).uniform(-2, 2, (32, 1))
+    a, b = ahead.decide(x, u), filt.decide(x, u)
+    assert np.array_equal(a.certified, b.certified) and np.array_equal(a.intervened, b.intervened)
+    inside = b.next_value > value.edge_value  # holds that leave the grid are charged from another floor
+    assert np.allclose(a.next_value[inside], b.next_value[inside])
 
 
 def test_filter_keeps_worst_case_held_rollouts_of_the_model_inside_the_set():
@@ -340,6 +392,11 @@ def test_certify_sample_and_hold_finds_a_level_the_rollouts_respect():
     cert = certify_sample_and_hold(value, model, value.dt, 300, steps=15, levels=8, require="failure",
                                    failure=keep_in_q)
     assert cert.certified and cert.level >= value.level and cert.refuted[cert.levels.index(cert.level)] == 0
+    # Any ValueFunction: a plain grid value of the same numbers (its own safety controller held).
+    plain = GridValue(value.value_grid, value.grid, value.fields_grid_flat(), value.system, value.controls,
+                      value.domain)
+    other = certify_sample_and_hold(plain, model, value.dt, 200, steps=10, levels=4, failure=keep_in_q)
+    assert other.levels[0] == plain.level and other.starts_above[0] > 0 and other.rollouts_per_start == 3
     # A hold ten times longer than solved for refutes low levels of the same value.
     slow = certify_sample_and_hold(value, model, 10 * value.dt, 300, steps=5, levels=[0.0], require="failure",
                                    failure=keep_in_q, policy=lambda x: torch.zeros(x.shape[0], 1))

@@ -9,11 +9,11 @@ on the grid nodes
 
 where ``W_k`` is the multilinear interpolant of ``V_k`` and the inner minimum is taken over the whole
 box, never above ``W_k`` anywhere in it (:func:`~robustreach.grid.discrete_minimum.box_minimum`:
-``separable`` by default, ``multilinear`` exact, ``nodes`` the minimum over the touched cells' nodes). ``V_k(x) > 0`` at a node: some candidate control, held,
-keeps every next state where ``W_{k-1} > 0``, and so on for ``k`` steps. Candidates are a finite set
-of the control box (its vertices, 0 and a per-component grid), so the maximum is a lower bound of the
-maximum over the box. The boxes do not depend on ``V``: they are computed once, then every iteration is
-one gather-and-minimum pass over (node, candidate) pairs, in chunks of bounded memory.
+``separable`` by default, ``multilinear`` exact, ``nodes`` the minimum over the touched cells' nodes).
+Candidates are a finite set of the control box (its vertices, 0 and a per-component grid), so the
+maximum is a lower bound of the maximum over the box. The boxes do not depend on ``V``: they are
+computed once, then every iteration is one gather-and-minimum pass over (node, candidate) pairs, in
+chunks of bounded memory.
 
 Edges (``edges="conservative"``, default): a hold whose states leave a non-periodic edge of the grid
 at any moment (the boxes bound the states between samples too) counts as failure: that candidate's
@@ -25,6 +25,21 @@ The recursion is monotone (``V_{k+1} <= V_k``) in exact arithmetic; the largest 
 produced is recorded as ``max_increase`` and removed (``V_{k+1} = min(V_{k+1}, V_k)``), so the safe set
 never grows with the horizon. It stops at ``steps`` or, with ``steps=None``, when the largest change
 is at most ``tolerance``.
+
+What holds. Everything is about the *tabulated model* (the learned model's ``f1, f2, D1, D2`` on the
+nodes, interpolated multilinearly: what the checkpoint stores) with its bounds, the control held for
+``dt``, and the disturbance any signal inside the bounds. (1) Each box holds every state that model
+reaches in one hold, and the hold's states in between (rigorous, round-off covered outward). (2) At a
+node, ``V_{k+1}(x) > c`` means ``l(x) > c`` and some candidate, held for ``dt``, keeps every next state
+inside the grid and in ``{W_k > c}``. (3) The filter (:mod:`robustreach.filter.discrete`) checks (2) at
+the actual state: when it reports ``certified``, every next state lies in ``{V > level}``. Not implied:
+that every non-node state in ``{V > level}`` has a certified control (where ``V`` is convex across a
+cell the interpolant is above the true value; the filter then says so and applies its best candidate);
+that the failure set is avoided between samples (only the grid's edges are checked there); anything
+about the plant beyond the learned bounds, or about the learned model where it differs from its
+interpolation (:func:`~robustreach.grid.discrete_boxes.interpolation_gap` measures that). For linear
+dynamics and a concave ``l`` (keep-in boxes) the true discrete-time value is concave, the interpolant is
+below it, and ``{V_K > 0}`` lies inside the exact ``K``-step safe set (``tests/test_discrete.py``).
 """
 from __future__ import annotations
 
@@ -158,7 +173,7 @@ class HeldPairs:
         for c in range(C):  # pair p = node * C + c
             u = candidates[c].to(device, torch.float64)
             rates = table.rate_table(u)
-            lookup = table.rate_lookup(u)
+            lookup = table.rate_lookup(u, rates)
             M, Ainv = hold_matrices(table, u.abs()[None], settings.dt / settings.substeps)
             for a in range(0, N, chunk):
                 b = min(N, a + chunk)

@@ -166,10 +166,11 @@ class FieldTable:
         u = u.to(self.device, torch.float64)
         return torch.cat([f.f1 + f.f2 @ u, f.D1 + f.D2 @ u.abs()], 1).contiguous()
 
-    def rate_lookup(self, u: Tensor) -> "RateTable":
-        """:meth:`rate_table` stored compactly for :func:`hold_boxes`: float32, padded, and the slack that
-        covers the float32 storage and interpolation round-off (added to ``delta``: still rigorous)."""
-        rates = self.rate_table(u)
+    def rate_lookup(self, u: Tensor, rates: Tensor | None = None) -> "RateTable":
+        """:meth:`rate_table` (``rates`` if already computed) stored compactly for :func:`hold_boxes`:
+        float32, padded, and the slack that covers the float32 storage and interpolation round-off
+        (added to ``delta``: still rigorous)."""
+        rates = self.rate_table(u) if rates is None else rates
         top = rates.abs().amax(0)
         # Storage (half an ulp) plus n lerps: a float32 weight (|b - a| <= 2 top) and three roundings each.
         err = (6 * self.n + 2) * 2.0 ** -24 * top
