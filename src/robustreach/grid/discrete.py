@@ -68,7 +68,7 @@ class DiscreteSettings:
     candidate values per control component (``lo .. hi`` evenly, plus 0). interpolation: ``separable``,
     ``multilinear`` or ``nodes`` (see :mod:`.discrete_minimum`). edges: ``conservative`` or ``clip``. tolerance: the
     largest change that ends a convergence run. max_steps: cap of a convergence run. dtype: of ``V``
-    during the iteration. memory: bytes one chunk of the iteration may use (boxes are stored beside it:
+    during the iteration (float32: its own round-off, about 1e-7 of ``|V|``, is not covered outward). memory: bytes one chunk of the iteration may use (boxes are stored beside it:
     about ``4 (2 n + 3)`` bytes per node and candidate).
     """
 

@@ -6,20 +6,21 @@ checkpoint stores and the filters query): the *tabulated model*. The control ``u
 ``d1, d2`` may vary arbitrarily in time (any measurable signal inside the state-dependent boxes).
 
 :func:`hold_boxes` returns, for each state ``x`` and control ``u``, an axis-aligned box that holds every
-state the tabulated model can reach at ``dt``. How (an interval Euler method with a priori enclosures,
-in float64): split ``dt`` into ``substeps`` of ``h``. With every state at the sub-step's start inside
-``c +- r``, the rate at ``y`` is ``g(y) + d`` with ``g = f1 + f2 u`` and ``|d| <= delta(y) = D1 + D2 |u|``.
-The tabulated fields are Lipschitz with the per-axis constants of :class:`FieldTable` (the largest node
-difference along each axis over the spacing: exact constants of a multilinear interpolant), so
-``|g(y) - g(c)| <= Lg |y - c|`` and ``delta(y) <= delta(c) + Ld |y - c|`` componentwise. Then
-``rho = (I - h M)^{-1} (r + h (|g(c)| + delta(c)) + eta)`` (``M = Lg + Ld``, ``eta > 0`` tiny) satisfies
-``rho > r + h (|g(c)| + delta(c) + M rho)``, so no trajectory leaves ``c +- rho`` during the sub-step
-(first-exit argument), so the rate stays within ``g(c) +- (delta(c) + M rho)`` and the state at time
-``t`` of the sub-step lies in ``c + t g(c) +- (r + t (delta(c) + M rho))``; at its end in
-``c + h g(c) +- (r + h (delta(c) + M rho))``. What is over-approximated: the field variation over each
-sub-step (Lipschitz, not the exact range) and the shape of the reachable set (its box hull). These
-boxes also cover the states *between* samples; how far their hull reaches beyond a non-periodic edge
-of the grid is recorded as ``excess``.
+state the tabulated model can reach at ``dt``. How (an interval midpoint method with a priori
+enclosures, in float64): split ``dt`` into ``substeps`` of ``h``. With every state at the sub-step's
+start inside ``c +- r``, the rate at ``y`` is ``g(y) + d`` with ``g = f1 + f2 u`` and
+``|d| <= delta(y) = D1 + D2 |u|``. The tabulated fields are Lipschitz with the per-axis constants of
+:class:`FieldTable` (the largest node difference along each axis over the spacing: exact constants of a
+multilinear interpolant), so ``|g(y) - g(a)| <= Lg |y - a|`` and ``delta(y) <= delta(a) + Ld |y - a|``
+componentwise, at the anchor ``a = c + (h/2) g_est`` (the predicted midpoint; ``g_est`` the previous
+rate). With ``off = max(|(h/2) g_est|, |h g(a) - (h/2) g_est|)`` and ``M = Lg + Ld``,
+``rho = (I - h M)^{-1} (r + off + h delta(a) + eta)`` (``eta > 0`` tiny) satisfies
+``rho > r + off + h (delta(a) + M rho)``, so no trajectory leaves ``a +- rho`` during the sub-step
+(first-exit argument); the rate stays within ``g(a) +- (delta(a) + M rho)`` and the state at time ``t``
+of the sub-step lies in ``c + t g(a) +- (r + t (delta(a) + M rho))``. What is over-approximated: the
+field variation over each sub-step (Lipschitz, with global constants, not the exact range) and the
+shape of the reachable set (its box hull). These boxes also cover the states *between* samples; how
+far their hull reaches beyond a non-periodic edge of the grid is recorded as ``excess``.
 Not covered: the learned model between grid nodes where it differs from its interpolation
 (:func:`interpolation_gap` measures that gap on samples).
 """
@@ -242,18 +243,24 @@ def hold_boxes(table: FieldTable, x: Tensor, u: Tensor, dt: float, substeps: int
 
     r = torch.zeros_like(c)
     low, high = c.clone(), c.clone()  # the hull of the states during the whole hold
-    for j in range(substeps):
-        gd = start_rates if (j == 0 and start_rates is not None) else rates_at(c)
+    g_est = (start_rates if start_rates is not None else rates_at(c))[:, :n]
+    for _ in range(substeps):
+        # Anchor the sub-step at its predicted midpoint a = c + (h/2) g_est, where the rate g(a) is read.
+        a = c + 0.5 * h * g_est
+        gd = rates_at(a)
         g, delta = gd[:, :n], gd[:, n:]
-        b = r + h * (g.abs() + delta)
+        # While the state stays in a +- rho: rate in g(a) +- (delta(a) + M rho), so
+        # |y(t) - a| <= |t g(a) - (h/2) g_est| + r + h (delta(a) + M rho), largest at t = 0 or h.
+        off = torch.maximum(0.5 * h * g_est.abs(), (h * g - 0.5 * h * g_est).abs())
+        b = r + off + h * delta
         rho = _apply(Ainv, b * (1 + 1e-9) + 1e-12)  # strictly beyond the fixed point
-        # During the sub-step the state is in c + t g(c) +- (r + t e), t in [0, h]: affine in t, so the
+        # During the sub-step the state is in c + t g(a) +- (r + t e), t in [0, h]: affine in t, so the
         # hull of its ends holds the whole tube.
         r_end = r + h * (delta + _apply(M, rho))
         c_end = c + h * g
         low = torch.minimum(low, torch.minimum(c - r, c_end - r_end))
         high = torch.maximum(high, torch.maximum(c + r, c_end + r_end))
-        r, c = r_end, c_end
+        r, c, g_est = r_end, c_end, g
     pad = r * 1e-12 + 1e-15  # float64 round-off of the sums, outward
     lo, hi = c - r - pad, c + r + pad
     return HoldBox(lo, hi, table.beyond(torch.minimum(low - pad, lo), torch.maximum(high + pad, hi)))
