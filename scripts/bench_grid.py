@@ -5,8 +5,12 @@ writing the result), both programs pinned to the same ``--threads`` cores, in on
 
 - ours cold: ``robustreach solve-grid`` with an empty robustreach cache and an empty inductor cache (a
   user's first run on a fresh machine: the fused kernel is built); ours warm: the same command again;
-- hj: a small script on hj_reachability's public API (``hj.solve`` with ``backwards_reachable_tube``),
-  run twice (JAX keeps no compile cache between processes by default, so both runs JIT).
+- hj: a small script on hj_reachability's public API (``hj.solve`` with ``backwards_reachable_tube``);
+  JAX keeps no compile cache between processes by default, so every hj run JITs: one figure serves
+  both rows.
+
+``--repeat`` interleaves the three processes that many times and keeps the fastest of each, the figure
+least disturbed by whoever else shares the cores.
 
 Both solve the same problem: truth dynamics, WENO5 + TVD-RK3, CFL 0.8, the tube form, and the failure
 function with our conservative edge margin folded in (computed here and handed to hj as its target).
@@ -151,36 +155,43 @@ def bench_problem(key: str, args: argparse.Namespace, tmp: Path) -> dict:
     caches = tmp / f"cache_{key}"
     env = {**os.environ, "ROBUSTREACH_CACHE_DIR": str(caches), "TORCHINDUCTOR_CACHE_DIR": str(caches / "inductor")}
     env.pop("PYTHONDONTWRITEBYTECODE", None)
+    hj_spec = hj_env = None
+    if args.hj_python:  # hj gets our failure function with the edge margin as its target: the same problem
+        target, info = edge_target(system, shape)
+        np.save(tmp / f"{key}_target.npy", target)
+        hj_spec = tmp / f"{key}_hj.json"
+        hj_spec.write_text(json.dumps({**info, "horizon": horizon, "target": str(tmp / f"{key}_target.npy"),
+                                       "out": str(tmp / f"{key}_hj.npy")}))
+        hj_env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     row: dict = {"problem": key}
     out = tmp / f"{key}_ours.npz"
-    for run in ("cold", "warm"):
-        wall, rss, text = run_process(ours_cmd(system, shape, horizon, out, args.threads), args.threads, env)
-        row[f"ours_{run}"], row[f"ours_{run}_mb"] = wall, rss
-        row[f"ours_{run}_log"] = text.strip().splitlines()[0]
+    # Repeats interleave ours and hj and keep the fastest of each (the least disturbed by other users).
+    for r in range(args.repeat):
+        run_env = {**env, "ROBUSTREACH_CACHE_DIR": str(caches / f"rr{r}"),
+                   "TORCHINDUCTOR_CACHE_DIR": str(caches / f"inductor{r}")}
+        for run in ("cold", "warm"):  # cold: this repeat's caches are empty; warm: the same command again
+            wall, rss, text = run_process(ours_cmd(system, shape, horizon, out, args.threads), args.threads, run_env)
+            if wall < row.get(f"ours_{run}", math.inf):
+                row[f"ours_{run}"], row[f"ours_{run}_mb"] = wall, rss
+                row[f"ours_{run}_log"] = text.strip().splitlines()[0]
+        if hj_spec is not None:
+            wall, rss, _ = run_process([args.hj_python, __file__, "--hj-worker", str(hj_spec)], args.threads, hj_env)
+            if wall < row.get("hj", math.inf):
+                row["hj"], row["hj_mb"] = wall, rss
     ours = load_value(out).value_grid
     if not args.no_reference:  # kept in --reference-dir between runs (it does not depend on what is timed)
         ref_dir = Path(args.reference_dir) if args.reference_dir else tmp
         ref_out = ref_dir / f"{key}_reference_{'x'.join(map(str, ref_shape))}.npz"
-        wall = math.nan
+        made = "reused"
         if not ref_out.exists():
             ref_dir.mkdir(parents=True, exist_ok=True)
             wall, _, _ = run_process(ours_cmd(system, ref_shape, horizon, ref_out, args.threads, "local"),
                                      args.threads, env)
+            made = f"{wall:.0f} s"
         reference = load_value(ref_out)
-        row["reference"] = f"ours {'x'.join(map(str, ref_shape))} local LF ({wall:.0f} s, {ref_out})"
+        row["reference"] = f"ours {'x'.join(map(str, ref_shape))} local LF ({made}, {ref_out})"
         row["ours_disagree"] = disagreement(ours, reference, shape)
-    if args.hj_python:
-        target, info = edge_target(system, shape)
-        np.save(tmp / f"{key}_target.npy", target)
-        spec = tmp / f"{key}_hj.json"
-        spec.write_text(json.dumps({**info, "horizon": horizon, "target": str(tmp / f"{key}_target.npy"),
-                                    "out": str(tmp / f"{key}_hj.npy")}))
-        hj_env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""), "JAX_PLATFORMS": "cpu"}
-        for run in ("cold", "warm")[: args.hj_runs]:
-            wall, rss, _ = run_process([args.hj_python, __file__, "--hj-worker", str(spec)], args.threads, hj_env)
-            row[f"hj_{run}"], row[f"hj_{run}_mb"] = wall, rss
-        if args.hj_runs == 1:  # hj keeps no compile cache between processes: one run stands for both
-            row["hj_warm"], row["hj_warm_mb"] = row["hj_cold"], row["hj_cold_mb"]
+    if hj_spec is not None:
         hj_values = np.load(tmp / f"{key}_hj.npy")
         if not args.no_reference:
             row["hj_disagree"] = disagreement(hj_values, reference, shape)
@@ -245,17 +256,17 @@ def print_table(rows: list[dict]) -> None:
     print("|---|---|---|---|---|---|")
     for r in rows:
         for run, what in (("warm", "warm caches"), ("cold", "fresh machine (empty caches)")):
-            ratio = f"{r[f'ours_{run}'] / r[f'hj_{run}']:.2f}" if f"hj_{run}" in r else "-"
+            ratio = f"{r[f'ours_{run}'] / r['hj']:.2f}" if "hj" in r else "-"
             dis = f"{cell(r, 'ours_disagree', '{:.4f}')} vs {cell(r, 'hj_disagree', '{:.4f}')}"
-            mem = f"{r[f'ours_{run}_mb']:.0f} MB / " + (f"{r[f'hj_{run}_mb']:.0f} MB" if f"hj_{run}" in r else "-")
-            print(f"| {LABELS[r['problem']]}, {what} | {r[f'ours_{run}']:.2f} s | {cell(r, f'hj_{run}', '{:.2f} s')} | "
+            mem = f"{r[f'ours_{run}_mb']:.0f} MB / " + (f"{r['hj_mb']:.0f} MB" if "hj" in r else "-")
+            print(f"| {LABELS[r['problem']]}, {what} | {r[f'ours_{run}']:.2f} s | {cell(r, 'hj', '{:.2f} s')} | "
                   f"{ratio} | {dis} | {mem} |")
     for r in rows:
         print(f"{r['problem']}: ours says \"{r['ours_warm_log']}\"; reference {r.get('reference', 'skipped')}; "
               f"ours vs hj sign disagreement {cell(r, 'ours_vs_hj', '{:.4f}')}")
     for r in rows:
-        if "hj_warm" in r:
-            warm, cold = r["ours_warm"] / r["hj_warm"], r["ours_cold"] / r["hj_cold"]
+        if "hj" in r:
+            warm, cold = r["ours_warm"] / r["hj"], r["ours_cold"] / r["hj"]
             print(f"targets {r['problem']}: warm {warm:.2f} (<= 0.5: {'met' if warm <= 0.5 else 'NOT met'}), "
                   f"fresh machine {cold:.2f} (<= 1.0: {'met' if cold <= 1.0 else 'NOT met'})")
 
@@ -267,8 +278,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="cores both programs are pinned to (and our --threads)")
     parser.add_argument("--no-reference", action="store_true", help="skip the finer reference solves")
     parser.add_argument("--reference-dir", default=None, help="keep (and reuse) the reference solves here")
-    parser.add_argument("--hj-runs", type=int, default=2, choices=[1, 2],
-                        help="hj processes a problem (JAX keeps no compile cache between them; 1 saves time)")
+    parser.add_argument("--repeat", type=int, default=2,
+                        help="interleaved repeats of each process (ours cold, ours warm, hj); the fastest is kept")
     parser.add_argument("--crossover", action="store_true", help="measure the costs behind solver.compile: auto")
     parser.add_argument("--hj-worker", help=argparse.SUPPRESS)
     parser.add_argument("--crossover-worker", help=argparse.SUPPRESS)

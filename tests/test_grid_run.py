@@ -15,7 +15,6 @@ from robustreach.systems import ControlBox, InvertedPendulum, StateDomain
 from robustreach.uncertainty.model import ModelFields, UncertainModel, system_model
 
 QUIET = dict(progress=False, device="cpu")
-needs_cc = pytest.mark.skipif(fused.library_path() is None, reason="no C compiler")  # only where none exists
 
 
 def uncertain_3d() -> UncertainModel:
@@ -37,11 +36,15 @@ def failure_3d(x: torch.Tensor) -> torch.Tensor:
     return torch.minimum(0.8 - x[:, 0].abs(), 1.5 - x[:, 2].abs()) + 0.2 * torch.cos(x[:, 1])
 
 
-@needs_cc
 @pytest.mark.parametrize("upwind", ["first_order", "eno2", "eno3", "weno3", "weno5"])
 def test_fused_step_matches_the_torch_step(upwind):
     model = uncertain_3d()
     grid = Grid.from_domain(model.domain, (17, 16, 13))
+    if fused.library_path() is None:  # a machine without a C compiler: the fused step says so, auto stays eager
+        with pytest.raises(RuntimeError, match="no C compiler"):
+            solve_brt(model, failure_3d, grid, SolverSettings(compile="fused"), 0.3, **QUIET)
+        assert solve_brt(model, failure_3d, grid, SolverSettings(), 0.3, **QUIET).backend == "eager"
+        return
     cases = [dict(), dict(dissipation="local", boundary="constant", integrator="tvd_rk2"),
              dict(formulation="vi", edges="extrapolate", integrator="tvd_rk1"), dict(dtype="float64")]
     for extra in cases:
@@ -54,15 +57,19 @@ def test_fused_step_matches_the_torch_step(upwind):
         assert out.max_increase == pytest.approx(ref.max_increase, abs=tol)
 
 
-@needs_cc
 def test_fused_threads_split_the_grid_without_changing_a_bit(monkeypatch):
     p = InvertedPendulum()
     grid = Grid.from_domain(p.domain, (41, 33))
     settings = SolverSettings(compile="fused")
+    if fused.library_path() is None:
+        return  # covered by test_fused_step_matches_the_torch_step (it checks the clear error instead)
     one = solve_brt(system_model(p), p.failure, grid, settings, 0.3, **QUIET)
     monkeypatch.setattr(solver_module.torch, "get_num_threads", lambda: 3)
+    monkeypatch.setattr(fused, "POINTS_PER_THREAD", 100)  # split even this small grid
+    used, run = [], fused.FusedStep._run
+    monkeypatch.setattr(fused.FusedStep, "_run", lambda self, fn, last: (used.append(len(self._ranges)), run(self, fn, last)))
     three = solve_brt(system_model(p), p.failure, grid, settings, 0.3, **QUIET)
-    assert torch.equal(one.value, three.value)
+    assert set(used) == {3} and torch.equal(one.value, three.value)
 
 
 def test_auto_picks_the_backend_by_device_compiler_and_cost(monkeypatch):
@@ -72,10 +79,10 @@ def test_auto_picks_the_backend_by_device_compiler_and_cost(monkeypatch):
         SolverSettings(compile=compile), grid, torch.device(device), build, lambda: "kernel", torch.zeros(21, 21), steps)
     assert pick(False, 10).backend == "eager" and pick(False, 10).compile_at == math.inf
     assert pick(True, 10).compile_at == 0
-    monkeypatch.setattr(fused, "library_path", lambda: None)  # no C compiler: inductor cannot build either
+    monkeypatch.setattr(fused, "library_path", lambda dtype="float32": None)  # no C compiler (nor inductor)
     assert isinstance(pick("auto", 10**6), steppers.TorchStep) and pick("auto", 10**6).compile_at == math.inf
-    monkeypatch.setattr(fused, "library_path", lambda: "kernel.so")
-    monkeypatch.setattr(fused, "is_cached", lambda: False)
+    monkeypatch.setattr(fused, "library_path", lambda dtype="float32": "kernel.so")
+    monkeypatch.setattr(fused, "is_cached", lambda dtype="float32": False)
     small, big = pick("auto", 10), pick("auto", 10**6)  # not built yet: build only where eager costs more
     assert small.backend == "eager" and small.build_at == math.inf and big.backend == "fused"
     assert 0 < pick("auto", None).build_at < math.inf  # unknown length: the ski-rental point

@@ -85,35 +85,7 @@ static inline REAL weno5_SFX(REAL v1, REAL v2, REAL v3, REAL v4, REAL v5) {
     return (a1 * p1 + a2 * p2 + a3 * p3) / (6 * (a1 + a2 + a3));
 }
 
-/* Left and right derivatives at the len points t * step of w: the difference at half-node i - g + k of
-   point q is f[k] * (w[q + B[k]] - w[q + A[k]]); left uses k = o + g, right the mirror k = g - o - 1
-   (derivatives._stencils). Interior points have A[k] = (k - g) s, B[k] = A[k] + s, f[k] = 1 / dx; edge
-   points get theirs from map_diff (wrap, repeated edge difference, or zero). GCC's -O3 versions the
-   loops for step == 1 (-fversion-loops-for-strides), so contiguous runs vectorise. */
-static void stencil_SFX(int64_t scheme, const REAL* w, int64_t len, int64_t step, const int64_t* A,
-                        const int64_t* B, const REAL* f, REAL* restrict left, REAL* restrict right) {
-    const int64_t a0 = A[0], a1 = A[1], a2 = A[2], a3 = A[3], a4 = A[4], a5 = A[5];
-    const int64_t b0 = B[0], b1 = B[1], b2 = B[2], b3 = B[3], b4 = B[4], b5 = B[5];
-    const REAL f0 = f[0], f1 = f[1], f2 = f[2], f3 = f[3], f4 = f[4], f5 = f[5];
-    #define DIFF(k) (f##k * (w[t * step + b##k] - w[t * step + a##k]))
-    switch (scheme) {
-    case 0: for (int64_t t = 0; t < len; t++) { left[t * step] = DIFF(0); right[t * step] = DIFF(1); } break;
-    case 1: for (int64_t t = 0; t < len; t++) {
-                REAL d0 = DIFF(0), d1 = DIFF(1), d2 = DIFF(2), d3 = DIFF(3);
-                left[t * step] = eno2_SFX(d0, d1, d2); right[t * step] = eno2_SFX(d3, d2, d1); } break;
-    case 2: for (int64_t t = 0; t < len; t++) {
-                REAL d0 = DIFF(0), d1 = DIFF(1), d2 = DIFF(2), d3 = DIFF(3), d4 = DIFF(4), d5 = DIFF(5);
-                left[t * step] = eno3_SFX(d0, d1, d2, d3, d4); right[t * step] = eno3_SFX(d5, d4, d3, d2, d1); } break;
-    case 3: for (int64_t t = 0; t < len; t++) {
-                REAL d0 = DIFF(0), d1 = DIFF(1), d2 = DIFF(2), d3 = DIFF(3);
-                left[t * step] = weno3_SFX(d0, d1, d2); right[t * step] = weno3_SFX(d3, d2, d1); } break;
-    default: for (int64_t t = 0; t < len; t++) {
-                REAL d0 = DIFF(0), d1 = DIFF(1), d2 = DIFF(2), d3 = DIFF(3), d4 = DIFF(4), d5 = DIFF(5);
-                left[t * step] = weno5_SFX(d0, d1, d2, d3, d4); right[t * step] = weno5_SFX(d5, d4, d3, d2, d1); } break;
-    }
-    #undef DIFF
-}
-
+@STENCILS@
 /* len points p, p + step, ... all at coordinate c of axis i: mapped (edge) or plain (interior) stencil. */
 static void run_SFX(const layout_t* L, int64_t i, int64_t c, int interior, int64_t p, int64_t len, int64_t step,
                     const REAL* w, double inv_dx, REAL* pm, REAL* pp) {
@@ -125,7 +97,8 @@ static void run_SFX(const layout_t* L, int64_t i, int64_t c, int interior, int64
         if (!interior) map_diff(c - g + k, N, L->per[i], L->cbc, &a, &b, &keep);
         A[k] = (a - c) * s; B[k] = (b - c) * s; f[k] = keep ? (REAL)inv_dx : (REAL)0;
     }
-    stencil_SFX(L->scheme, w + p, len, step, A, B, f, pm + p, pp + p);
+    if (step == 1) stencil1_SFX(L->scheme, w + p, len, 1, A, B, f, pm + p, pp + p);
+    else stencils_SFX(L->scheme, w + p, len, step, A, B, f, pm + p, pp + p);
 }
 
 int rr_derivs_SFX(const int64_t* I, const double* D, void* const* P, int64_t c0_begin, int64_t c0_end) {
@@ -203,23 +176,26 @@ int rr_update_SFX(const int64_t* I, const double* D, void* const* P, int64_t c0_
             if (L.local) { const REAL* a = al + i * N + t0; for (int64_t t = 0; t < len; t++) lf[t] += a[t] * (r_[t] - l_[t]); }
             else { const REAL a = (REAL)ag[i]; for (int64_t t = 0; t < len; t++) lf[t] += a * (r_[t] - l_[t]); }
         }
-        const REAL lb = (REAL)1 - b;
+        /* The Euler step and the stage's combination, one loop per case (torch.lerp's two branches). */
+        const REAL lb = (REAL)1 - b, zero = (REAL)0;
+        const REAL *wt = w + t0, *vt = v0 + t0;
+        REAL* restrict ot = out + t0;
         for (int64_t t = 0; t < len; t++) {
             REAL hhat = (S1[t] - S2[t] + S3[t]) + half * lf[t];
-            REAL rate = L.tube && hhat > 0 ? (REAL)0 : hhat;
-            REAL e = w[t0 + t] + h * rate, v = v0[t0 + t], o;
-            if (b == (REAL)1) o = e;
-            else if (b < half) o = v + b * (e - v);          /* torch.lerp's two branches */
-            else o = e - (e - v) * lb;
-            if (lv) o = o < lv[t0 + t] ? o : lv[t0 + t];
-            out[t0 + t] = o;
+            lf[t] = L.tube ? (hhat > zero ? zero : hhat) : hhat;
         }
-        if (lv)
+        if (b == (REAL)1) for (int64_t t = 0; t < len; t++) ot[t] = wt[t] + h * lf[t];
+        else if (b < half) for (int64_t t = 0; t < len; t++) { REAL e = wt[t] + h * lf[t]; ot[t] = vt[t] + b * (e - vt[t]); }
+        else for (int64_t t = 0; t < len; t++) { REAL e = wt[t] + h * lf[t]; ot[t] = e - (e - vt[t]) * lb; }
+        if (lv) {  /* the last stage: V <= l, and the step's largest rise and change */
+            const REAL* lt = lv + t0;
+            for (int64_t t = 0; t < len; t++) ot[t] = ot[t] < lt[t] ? ot[t] : lt[t];
             for (int64_t t = 0; t < len; t++) {
-                double dv = (double)out[t0 + t] - (double)v0[t0 + t];
+                double dv = (double)ot[t] - (double)vt[t];
                 if (dv > rise) rise = dv;
                 if (fabs(dv) > change) change = fabs(dv);
             }
+        }
     }
     if (diag) { diag[0] = rise; diag[1] = change; }
     return 0;
@@ -227,8 +203,44 @@ int rr_update_SFX(const int64_t* I, const double* D, void* const* P, int64_t c0_
 """
 
 
-def source() -> str:
-    """The full C translation unit: the shared header, then the float and the double versions."""
-    body32 = BODY.replace("ABSR(", "fabsf(").replace("REAL", "float").replace("_SFX", "_f32")
-    body64 = BODY.replace("ABSR(", "fabs(").replace("REAL", "double").replace("_SFX", "_f64")
-    return HEADER + body32 + body64
+STENCIL = r"""/* Left and right derivatives at the len points @IX@ of w: the difference at half-node i - g + k of
+   point q is f[k] * (w[q + B[k]] - w[q + A[k]]); left uses k = o + g, right the mirror k = g - o - 1
+   (derivatives._stencils). Interior points have A[k] = (k - g) s, B[k] = A[k] + s, f[k] = 1 / dx; edge
+   points get theirs from map_diff (wrap, repeated edge difference, or zero). Written twice, for step == 1
+   (contiguous: vectorises plainly) and any step (the edge nodes of the last axis). */
+static void @NAME@_SFX(int64_t scheme, const REAL* w, int64_t len, int64_t step, const int64_t* A,
+                        const int64_t* B, const REAL* f, REAL* restrict left, REAL* restrict right) {
+    const int64_t a0 = A[0], a1 = A[1], a2 = A[2], a3 = A[3], a4 = A[4], a5 = A[5];
+    const int64_t b0 = B[0], b1 = B[1], b2 = B[2], b3 = B[3], b4 = B[4], b5 = B[5];
+    const REAL f0 = f[0], f1 = f[1], f2 = f[2], f3 = f[3], f4 = f[4], f5 = f[5];
+    #define DIFF(k) (f##k * (w[@IX@ + b##k] - w[@IX@ + a##k]))
+    switch (scheme) {
+    case 0: for (int64_t t = 0; t < len; t++) { left[@IX@] = DIFF(0); right[@IX@] = DIFF(1); } break;
+    case 1: for (int64_t t = 0; t < len; t++) {
+                REAL d0 = DIFF(0), d1 = DIFF(1), d2 = DIFF(2), d3 = DIFF(3);
+                left[@IX@] = eno2_SFX(d0, d1, d2); right[@IX@] = eno2_SFX(d3, d2, d1); } break;
+    case 2: for (int64_t t = 0; t < len; t++) {
+                REAL d0 = DIFF(0), d1 = DIFF(1), d2 = DIFF(2), d3 = DIFF(3), d4 = DIFF(4), d5 = DIFF(5);
+                left[@IX@] = eno3_SFX(d0, d1, d2, d3, d4); right[@IX@] = eno3_SFX(d5, d4, d3, d2, d1); } break;
+    case 3: for (int64_t t = 0; t < len; t++) {
+                REAL d0 = DIFF(0), d1 = DIFF(1), d2 = DIFF(2), d3 = DIFF(3);
+                left[@IX@] = weno3_SFX(d0, d1, d2); right[@IX@] = weno3_SFX(d3, d2, d1); } break;
+    default: for (int64_t t = 0; t < len; t++) {
+                REAL d0 = DIFF(0), d1 = DIFF(1), d2 = DIFF(2), d3 = DIFF(3), d4 = DIFF(4), d5 = DIFF(5);
+                left[@IX@] = weno5_SFX(d0, d1, d2, d3, d4); right[@IX@] = weno5_SFX(d5, d4, d3, d2, d1); } break;
+    }
+    #undef DIFF
+    (void)step;
+}
+
+"""
+
+
+def source(dtype: str = "float32") -> str:
+    """The C translation unit for one precision (``float32`` or ``float64``): the header, then the
+    functions with ``REAL`` and their suffix filled in (``rr_derivs_f32`` ...)."""
+    real, suffix, absr = {"float32": ("float", "_f32", "fabsf("), "float64": ("double", "_f64", "fabs(")}[dtype]
+    stencils = (STENCIL.replace("@NAME@", "stencil1").replace("@IX@", "t")
+                + STENCIL.replace("@NAME@", "stencils").replace("@IX@", "t * step"))
+    body = BODY.replace("@STENCILS@", stencils)
+    return HEADER + body.replace("ABSR(", absr).replace("REAL", real).replace("_SFX", suffix)

@@ -8,8 +8,8 @@ and largest change of V. The choice for ``SolverSettings.compile = "auto"`` foll
   stage at 201^2 takes 0.38 ms fused, 0.58 ms inductor-compiled, 5.2 ms eager; at 61x61x48 2.7, 3.4 and
   53 ms. The kernel loads in 1 ms once built, where ``torch.compile`` spends 4.6 s a process with a warm
   cache (dynamo traces the step every time) and 12-18 s cold, so on a CPU compiling never wins.
-  Building the kernel costs 1.5 s once per machine, so before it is cached it is built only when the
-  eager solve is expected to take longer than that (tiny grids and short horizons stay eager);
+  Building the kernel costs 0.6 s of CPU once per machine and precision, so before it is cached it is
+  built only when the eager solve is expected to take longer than that (tiny grids, short horizons stay);
   convergence runs, whose length is unknown, build it once the eager steps have cost as much (at worst
   twice the better choice: the ski-rental rule).
 - CUDA: ``torch.compile`` (inductor cache in robustreach's cache directory) when the solve has enough
@@ -37,7 +37,7 @@ from .time_integration import Euler, tvd_rk
 # 61x61x48; the fit errs low in 3-D, towards staying eager). The fused kernel runs a stage 10-20x faster.
 EAGER_STAGE_S = 3e-4
 EAGER_POINT_S = 6e-8
-FUSED_BUILD_S = 1.5  # building the fused kernel once: 1.5 s (cc -O3, ~250 lines of C); loading it: 1 ms
+FUSED_BUILD_S = 0.6  # building the fused kernel once: 0.6 s of CPU (gcc -O2, one precision); loading: 1 ms
 # CUDA: compile when the solve has at least this many stages (see the module docstring).
 CUDA_COMPILE_STAGES = 4000
 # Eager mode: below this many grid points op overhead dominates and stacking the stencils wins; above
@@ -173,9 +173,9 @@ def make_stepper(settings: SolverSettings, grid: Grid, device: torch.device, bui
     if device.type != "cpu":  # auto on CUDA
         stages = math.inf if known_steps is None else known_steps * stages_per_step
         return torch_step(0.0 if stages >= CUDA_COMPILE_STAGES else math.inf)
-    if fused.library_path() is None:  # no C compiler: inductor cannot build CPU code either
+    if fused.library_path(settings.dtype) is None:  # no C compiler: inductor cannot build CPU code either
         return torch_step(math.inf)
-    if fused.is_cached():
+    if fused.is_cached(settings.dtype):
         return FusedStepper(make_fused, torch_step(math.inf), 0.0, strict=False)
     per_step = eager_estimate(num, grid.ndim, stages_per_step)
     if known_steps is None:  # ski rental: build once the eager steps cost what the build does
