@@ -13,7 +13,7 @@ from robustreach.filter import SafetyFilter
 from robustreach.filter.discrete import DiscreteSafetyFilter
 from robustreach.grid import Grid
 from robustreach.grid.discrete import DiscreteSettings, solve_discrete
-from robustreach.grid.discrete_boxes import FieldTable, candidate_controls, hold_boxes
+from robustreach.grid.discrete_boxes import FieldTable, candidate_controls, hold_boxes, interpolation_gap
 from robustreach.grid.discrete_certify import certify_sample_and_hold
 from robustreach.grid.discrete_minimum import box_minimum, index_boxes
 from robustreach.grid.discrete_value import DiscreteGridValue
@@ -151,6 +151,9 @@ def test_hold_box_holds_every_state_the_tabulated_model_reaches():
     spread = x.reshape(R, 4, 2).amax(0) - x.reshape(R, 4, 2).amin(0)
     assert (spread[:, 1] > 0.7 * (box.hi - box.lo)[:, 1]).all()
     assert (box.excess == 0).all()
+    # What the boxes do not cover: the model between nodes, measured (2 sin q: at most h^2/8 * 2).
+    gap = interpolation_gap(model, table, samples=2000)
+    assert 0 < float(gap.f1[1]) <= grid.spacing[0] ** 2 / 4 + 1e-6 and float(gap.f1[0]) < 1e-5
 
 
 def test_box_minimum_is_never_above_the_interpolant_and_close_to_its_minimum():
