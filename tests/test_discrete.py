@@ -13,7 +13,12 @@ from robustreach.filter import SafetyFilter
 from robustreach.filter.discrete import DiscreteSafetyFilter
 from robustreach.grid import Grid
 from robustreach.grid.discrete import DiscreteSettings, solve_discrete
-from robustreach.grid.discrete_boxes import FieldTable, candidate_controls, hold_boxes, interpolation_gap
+from robustreach.grid.discrete_boxes import (
+    FieldTable,
+    candidate_controls,
+    hold_boxes,
+    interpolation_gap,
+)
 from robustreach.grid.discrete_certify import certify_sample_and_hold
 from robustreach.grid.discrete_minimum import box_minimum, index_boxes
 from robustreach.grid.discrete_value import DiscreteGridValue
@@ -139,7 +144,7 @@ def test_hold_box_holds_every_state_the_tabulated_model_reaches():
         s1 = torch.where(fixed != 0, fixed, s1)
         s2 = torch.where(fixed[:, :, None] != 0, (fixed * torch.sign(uu))[:, :, None], s2)
 
-        def rate(z):
+        def rate(z, s1=s1, s2=s2):
             f = table.at(z)
             return f.f1 + s1 * f.D1 + ((f.f2 + s2 * f.D2) @ uu[:, :, None]).squeeze(-1)
 
@@ -374,7 +379,7 @@ def test_filter_keeps_worst_case_held_rollouts_of_the_model_inside_the_set():
                              torch.randint(0, 2, p.shape, generator=gen).double() * 2 - 1)
             s2 = -torch.sign(p[:, :, None] * u[:, None, :])
 
-            def rate(y):
+            def rate(y, s1=s1, s2=s2, u=u):
                 f = table.at(y)
                 return f.f1 + s1 * f.D1 + ((f.f2 + s2 * f.D2) @ u[:, :, None]).squeeze(-1)
 

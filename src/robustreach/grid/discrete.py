@@ -95,8 +95,8 @@ class DiscreteSettings:
     def caveats(self) -> list[str]:
         """Ways this solve is less than the documented guarantee."""
         if self.edges == "clip":
-            return ["edges=clip: a hold that leaves the grid through a non-periodic edge is clamped into it, not "
-                    "counted as failure; the safe set may be optimistic near the edges"]
+            return [("edges=clip: a hold that leaves the grid through a non-periodic edge is clamped into it, not "
+                     "counted as failure; the safe set may be optimistic near the edges")]
         return []
 
     def to_dict(self) -> dict:

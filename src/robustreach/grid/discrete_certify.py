@@ -20,7 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable, Literal, Sequence
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -135,7 +134,7 @@ def certify_sample_and_hold(value: ValueFunction, model: UncertainModel | None, 
             s2 = torch.where(corner[:, None, None], torch.randint(0, 2, pu.shape, generator=gen).double() * 2 - 1,
                              -torch.sign(pu))
 
-            def rate(z: Tensor) -> Tensor:
+            def rate(z: Tensor, s1: Tensor = s1, s2: Tensor = s2, u: Tensor = u) -> Tensor:
                 f: ModelFields = fields_at(clamp(z)).map(lambda t: t.double())
                 return f.f1 + s1 * f.D1 + ((f.f2 + s2 * f.D2) @ u[:, :, None]).squeeze(-1)
 
