@@ -5,9 +5,11 @@ system checks live in :mod:`robustreach.checkpoints`; both are re-exported here 
 """
 from ..checkpoints import CheckpointError, check_system
 from ..projection import closest_feasible_control
+from .discrete import DiscreteSafetyFilter
 from .inputs import FilterInputError, InputChecker
 from .safety_filter import FilterDecision, SafetyFilter
 from .time_varying import TimeVaryingSafetyController
 
 __all__ = ["SafetyFilter", "FilterDecision", "FilterInputError", "CheckpointError", "InputChecker",
-           "closest_feasible_control", "check_system", "TimeVaryingSafetyController"]
+           "closest_feasible_control", "check_system", "TimeVaryingSafetyController",
+           "DiscreteSafetyFilter"]
