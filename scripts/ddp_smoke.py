@@ -26,7 +26,7 @@ def main() -> None:
     import lightning as L
 
     from robustreach.grid import Grid, SolverSettings, solve_brt
-    from robustreach.neural import ValueTrainingConfig, build_module, trainer_defaults
+    from robustreach.neural import ValueTrainingConfig, build_data, build_module, trainer_defaults
     from robustreach.neural.synthetic import synthetic_robust_model
     from robustreach.neural.value import NeuralValue
     from robustreach.systems import InvertedPendulum
@@ -39,15 +39,16 @@ def main() -> None:
                                  table_resolution=21, sampling="residual", residual_candidates=1024,
                                  residual_refresh_every=3)
     module = build_module(model, system, 0.7, config, reference=(solution, grid))
+    data = build_data(model, system, config)
     kwargs = trainer_defaults(config, with_reference=True)
     kwargs.update(strategy="ddp", accelerator="cpu", devices=args.devices, default_root_dir=str(args.out))
     trainer = L.Trainer(**kwargs)
-    trainer.fit(module)
+    trainer.fit(module, datamodule=data)
 
     rank = trainer.global_rank
     params = torch.cat([p.detach().reshape(-1) for p in module.net.parameters()])
     report = {"rank": rank, "world_size": trainer.world_size, "global_step": int(trainer.global_step),
-              "weights_checksum": float(params.double().sum()), "pool_checksum": float(module.pool.x.double().sum()),
+              "weights_checksum": float(params.double().sum()), "pool_checksum": float(data.pool.x.double().sum()),
               "validations": len(module.history), "iou": module.history[-1]["iou"] if module.history else None,
               "local_rank_env": os.environ.get("LOCAL_RANK")}
     args.out.mkdir(parents=True, exist_ok=True)

@@ -17,26 +17,36 @@ def _value_config_type():
          {"system": SystemConfig, "model": BoundsConfig, "value": _value_config_type(), "trainer": TrainerConfig,
           "logger": LoggerConfig},
          {"horizon": (float, 0.7, "time horizon [s]"),
-          "reference": (str | None, None, "grid .npz of the same problem, for validation metrics"),
+          "reference": (str | None, None, "value checkpoint (grid .npz, any format) of the same problem, for "
+                                        "validation metrics"),
           "out": (str, "results/pendulum/robust_neural.ckpt", "value-function checkpoint to write"),
-          "resume": (str | None, None, "Lightning training checkpoint to resume from"),
+          "resume": (str | None, None, "Lightning training checkpoint to resume from (checked, read weights-only)"),
           "certify": (int, 0, "after training, certify with this many sampled safe states (0: skip)")})
 def fit_value_command(system: SystemConfig, model: BoundsConfig, value, trainer: TrainerConfig,
                       logger: LoggerConfig, horizon: float, reference: str | None, out: str, resume: str | None,
                       certify: int, resolved_config: dict) -> None:
+    from ..checkpoints import load_value
     from ..neural.fit import fit_value
+    from ..trusted_load import check_resumable
     from ..uncertainty import build_uncertain_model
 
+    if resume:
+        # Validated with weights_only=True before Lightning sees it (Lightning then reads it weights-only
+        # too), so a crafted file never runs code, whatever TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD says.
+        check_resumable(resume)
+    ref_value = load_value(reference) if reference else None
     plant = system.build()
     uncertain = build_uncertain_model(plant, model)
     kwargs = trainer_kwargs(trainer, logger, "value")
-    # The step-driven loader never ends an epoch, so training checkpoints are written every N steps
-    # (into trainer.default_root_dir/checkpoints); `--resume` takes one of them.
+    # The step-driven loader never ends an epoch, so training checkpoints are written after every
+    # validation (they then hold its history row) or, without a reference, every N steps (into
+    # trainer.default_root_dir/checkpoints); `--resume` takes one of them.
     from lightning.pytorch.callbacks import ModelCheckpoint
     every = max(1, min(value.validation_interval, value.steps))
+    when = {"save_on_train_epoch_end": False} if ref_value is not None else {"every_n_train_steps": every}
     kwargs.update(enable_checkpointing=True, callbacks=[ModelCheckpoint(
-        dirpath=Path(trainer.default_root_dir) / "checkpoints", every_n_train_steps=every, save_last=True)])
-    neural = fit_value(uncertain, plant, horizon, value, reference=reference, trainer_kwargs=kwargs,
+        dirpath=Path(trainer.default_root_dir) / "checkpoints", save_last=True, **when)])
+    neural = fit_value(uncertain, plant, horizon, value, reference=ref_value, trainer_kwargs=kwargs,
                        ckpt_path=resume, system=plant.describe())
     if certify:
         from ..neural.certify import CertificationConfig, certify as certify_value

@@ -1,7 +1,8 @@
 """DeepReach-style neural value functions of the robust BRT (the solver for dimensions a grid cannot reach).
 
 ``fit_value(model, failure, horizon, config)`` trains ``V(x, tau) = l(x) + (tau / T) NN(x, tau)`` on the
-HJI-VI residual of the uncertain model with a Lightning Trainer and returns a :class:`NeuralValue`
+HJI-VI residual of the uncertain model (points from the :class:`CollocationData` data module) with a
+Lightning Trainer and returns a :class:`NeuralValue`
 (one self-contained ``.ckpt``); :func:`certify` raises the safe level until worst-case rollouts of
 sampled safe states succeed and reports the scenario bound.
 
@@ -16,18 +17,20 @@ import importlib
 
 # Lazy exports: loading a checkpoint (``robustreach.neural.value``) must not import Lightning.
 _EXPORTS = {
-    "fit_value": "fit", "build_module": "fit", "trainer_defaults": "fit",
+    "fit_value": "fit", "build_module": "fit", "build_data": "fit", "trainer_defaults": "fit",
+    "CollocationData": "data",
     "ValueTrainingConfig": "config", "ValueModule": "module",
     "NeuralValue": "value", "FORMAT": "value",
     "NetworkConfig": "networks", "ValueNetwork": "networks",
-    "GridReference": "validation", "as_reference": "validation", "safe_set_metrics": "validation",
+    "Reference": "validation", "GridReference": "validation", "as_reference": "validation",
+    "safe_set_metrics": "validation",
     "zero_level_figure": "validation", "synthetic_robust_model": "synthetic",
 }
 
 
 # Eager: the function ``certify`` shares its module's name, and a lazily imported submodule would
 # shadow it as a package attribute.
-from .certify import CertificationConfig, CertificationResult, certify, rollout_failures, violation_bound  # noqa: E402
+from .certify import CertificationConfig, CertificationResult, certify, rollout_failures, violation_bound  # noqa: E402,F401
 
 
 def __getattr__(name: str):

@@ -3,8 +3,9 @@
 Following Lin & Bansal (2023, "Generating formal safety assurances for high-dimensional reachability"):
 states the value calls safe (``V > delta``) are sampled uniformly and simulated over the horizon with
 the value's robust safety controller ``u*(x)`` against the worst-case uncertainty within the model's
-bounds, ``d1 = -D1 sign(p)``, ``d2 = -D2 sign(p u*)`` at the value's gradient ``p`` (the minimising
-player of the same game); optionally also on a true plant. A state fails if ``l(x(t)) < 0`` at some
+bounds, ``d1 = -D1 sign(p)``, ``d2 = -D2 sign(p u*)`` at the value's gradient ``p`` (the saddle strategies
+of :meth:`ModelFields.game`; rollouts by :func:`robustreach.neural.rollouts.controller_rollout` on
+:mod:`robustreach.simulation`); optionally also on a true plant. A state fails if ``l(x(t)) < 0`` at some
 step.
 
 Two stages keep the bound honest: a tuning sample (half uniform over ``{V > delta}``, half from the
@@ -27,6 +28,7 @@ from torch import Tensor
 
 from ..systems.base import ControlAffineSystem
 from ..uncertainty.model import UncertainModel
+from .rollouts import rollout_failures
 from .value import NeuralValue
 
 
@@ -91,49 +93,6 @@ def sample_safe_states(value: NeuralValue, count: int, level: float, generator: 
     if have == 0:
         return value.domain.sample(0, generator=generator), torch.zeros(0)
     return torch.cat(xs)[:count], torch.cat(vs)[:count]
-
-
-def _rk4(x: Tensor, rate, dt: float) -> Tensor:
-    k1 = rate(x)
-    k2 = rate(x + 0.5 * dt * k1)
-    k3 = rate(x + 0.5 * dt * k2)
-    k4 = rate(x + dt * k3)
-    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-
-
-def rollout_failures(value: NeuralValue, x0: Tensor, model: UncertainModel | None = None,
-                     plant: ControlAffineSystem | None = None, dt: float = 0.005,
-                     time_varying: bool = True) -> tuple[Tensor, Tensor]:
-    """Simulate ``x0`` over the horizon under the safety controller; ``(failed, left_domain)`` booleans ``(B,)``.
-
-    Without ``plant``: the uncertain ``model`` (default: the value's own tabulated fields) with the
-    worst-case ``d1, d2`` at the value's gradient. With ``plant``: the plant's own dynamics. Controls and
-    uncertainty are held over each RK4 step (a sampled-data controller).
-    """
-    model = model or value.as_uncertain_model()
-    steps = max(1, int(round(value.horizon / dt)))
-    dt = value.horizon / steps
-    x = x0.clone()
-    failed = value.failure(x) < 0
-    left = torch.zeros_like(failed)
-    lo, hi = value.domain.tensors()
-    free = ~torch.tensor(value.domain.periodic)
-    for k in range(steps):
-        tau = value.horizon - k * dt if time_varying else value.horizon
-        _, p = value.value_and_gradient(x, tau)
-        u = value.fields(x).game(p, value.controls).u
-        if plant is not None:
-            rate = lambda z, u=u: plant.dynamics(z, u)  # noqa: E731
-        else:
-            f = model.fields(x)
-            d1 = -f.D1 * torch.sign(p)
-            d2 = -f.D2 * torch.sign(p.unsqueeze(-1) * u.unsqueeze(-2))
-            drift, gain = f.f1 + d1, f.f2 + d2
-            rate = lambda z, drift=drift, gain=gain, u=u: drift + torch.einsum("bnm,bm->bn", gain, u)  # noqa: E731
-        x = value.domain.wrap(_rk4(x, rate, dt))
-        failed |= value.failure(x) < 0
-        left |= (((x < lo) | (x > hi)) & free).any(-1)
-    return failed, left
 
 
 def certify(value: NeuralValue, model: UncertainModel | None = None, plant: ControlAffineSystem | None = None,

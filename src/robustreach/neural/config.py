@@ -5,6 +5,8 @@ from dataclasses import asdict, dataclass
 
 from .networks import NetworkConfig
 
+SAMPLING = ("uniform", "residual", "level", "boundary")
+
 
 @dataclass
 class ValueTrainingConfig:
@@ -24,8 +26,12 @@ class ValueTrainingConfig:
     Points: a pool of ``pool_size`` states with precomputed model fields, redrawn every
     ``pool_resample_every`` steps (0 = never); ``sampling`` ``uniform``, ``residual`` (a
     ``residual_fraction`` of each batch from the highest-residual of ``residual_candidates`` pairs scored
-    every ``residual_refresh_every`` steps, keeping the top ``residual_keep`` share) or ``level`` (the
-    same, scoring closeness to the zero level set ``-|V|`` instead of the residual).
+    every ``residual_refresh_every`` steps, keeping the top ``residual_keep`` share), ``level`` (the
+    same, scoring closeness to the zero level set ``-|V|`` instead of the residual) or ``boundary``
+    (``level`` where a ``proposal_fraction`` of the candidates are Gaussian perturbations, of
+    ``proposal_scale`` times each domain width, of the points kept last time: the adaptive points then
+    follow the network's zero level set into regions of tiny volume, as the safe set of a 6-D product).
+    The adaptive points are kept as unit times ``tau / tau_max``, so they follow the curriculum.
     Validation: every ``validation_interval`` steps against the reference, if one is given, with a
     level-set picture every ``figure_interval`` validations (0 = only at the end).
     Checkpoint: the model fields are tabulated at ``table_resolution`` nodes a dim.
@@ -55,6 +61,8 @@ class ValueTrainingConfig:
     residual_candidates: int = 65536
     residual_keep: float = 0.1
     residual_refresh_every: int = 100
+    proposal_fraction: float = 0.5
+    proposal_scale: float = 0.05
     validation_interval: int = 500
     figure_interval: int = 0
     table_resolution: int = 201
@@ -64,8 +72,10 @@ class ValueTrainingConfig:
 
     def __post_init__(self) -> None:
         self.hidden = tuple(int(h) for h in self.hidden)
-        if self.sampling not in ("uniform", "residual", "level"):
-            raise ValueError(f"sampling must be 'uniform', 'residual' or 'level', got {self.sampling!r}")
+        if self.sampling not in SAMPLING:
+            raise ValueError(f"sampling must be one of {', '.join(SAMPLING)}, got {self.sampling!r}")
+        if not (0.0 <= self.residual_fraction <= 1.0 and 0.0 <= self.proposal_fraction <= 1.0):
+            raise ValueError("residual_fraction and proposal_fraction must lie in [0, 1]")
         if self.loss not in ("l1", "l2"):
             raise ValueError(f"loss must be 'l1' or 'l2', got {self.loss!r}")
         if self.steps < 1 or self.batch_points < 1:

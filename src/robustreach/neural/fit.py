@@ -5,9 +5,11 @@ from typing import Any
 
 import lightning as L
 import torch
+from lightning.pytorch.callbacks import Timer
 
 from ..uncertainty.model import UncertainModel
 from .config import ValueTrainingConfig
+from .data import CollocationData
 from .module import ValueModule
 from .value import NeuralValue, failure_function
 
@@ -31,23 +33,43 @@ def build_module(model: UncertainModel, failure: Any, horizon: float, config: Va
     return ValueModule(model, failure_function(failure), horizon, config, reference)
 
 
+def build_data(model: UncertainModel, failure: Any, config: ValueTrainingConfig) -> CollocationData:
+    """The collocation data module (each rank seeds its own points in ``setup``)."""
+    return CollocationData(model, failure_function(failure), config)
+
+
+def with_timer(kwargs: dict) -> dict:
+    """``kwargs`` with Lightning's ``Timer`` among the callbacks (the clock of ``train_time_s``; its
+    elapsed time is saved in training checkpoints, so a resumed fit goes on counting)."""
+    callbacks = list(kwargs.get("callbacks") or [])
+    if not any(isinstance(c, Timer) for c in callbacks):
+        callbacks.append(Timer(interval="step", verbose=False))
+    return {**kwargs, "callbacks": callbacks}
+
+
 def fit_value(model: UncertainModel, failure: Any, horizon: float, config: ValueTrainingConfig | None = None,
               reference: Any = None, trainer_kwargs: dict | None = None, ckpt_path: str | None = None,
               system: dict | None = None) -> NeuralValue:
     """Fit ``V(x, tau)`` of the robust BRT of ``{failure < 0}`` over ``[0, horizon]`` for ``model``.
 
     ``failure``: a :class:`~robustreach.systems.ControlAffineSystem` (its ``failure``) or a callable ``l(x)``.
-    ``reference``: optional grid solution (arrays, ``.npz`` path, GridValue) for validation every
-    ``config.validation_interval`` steps. ``trainer_kwargs`` override the Trainer's arguments (logger,
-    ``strategy="ddp"``, ``devices``, ``accelerator``, callbacks...); ``ckpt_path`` resumes a Lightning
-    training checkpoint. The result carries the validation history in ``info["history"]``.
+    ``reference``: optional reference for validation every ``config.validation_interval`` steps and at
+    the last step: a ValueFunction (e.g. a grid solve from ``robustreach.checkpoints.load_value``), a
+    :class:`~robustreach.neural.validation.Reference`, ``(solution, grid)``, or a dict of named ones.
+    ``trainer_kwargs`` override the Trainer's arguments (logger, ``strategy="ddp"``, ``devices``,
+    ``accelerator``, callbacks...); ``ckpt_path`` resumes a Lightning training checkpoint, which the
+    caller must have checked (:func:`robustreach.trusted_load.check_resumable`): it is read with
+    ``weights_only=True``. The result carries the validation history in ``info["history"]``.
     """
     config = config or ValueTrainingConfig()
     module = build_module(model, failure, horizon, config, reference)
-    kwargs = trainer_defaults(config, reference is not None)
-    kwargs.update(trainer_kwargs or {})
+    data = build_data(model, failure, config)
+    kwargs = with_timer({**trainer_defaults(config, reference is not None), **(trainer_kwargs or {})})
     trainer = L.Trainer(**kwargs)
-    trainer.fit(module, ckpt_path=ckpt_path)
+    fit_kwargs = {"ckpt_path": ckpt_path, "weights_only": True} if ckpt_path else {}
+    trainer.fit(module, datamodule=data, **fit_kwargs)
+    if reference is not None and (not module.history or module.history[-1]["step"] != trainer.global_step):
+        trainer.validate(module, datamodule=data, verbose=False)  # the last step is always validated
     net = module.net.to("cpu")
     info = {"training": config.to_dict(), "history": module.history, "train_time_s": module.train_time,
             "steps": int(trainer.global_step)}

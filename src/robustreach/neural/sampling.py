@@ -1,12 +1,17 @@
-"""Collocation points for the value network: a fixed pool of states with their model fields, sampled each step.
+"""Collocation points for the value network: states with their model fields, a uniform pool, adaptive points.
 
-Why a pool: the uncertain model's fields (``f1bar, f2bar, D1, D2``) may come from an ensemble of neural
-networks, whose evaluation would cost more than the value network's own step if done on fresh states
-every step. So ``model.fields`` is evaluated once on a pool of uniformly drawn states (200k-1M), together
-with the failure function and its gradient, and every training step draws its points (and a fresh
-time-to-go for each) from the pool by index. With a pool of ``P`` states and ``B`` points a step, the
-network sees each pool state about ``B * steps / P`` times at different times ``tau``; the pool can be
-redrawn every so many steps (``PointPool.resample``) when that matters more than the field cost.
+Why sets with precomputed fields: the uncertain model's fields (``f1bar, f2bar, D1, D2``) may come from an
+ensemble of neural networks, whose evaluation would cost more than the value network's own step if done
+on fresh states every step. So ``model.fields`` is evaluated once on a pool of uniformly drawn states,
+together with the failure function and its gradient, and every step draws its points from the pool by
+index (a fresh time-to-go for each).
+
+At high dimension uniform points almost never see the safe set (0.06% of the 6-D box of three pendulums),
+so :class:`AdaptivePoints` keeps a second, small set chosen by scoring candidate ``(x, tau)`` pairs with the
+network itself: its residual, or its closeness to the zero level set ``-|V(x, tau)|``. In ``boundary``
+mode part of the candidates are random perturbations of the points kept last time, so the set follows the
+network's zero level set into regions of tiny volume that uniform candidates never reach; the model's
+fields are evaluated only for the perturbed states that are kept.
 """
 from __future__ import annotations
 
@@ -19,6 +24,8 @@ from torch import Tensor
 from ..uncertainty.model import ModelFields, UncertainModel
 from .networks import failure_with_gradient
 
+Failure = Callable[[Tensor], Tensor]
+
 
 @dataclass
 class PointBatch:
@@ -28,69 +35,146 @@ class PointBatch:
     tau: Tensor      # (B,)
     l: Tensor        # (B,)
     grad_l: Tensor   # (B, n)
-    fields: ModelFields
+    fields: ModelFields | None  # None only for scoring candidates whose fields are not evaluated yet
+
+    def to(self, device: torch.device | str) -> "PointBatch":
+        fields = None if self.fields is None else self.fields.map(lambda t: t.to(device))
+        return PointBatch(self.x.to(device), self.tau.to(device), self.l.to(device), self.grad_l.to(device), fields)
+
+    def with_times(self, tau: Tensor) -> "PointBatch":
+        return PointBatch(self.x, tau, self.l, self.grad_l, self.fields)
 
 
-class PointPool:
-    """Uniform states over the model's domain with their fields, failure values and failure gradients.
+class PointSet:
+    """States with their failure values, failure gradients and model fields (evaluated once, on the CPU)."""
 
-    The pool draws from its own ``torch.Generator`` (seeded per rank by the caller), so several
-    data-parallel processes hold different pools and draw different batches.
-    """
+    def __init__(self, x: Tensor, l: Tensor, grad_l: Tensor, fields: ModelFields) -> None:
+        self.x, self.l, self.grad_l = x, l, grad_l
+        self.fields = fields.map(lambda t: t.detach().to(torch.float32))
 
-    def __init__(self, model: UncertainModel, failure: Callable[[Tensor], Tensor], size: int,
-                 generator: torch.Generator, device: torch.device | str = "cpu") -> None:
+    @classmethod
+    def evaluate(cls, model: UncertainModel, failure: Failure, x: Tensor) -> "PointSet":
+        x = x.detach().to(torch.float32)
+        l, grad_l = failure_with_gradient(failure, x)
+        return cls(x, l, grad_l, model.fields(x))
+
+    @property
+    def size(self) -> int:
+        return int(self.x.shape[0])
+
+    def batch(self, index: Tensor, tau: Tensor) -> PointBatch:
+        """The entries ``index`` paired with times-to-go (or unit times) ``tau``."""
+        return PointBatch(self.x[index], tau, self.l[index], self.grad_l[index], self.fields.map(lambda t: t[index]))
+
+    def take(self, index: Tensor) -> "PointSet":
+        return PointSet(self.x[index], self.l[index], self.grad_l[index], self.fields.map(lambda t: t[index]))
+
+    @staticmethod
+    def concat(sets: list["PointSet"]) -> "PointSet":
+        sets = [s for s in sets if s.size]
+        cat = lambda key: torch.cat([getattr(s, key) for s in sets])  # noqa: E731
+        fields = ModelFields(*(torch.cat([getattr(s.fields, k) for s in sets]) for k in ("f1", "f2", "D1", "D2")))
+        return PointSet(cat("x"), cat("l"), cat("grad_l"), fields)
+
+
+class PointPool(PointSet):
+    """Uniform states over the model's domain with their fields, drawn from the caller's generator
+    (seeded per rank, so data-parallel processes hold different pools)."""
+
+    def __init__(self, model: UncertainModel, failure: Failure, size: int, generator: torch.Generator) -> None:
         if size < 1:
             raise ValueError(f"pool size must be positive, got {size}")
-        self.model = model
-        self.failure = failure
-        self.size = int(size)
-        self.generator = generator
-        self.device = torch.device(device)
+        self.model, self.failure, self.generator, self.pool_size = model, failure, generator, int(size)
         self.resample()
 
     def resample(self) -> None:
         """Draw new pool states and evaluate the model fields and the failure function on them (once)."""
-        x = self.model.domain.sample(self.size, generator=self.generator)
-        fields = self.model.fields(x)
-        l, grad_l = failure_with_gradient(self.failure, x)
-        self.x = x.to(self.device)
-        self.fields = fields.map(lambda t: t.detach().to(self.device, torch.float32))
-        self.l, self.grad_l = l.to(self.device), grad_l.to(self.device)
+        fresh = PointSet.evaluate(self.model, self.failure, self.model.domain.sample(self.pool_size, generator=self.generator))
+        self.x, self.l, self.grad_l, self.fields = fresh.x, fresh.l, fresh.grad_l, fresh.fields
 
     def random_indices(self, count: int) -> Tensor:
-        return torch.randint(0, self.size, (count,), generator=self.generator).to(self.device)
-
-    def random_times(self, count: int, tau_max: float) -> Tensor:
-        return (tau_max * torch.rand(count, generator=self.generator)).to(self.device)
-
-    def batch(self, index: Tensor, tau: Tensor) -> PointBatch:
-        """Gather the pool entries ``index`` paired with times-to-go ``tau``."""
-        return PointBatch(self.x[index], tau, self.l[index], self.grad_l[index], self.fields.map(lambda t: t[index]))
+        return torch.randint(0, self.size, (count,), generator=self.generator)
 
 
-class HardPointBuffer:
-    """The highest-scoring ``(pool index, tau)`` pairs found in the last scan.
+# A scorer maps candidate points (times-to-go in ``tau``; fields may be None for perturbed states) to
+# scores; the highest are kept.
+Scorer = Callable[[PointBatch], Tensor]
 
-    Every ``refresh_every`` steps the module scores ``candidates`` random pairs (by ``|residual|`` for
-    residual-weighted sampling, by ``-|V|`` for sampling near the zero level set) and keeps the top
-    ``keep`` of them; between scans a share of each batch is drawn from this buffer.
+
+class AdaptivePoints:
+    """The highest-scoring ``(state, unit time)`` pairs of the last scan, as a :class:`PointSet`.
+
+    Unit times ``u = tau / tau_max`` (at the scan) are kept, so the points follow the time curriculum.
+    proposal_fraction: share of each scan's candidates that perturb kept points (``boundary`` sampling);
+    proposal_scale: their standard deviation as a share of each domain width (time: of ``tau_max``).
     """
 
-    def __init__(self) -> None:
-        self.index: Tensor | None = None
-        self.tau: Tensor | None = None
+    def __init__(self, model: UncertainModel, failure: Failure, proposal_fraction: float = 0.0,
+                 proposal_scale: float = 0.05) -> None:
+        self.model, self.failure = model, failure
+        self.proposal_fraction, self.proposal_scale = float(proposal_fraction), float(proposal_scale)
+        self.points: PointSet | None = None
+        self.unit_time: Tensor | None = None
 
     @property
     def ready(self) -> bool:
-        return self.index is not None and self.index.numel() > 0
+        return self.points is not None and self.points.size > 0
 
-    def update(self, index: Tensor, tau: Tensor, score: Tensor, keep: int) -> None:
-        keep = max(1, min(keep, score.numel()))
-        top = torch.topk(score, keep).indices
-        self.index, self.tau = index[top], tau[top]
+    def _proposals(self, count: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        """States and unit times near kept points: Gaussian steps, wrapped (periodic) or reflected into the box."""
+        assert self.points is not None and self.unit_time is not None
+        dom = self.model.domain
+        pick = torch.randint(0, self.points.size, (count,), generator=generator)
+        lo, hi = dom.tensors()
+        step = torch.randn(count, dom.dim, generator=generator) * (self.proposal_scale * (hi - lo))
+        x = self.points.x[pick] + step
+        x = torch.where(x < lo, 2 * lo - x, torch.where(x > hi, 2 * hi - x, x))  # reflect once
+        x = dom.wrap(torch.minimum(torch.maximum(x, lo), hi))
+        u = self.unit_time[pick] + self.proposal_scale * torch.randn(count, generator=generator)
+        return x, u.abs().clamp(max=1.0)
 
-    def draw(self, count: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
-        assert self.index is not None and self.tau is not None
-        pick = torch.randint(0, self.index.numel(), (count,), generator=generator).to(self.index.device)
-        return self.index[pick], self.tau[pick]
+    @torch.no_grad()
+    def refresh(self, pool: PointPool, scorer: Scorer, candidates: int, keep: int, tau_max: float,
+                generator: torch.Generator) -> None:
+        """Score ``candidates`` pairs (pool states, and perturbations of kept points) and keep the top ``keep``."""
+        n_prop = int(self.proposal_fraction * candidates) if self.ready else 0
+        idx = pool.random_indices(candidates - n_prop)
+        u_pool = torch.rand(idx.numel(), generator=generator)
+        scores = [scorer(pool.batch(idx, tau_max * u_pool))]
+        if n_prop:
+            xp, up = self._proposals(n_prop, generator)
+            lp, gp = failure_with_gradient(self.failure, xp)
+            scores.append(scorer(PointBatch(xp, tau_max * up, lp, gp, None)))
+        score = torch.cat(scores)
+        top = torch.topk(score, max(1, min(keep, score.numel()))).indices
+        from_pool, from_prop = top[top < idx.numel()], top[top >= idx.numel()] - idx.numel()
+        parts, times = [pool.take(idx[from_pool])], [u_pool[from_pool]]
+        if n_prop and from_prop.numel():
+            parts.append(PointSet.evaluate(self.model, self.failure, xp[from_prop]))
+            times.append(up[from_prop])
+        self.points, self.unit_time = PointSet.concat(parts), torch.cat(times)
+
+    def draw(self, count: int, generator: torch.Generator) -> PointBatch:
+        """``count`` kept points at random, with their unit times."""
+        assert self.points is not None and self.unit_time is not None
+        pick = torch.randint(0, self.points.size, (count,), generator=generator)
+        return self.points.batch(pick, self.unit_time[pick])
+
+    def state_dict(self) -> dict:
+        if not self.ready:
+            return {}
+        assert self.points is not None
+        return {"x": self.points.x.clone(), "unit_time": self.unit_time.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore kept points (their fields are evaluated again: the model is not in the checkpoint)."""
+        if state and "x" in state:
+            self.points = PointSet.evaluate(self.model, self.failure, state["x"])
+            self.unit_time = state["unit_time"].float()
+
+
+def concat_batches(batches: list[PointBatch]) -> PointBatch:
+    """One batch from several (same devices)."""
+    cat = lambda key: torch.cat([getattr(b, key) for b in batches])  # noqa: E731
+    fields = ModelFields(*(torch.cat([getattr(b.fields, k) for b in batches]) for k in ("f1", "f2", "D1", "D2")))
+    return PointBatch(cat("x"), cat("tau"), cat("l"), cat("grad_l"), fields)

@@ -1,139 +1,153 @@
-"""Comparison of a learnt value function with a grid solution, from plain arrays.
+"""Comparison of a learnt value function with a reference solution: reference states and their values.
 
-The reference is a value array on a tensor-product grid (``axes``, one 1-D array a dimension) at the
-start of the horizon. It can be handed over as arrays, as a :class:`GridReference`, as a grid value
-function object exposing ``axes``/``value`` (duck-typed, so this module does not depend on the grid
-package's internals) or as the path of a grid ``.npz`` checkpoint with arrays ``value``, ``axis_0``...
+A :class:`Reference` is a set of states with the reference value at each. It is built from any
+:class:`~robustreach.value.ValueFunction` (a grid solve, the exact product reference; loaded with
+:func:`robustreach.checkpoints.load_value` by the caller) by sampling states uniformly over its solved
+box, or from arrays on a tensor-product grid (:class:`GridReference`). Several named references can be
+validated at once (e.g. uniform states and states near the boundary).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
+import torch
 from torch import Tensor
+
+from ..value import ValueFunction
 
 
 @dataclass
-class GridReference:
-    """A reference value ``value[i0, i1, ...]`` at the grid points ``(axes[0][i0], axes[1][i1], ...)``."""
+class Reference:
+    """Reference values ``value[k]`` at states ``states[k]`` (float64 arrays ``(N,)`` and ``(N, n)``).
 
-    axes: list[np.ndarray]
+    ``function``: the reference value function, when there is one (used to draw level-set pictures).
+    """
+
+    states: np.ndarray
     value: np.ndarray
-    periodic: tuple[bool, ...] | None = None
+    function: ValueFunction | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
-        self.axes = [np.asarray(a, dtype=np.float64).reshape(-1) for a in self.axes]
-        self.value = np.asarray(self.value, dtype=np.float64)
-        shape = tuple(len(a) for a in self.axes)
-        if self.value.shape != shape:
-            raise ValueError(f"reference value has shape {self.value.shape}, axes give {shape}")
-        if self.periodic is None:
-            self.periodic = (False,) * len(self.axes)
-        self.periodic = tuple(bool(p) for p in self.periodic)
+        self.states = np.asarray(self.states, dtype=np.float64)
+        self.value = np.asarray(self.value, dtype=np.float64).reshape(-1)
+        if self.states.ndim != 2 or self.states.shape[0] != self.value.shape[0]:
+            raise ValueError(f"reference states {self.states.shape} and values {self.value.shape} disagree")
 
     @property
     def dim(self) -> int:
-        return len(self.axes)
+        return int(self.states.shape[1])
 
     def points(self) -> np.ndarray:
-        """All grid states, shape ``(N, n)`` in C order (matching ``value.reshape(-1)``)."""
-        mesh = np.meshgrid(*self.axes, indexing="ij")
-        return np.stack([m.reshape(-1) for m in mesh], axis=-1)
+        return self.states
 
     @classmethod
-    def from_npz(cls, path: str | Path) -> "GridReference":
-        path = Path(path)
-        try:
-            data = np.load(path, allow_pickle=False)
-        except Exception as err:  # noqa: BLE001 - any unreadable file is the same user error
-            raise ValueError(f"{path}: not a readable grid .npz ({err})") from err
-        if "value" not in data:
-            raise ValueError(f"{path}: no 'value' array; not a grid value checkpoint")
-        value = data["value"]
-        axes = [data[f"axis_{i}"] for i in range(value.ndim) if f"axis_{i}" in data]
-        if len(axes) != value.ndim:
-            raise ValueError(f"{path}: expected arrays axis_0..axis_{value.ndim - 1}")
-        periodic = tuple(bool(p) for p in data["periodic"]) if "periodic" in data else None
-        return cls(axes, value, periodic)
+    def sample(cls, function: ValueFunction, count: int = 40_000, seed: int = 0) -> "Reference":
+        """``count`` states uniform over ``function``'s solved box, with its values there."""
+        lo, hi = function.solved_box()
+        g = torch.Generator().manual_seed(seed)
+        x = torch.as_tensor(lo, dtype=torch.float32) + torch.rand(count, len(lo), generator=g) * torch.as_tensor(
+            hi - lo, dtype=torch.float32)
+        return cls(x.double().numpy(), _to_np(function.value(x)), function)
+
+
+class GridReference(Reference):
+    """A reference on a tensor-product grid: ``value[i0, i1, ...]`` at ``(axes[0][i0], axes[1][i1], ...)``.
+
+    ``value`` holds the flattened values (C order, matching :meth:`points`); ``grid_value`` the grid-shaped.
+    """
+
+    def __init__(self, axes: Sequence[Any], value: Any, periodic: Sequence[bool] | None = None) -> None:
+        self.axes = [np.asarray(_to_np(a), dtype=np.float64).reshape(-1) for a in axes]
+        self.grid_value = np.asarray(_to_np(value), dtype=np.float64)
+        shape = tuple(len(a) for a in self.axes)
+        if self.grid_value.shape != shape:
+            raise ValueError(f"reference value has shape {self.grid_value.shape}, axes give {shape}")
+        self.periodic = tuple(bool(p) for p in periodic) if periodic is not None else (False,) * len(shape)
+        mesh = np.meshgrid(*self.axes, indexing="ij")
+        super().__init__(np.stack([m.reshape(-1) for m in mesh], axis=-1), self.grid_value.reshape(-1), None)
 
 
 def _to_np(a: Any) -> np.ndarray:
     return a.detach().cpu().numpy() if isinstance(a, Tensor) else np.asarray(a)
 
 
-def _grid_axes(grid: Any) -> list[np.ndarray] | None:
-    """Node coordinates of a grid-like object (``axes_np()`` as :class:`robustreach.grid.Grid`, or ``axes``)."""
-    if hasattr(grid, "axes_np"):
-        return list(grid.axes_np())
-    axes = getattr(grid, "axes", None)
-    axes = axes() if callable(axes) else axes
-    return None if axes is None else [_to_np(a) for a in axes]
+def as_reference(ref: Any) -> Reference:
+    """A :class:`Reference` from itself, a :class:`ValueFunction` (states sampled uniformly over its solved
+    box), ``(axes, value[, periodic])`` arrays, or ``(solution, grid)`` of a grid solve.
 
-
-def as_reference(ref: Any) -> GridReference:
-    """Accept a :class:`GridReference`, a grid ``.npz`` path, ``(axes, value[, periodic])``,
-    ``(GridSolution or value array, Grid)`` or a grid value object (``.grid`` and ``.value_grid``)."""
-    if isinstance(ref, GridReference):
+    Files are read by the caller (``robustreach.checkpoints.load_value``), never here.
+    """
+    if isinstance(ref, Reference):
         return ref
-    if isinstance(ref, (str, Path)):
-        return GridReference.from_npz(ref)
-    if isinstance(ref, (tuple, list)) and len(ref) == 2 and _grid_axes(ref[1]) is not None and not isinstance(ref[1], (list, np.ndarray)):
+    if isinstance(ref, ValueFunction):
+        return Reference.sample(ref)
+    if isinstance(ref, (tuple, list)) and len(ref) == 2 and hasattr(ref[1], "axes_np"):
         solution, grid = ref
-        value = getattr(solution, "value", solution)
-        return GridReference(_grid_axes(grid), _to_np(value), getattr(grid, "periodic", None))
+        return GridReference(grid.axes_np(), getattr(solution, "value", solution), grid.periodic)
     if isinstance(ref, (tuple, list)) and len(ref) in (2, 3):
         return GridReference(*ref)
-    grid = getattr(ref, "grid", None)
-    value = getattr(ref, "value_grid", None)
-    if grid is not None and value is not None and _grid_axes(grid) is not None:
-        return GridReference(_grid_axes(grid), _to_np(value), getattr(grid, "periodic", None))
-    raise TypeError(f"cannot use {type(ref).__name__} as a grid reference; give arrays, a GridReference, "
-                    "(solution, grid), a GridValue or a .npz path")
+    raise TypeError(f"cannot use {type(ref).__name__} as a reference; give a ValueFunction (load a checkpoint "
+                    "with robustreach.checkpoints.load_value), a Reference, (axes, value) or (solution, grid)")
+
+
+def as_references(ref: Any) -> dict[str, Reference]:
+    """Named references: a mapping ``{name: reference}``, or one reference named ``reference``."""
+    if isinstance(ref, dict):
+        return {str(k): as_reference(v) for k, v in ref.items()}
+    return {"reference": as_reference(ref)}
 
 
 def safe_set_metrics(net_value: np.ndarray, ref_value: np.ndarray, level: float = 0.0) -> dict[str, float]:
     """Compare ``{V_net > level}`` with ``{V_ref > 0}`` on the same points.
 
-    ``iou``: |N & G| / |N | G|; ``false_safe``: |N \\ G| / |N| (network safe, grid unsafe);
-    ``recovered``: |N & G| / |G|; ``value_mse``: mean squared value difference over all points.
-    Empty sets give 0 shares (and IoU 1 when both are empty).
+    ``iou``, ``false_safe`` (network safe, reference unsafe, as a share of the network's set) and
+    ``recovered`` are :mod:`robustreach.evaluate.metrics`' (its one empty-set rule); ``value_mse`` is the
+    mean squared value difference over all points.
     """
-    from ..evaluate.metrics import false_safe, iou
+    from ..evaluate.metrics import false_safe, iou, safe_set_recovered
 
     net_value, ref_value = np.asarray(net_value, np.float64).reshape(-1), np.asarray(ref_value, np.float64).reshape(-1)
     if net_value.shape != ref_value.shape:
         raise ValueError(f"value arrays differ in size: {net_value.shape} vs {ref_value.shape}")
     n, g = net_value > level, ref_value > 0
-    return {
-        "iou": iou(n, g),
-        "false_safe": false_safe(n, g),
-        "recovered": float(np.sum(n & g)) / float(np.sum(g)) if g.any() else 0.0,
-        "value_mse": float(np.mean((net_value - ref_value) ** 2)),
-    }
+    return {"iou": iou(n, g), "false_safe": false_safe(n, g), "recovered": safe_set_recovered(n, g),
+            "value_mse": float(np.mean((net_value - ref_value) ** 2))}
 
 
-def slice_for_plot(ref: GridReference, net_value: np.ndarray, slice_index: Sequence[int] | None = None
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The first two axes and 2-D slices of the reference and network values (other dims at their middle)."""
-    net = np.asarray(net_value).reshape(ref.value.shape)
-    idx: list[Any] = [slice(None), slice(None)]
-    rest = list(slice_index) if slice_index is not None else [len(a) // 2 for a in ref.axes[2:]]
-    idx += rest
-    return ref.axes[0], ref.axes[1], ref.value[tuple(idx)], net[tuple(idx)]
+def slice_states(ref: Reference, resolution: int = 121, dims: tuple[int, int] = (0, 1)) -> tuple[np.ndarray, ...]:
+    """A ``resolution^2`` mesh over two state dims (the others at the middle of the reference's box)."""
+    lo, hi = ref.states.min(axis=0), ref.states.max(axis=0)
+    a0, a1 = (np.linspace(lo[d], hi[d], resolution) for d in dims)
+    mesh = np.meshgrid(a0, a1, indexing="ij")
+    x = np.tile((lo + hi) / 2, (resolution * resolution, 1))
+    x[:, dims[0]], x[:, dims[1]] = mesh[0].reshape(-1), mesh[1].reshape(-1)
+    return a0, a1, x
 
 
-def zero_level_figure(ref: GridReference, net_value: np.ndarray, level: float = 0.0, names: Sequence[str] | None = None,
+def zero_level_figure(ref: Reference, net_value_fn: Any, level: float = 0.0, names: Sequence[str] | None = None,
                       title: str = ""):
-    """A matplotlib figure with the grid's and the network's zero level sets (a 2-D slice for n > 2)."""
+    """Both zero level sets on a slice through the first two state dims (others at the box's middle).
+
+    ``net_value_fn`` maps states ``(N, n)`` (float64 numpy) to the network's values. The reference is
+    evaluated on the slice through its ``function`` (or, for a 2-D grid reference, its own grid).
+    """
     import matplotlib
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     if ref.dim < 2:
         raise ValueError("the level-set picture needs at least two state dimensions")
-    a0, a1, g, n = slice_for_plot(ref, net_value)
+    if isinstance(ref, GridReference) and ref.dim == 2:
+        a0, a1, x = ref.axes[0], ref.axes[1], ref.states
+        g = ref.grid_value
+    elif ref.function is not None:
+        a0, a1, x = slice_states(ref)
+        g = _to_np(ref.function.value(torch.as_tensor(x, dtype=torch.float32))).reshape(len(a0), len(a1))
+    else:
+        raise ValueError("this reference has no function or 2-D grid to draw a slice from")
+    n = np.asarray(net_value_fn(x)).reshape(len(a0), len(a1))
     fig, ax = plt.subplots(figsize=(5, 4), dpi=100)
     ax.contourf(a0, a1, (g > 0).T.astype(float), levels=[0.5, 1.5], colors=["#cfe8cf"])
     ax.contour(a0, a1, g.T, levels=[0.0], colors=["green"], linewidths=1.5)
@@ -141,6 +155,9 @@ def zero_level_figure(ref: GridReference, net_value: np.ndarray, level: float = 
     names = list(names) if names else ["x0", "x1"]
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
-    ax.set_title(title or "safe set: grid (green, shaded) vs network (red, dashed)", fontsize=9)
+    ax.set_title(title or "safe set: reference (green, shaded) vs network (red, dashed)", fontsize=9)
     fig.tight_layout()
     return fig
+
+
+__all__ = ["Reference", "GridReference", "as_reference", "as_references", "safe_set_metrics", "zero_level_figure"]

@@ -3,10 +3,10 @@
 The file is ``torch.save`` of a plain dict (tensors, numbers, strings; readable with
 ``torch.load(weights_only=True)``) tagged ``format: robustreach-neural-v1``. It holds the network config
 and weights, the system description, controls, domain, horizon, certified level, and the uncertain
-model's fields as a :class:`~robustreach.neural.table.StateTable` (multilinear interpolation on a grid
-over the dims the fields depend on; 201 nodes a dim by default), so a filter needs nothing else. The
-failure function is stored as the registered system that defines it (rebuilt with
-:func:`robustreach.systems.make_system` and checked at save time) or, failing that, as a table too.
+model's fields as tables (:mod:`robustreach.neural.fields`: multilinear interpolation on a grid over the
+dims the fields depend on, 201 nodes a dim by default; one 2-D table per copy for a product system), so a
+filter needs nothing else. The failure function is stored as the system that defines it (rebuilt with
+:func:`robustreach.systems.rebuild_system` and checked at save time) or, failing that, as a table too.
 
 :meth:`NeuralValue.query_np`, the filter's hot path, runs in numpy (float64): the network through
 :class:`~robustreach.neural.numpy_forward.NumpyValueNetwork` and the failure through the system's
@@ -28,6 +28,7 @@ from ..uncertainty.model import ModelFields, UncertainModel
 from ..value import PointQuery, ValueFunction
 from .networks import NetworkConfig, ValueNetwork, failure_with_gradient
 from .numpy_forward import NumpyValueNetwork
+from .fields import FieldStore, fields_from_dict, tabulate_fields
 from .table import StateTable
 
 FORMAT = "robustreach-neural-v1"
@@ -37,30 +38,9 @@ FORMAT = "robustreach-neural-v1"
 # (measured on the pendulum's 3 x 128 SIREN, one thread: 0.11x torch's time at 1 state, 0.7x at 32, 1.8x
 # at 128). Large batches therefore keep the torch path and its results.
 NUMPY_MAX_BATCH = 32
-
-
-def _pack_fields(f: ModelFields) -> Tensor:
-    b = f.f1.shape[0]
-    return torch.cat([f.f1, f.f2.reshape(b, -1), f.D1, f.D2.reshape(b, -1)], dim=-1)
-
-
-def _field_sizes(n: int, m: int) -> list[int]:
-    """Widths of ``f1, f2, D1, D2`` in a packed row (the one layout both unpackers read)."""
-    return [n, n * m, n, n * m]
-
-
-def _unpack_fields(c: Tensor, n: int, m: int) -> ModelFields:
-    b = c.shape[0]
-    f1, f2, D1, D2 = torch.split(c, _field_sizes(n, m), dim=-1)
-    # Interpolated half-widths of non-negative tables stay non-negative; clamp guards round-off only.
-    return ModelFields(f1, f2.reshape(b, n, m), D1.clamp_min(0), D2.reshape(b, n, m).clamp_min(0))
-
-
-def _unpack_fields_np(c: np.ndarray, n: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`_unpack_fields` for a numpy array (no torch round trip on the filter's path)."""
-    b, (s1, s2, s3, _) = c.shape[0], _field_sizes(n, m)
-    f1, f2, D1, D2 = c[:, :s1], c[:, s1:s1 + s2], c[:, s1 + s2:s1 + s2 + s3], c[:, s1 + s2 + s3:]
-    return f1, f2.reshape(b, n, m), np.maximum(D1, 0.0), np.maximum(D2.reshape(b, n, m), 0.0)
+# Large queries run in chunks of this many states, so peak memory stays flat in the batch size (the
+# network's activations are chunk x width floats a layer, the fields a few dozen floats a state).
+QUERY_CHUNK = 32768
 
 
 def failure_owner(failure: Any) -> ControlAffineSystem | None:
@@ -77,8 +57,8 @@ def failure_function(failure: Any) -> Callable[[Tensor], Tensor]:
 
 
 def _rebuild_system_failure(desc: dict) -> Callable[[Tensor], Tensor]:
-    from ..systems import make_system
-    return make_system(desc["name"], **desc.get("params", {})).failure
+    from ..systems import rebuild_system  # registered, declared, imported or product systems
+    return rebuild_system(desc).failure
 
 
 def _failure_spec(failure: Any, domain: StateDomain, generator: torch.Generator, resolution: int) -> dict:
@@ -120,7 +100,7 @@ class NeuralValue(ValueFunction):
 
     format = FORMAT
 
-    def __init__(self, net: ValueNetwork, failure_spec: dict, fields_table: StateTable, controls: ControlBox,
+    def __init__(self, net: ValueNetwork, failure_spec: dict, field_store: FieldStore, controls: ControlBox,
                  domain: StateDomain, system: dict, level: float = 0.0, info: dict | None = None) -> None:
         self.net = net.eval()
         for p in self.net.parameters():
@@ -131,7 +111,7 @@ class NeuralValue(ValueFunction):
         self._failure_np: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = \
             owner.failure_np if owner is not None else None
         self._np_cache: tuple[ValueNetwork, Any, list[Tensor], list[int], NumpyValueNetwork | None] | None = None
-        self.fields_table = fields_table
+        self.field_store = field_store  # TabulatedFields, or ProductFields (one table per copy)
         self.controls, self.domain, self.system = controls, domain, dict(system)
         self.level = float(level)
         self.info = dict(info or {})
@@ -146,13 +126,13 @@ class NeuralValue(ValueFunction):
                    table_resolution: int = 201, seed: int = 0, info: dict | None = None) -> "NeuralValue":
         """Package a trained network with the uncertain model's fields (tabulated) and the failure function."""
         gen = torch.Generator().manual_seed(seed)
-        table = StateTable.tabulate(lambda x: _pack_fields(model.fields(x)), model.domain, gen, table_resolution)
+        store = tabulate_fields(model, gen, table_resolution)
         spec = _failure_spec(failure, model.domain, gen, table_resolution)
         owner = failure_owner(failure)
         if system is None:
             system = owner.describe() if owner is not None else dict((model.info or {}).get("system", {}))
         info = {"model_name": model.name, **(info or {})}
-        return cls(net, spec, table, model.controls, model.domain, system, 0.0, info)
+        return cls(net, spec, store, model.controls, model.domain, system, 0.0, info)
 
     # ---- ValueFunction ---------------------------------------------------------------------------
     def _prepare(self, x: Tensor, tau: float | Tensor | None) -> tuple[Tensor, Tensor]:
@@ -171,14 +151,18 @@ class NeuralValue(ValueFunction):
             return torch.cat([self._value(x[i:i + chunk], t[i:i + chunk]) for i in range(0, x.shape[0], chunk)]) \
                 if x.shape[0] else x.new_zeros(0)
 
-    def value_and_gradient(self, x: Tensor, tau: float | Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """``V`` ``(B,)`` and ``grad_x V`` ``(B, n)`` by autograd in one pass."""
+    def value_and_gradient(self, x: Tensor, tau: float | Tensor | None = None,
+                           chunk: int = QUERY_CHUNK) -> tuple[Tensor, Tensor]:
+        """``V`` ``(B,)`` and ``grad_x V`` ``(B, n)`` by autograd, ``chunk`` states at a time."""
         x, t = self._prepare(x, tau)
-        with torch.enable_grad():
-            xg = x.detach().requires_grad_(True)
-            v = self._value(xg, t)
-            (g,) = torch.autograd.grad(v.sum(), xg)
-        return v.detach(), g.detach()
+        v, g = x.new_empty(x.shape[0]), torch.empty_like(x)
+        for i in range(0, x.shape[0], chunk):
+            with torch.enable_grad():
+                xg = x[i:i + chunk].detach().requires_grad_(True)
+                vi = self._value(xg, t[i:i + chunk])
+                (gi,) = torch.autograd.grad(vi.sum(), xg)
+            v[i:i + chunk], g[i:i + chunk] = vi.detach(), gi
+        return v, g
 
     def gradient(self, x: Tensor, tau: float | Tensor | None = None) -> Tensor:
         return self.value_and_gradient(x, tau)[1]
@@ -209,6 +193,18 @@ class NeuralValue(ValueFunction):
             return self.query_np_numpy(xs)
         return self.query_np_torch(xs)
 
+    def _chunked(self, xs: np.ndarray, query: Callable[[np.ndarray], PointQuery], chunk: int) -> PointQuery:
+        """``query`` on ``chunk`` states at a time into preallocated outputs: memory flat in the batch size."""
+        if xs.shape[0] <= chunk:
+            return query(xs)
+        b, n, m = xs.shape[0], self.state_dim, self.controls.dim
+        out = PointQuery(np.empty(b), np.empty((b, n)), np.empty((b, n)), np.empty((b, n, m)), np.empty((b, n)),
+                         np.empty((b, n, m)))
+        for i in range(0, b, chunk):
+            for dst, src in zip(out, query(xs[i:i + chunk])):
+                dst[i:i + chunk] = src
+        return out
+
     def query_np_numpy(self, x: np.ndarray) -> PointQuery:
         """:meth:`query_np` in numpy float64 at any batch size: the network's numpy mirror and the system's
         closed-form ``failure_np`` (a tabulated failure goes through autograd, as in :meth:`query_np_torch`).
@@ -219,6 +215,9 @@ class NeuralValue(ValueFunction):
         mirror = self.numpy_network()
         if mirror is None:
             raise ValueError("this network has no numpy mirror (e.g. bfloat16 hidden layers); use query_np_torch")
+        return self._chunked(xs, lambda c: self._numpy_chunk(mirror, c), QUERY_CHUNK)
+
+    def _numpy_chunk(self, mirror: NumpyValueNetwork, xs: np.ndarray) -> PointQuery:
         if self._failure_np is not None:
             l, grad_l = self._failure_np(xs)
         else:
@@ -229,8 +228,11 @@ class NeuralValue(ValueFunction):
 
     def query_np_torch(self, x: np.ndarray) -> PointQuery:
         """:meth:`query_np` through the torch network's own forward tangents and the autograd failure
-        (float32, no autograd graph of the network): the path for large batches and unmirrored networks."""
-        xs = self._states_np(x)
+        (float32, no autograd graph of the network): the path for large batches and unmirrored networks,
+        :data:`QUERY_CHUNK` states at a time."""
+        return self._chunked(self._states_np(x), self._torch_chunk, QUERY_CHUNK)
+
+    def _torch_chunk(self, xs: np.ndarray) -> PointQuery:
         xt, t = self._prepare(torch.as_tensor(xs, dtype=torch.float32), None)
         l, grad_l = failure_with_gradient(self.failure, xt)
         with torch.no_grad():
@@ -246,12 +248,14 @@ class NeuralValue(ValueFunction):
         return xs
 
     def _fields_np(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        c = np.ascontiguousarray(self.fields_table.lookup_np(xs))
-        return _unpack_fields_np(c, self.state_dim, self.controls.dim)
+        return self.field_store.fields_np(xs)
 
-    def fields(self, x: Tensor) -> ModelFields:
+    def fields(self, x: Tensor, chunk: int = QUERY_CHUNK) -> ModelFields:
         x = torch.as_tensor(x, dtype=torch.float32)
-        return _unpack_fields(self.fields_table(x), self.state_dim, self.controls.dim)
+        if x.shape[0] <= chunk:
+            return self.field_store.fields(x)
+        parts = [self.field_store.fields(x[i:i + chunk]) for i in range(0, x.shape[0], chunk)]
+        return ModelFields(*(torch.cat([getattr(p, k) for p in parts]) for k in ("f1", "f2", "D1", "D2")))
 
     def as_uncertain_model(self) -> UncertainModel:
         """The stored (tabulated) uncertain model, for rollouts and certification."""
@@ -260,6 +264,7 @@ class NeuralValue(ValueFunction):
 
     # ---- checkpoint ------------------------------------------------------------------------------
     def to_dict(self) -> dict:
+        """The checkpoint payload (plain data and tensors; ``torch.load(weights_only=True)`` reads it)."""
         return {
             "format": FORMAT,
             "network": {"config": self.net.config.to_dict(), "state_dict": self.net.state_dict(),
@@ -271,23 +276,20 @@ class NeuralValue(ValueFunction):
             "horizon": self.horizon,
             "level": self.level,
             "failure": self.failure_spec,
-            "fields": {"kind": "table", "table": self.fields_table.state_dict(),
-                       "state_dim": self.state_dim, "control_dim": self.controls.dim},
+            "fields": self.field_store.to_dict(),
             "info": self.info,
         }
+
+    to_payload = to_dict  # the name GridValue and ProductValue use
 
     def save(self, path: str | Path) -> Path:
         """``torch.save`` of :meth:`to_dict`, atomically (never a half-written file under the real name)."""
         return torch_save(self.to_dict(), path)
 
     def stored_arrays(self) -> dict[str, np.ndarray]:
-        """The network's weights and the field table's columns (``D1``, ``D2`` split out)."""
-        n, m = self.state_dim, self.controls.dim
-        flat = self.fields_table.values.reshape(-1, self.fields_table.values.shape[-1]).double().numpy()
-        s1, s2, s3, _ = _field_sizes(n, m)
+        """The network's weights and the field tables' columns (``D1``, ``D2`` split out)."""
         arrays = {f"network {k}": v.detach().double().numpy() for k, v in self.net.state_dict().items()}
-        return {**arrays, "fields f1, f2": flat[:, :s1 + s2], "D1": flat[:, s1 + s2:s1 + s2 + s3],
-                "D2": flat[:, s1 + s2 + s3:]}
+        return {**arrays, **self.field_store.arrays()}
 
     @classmethod
     def from_payload(cls, payload: dict) -> "NeuralValue":
@@ -304,5 +306,7 @@ class NeuralValue(ValueFunction):
         net.load_state_dict(netd["state_dict"])
         if not math.isclose(float(d["horizon"]), net.horizon):
             raise ValueError("horizon disagrees with the network's")
-        table = StateTable.from_state_dict(d["fields"]["table"])
-        return cls(net, d["failure"], table, controls, domain, d["system"], float(d["level"]), d.get("info"))
+        store = fields_from_dict(d["fields"])
+        if (store.state_dim, store.control_dim) != (domain.dim, controls.dim):
+            raise ValueError(f"fields are for {store.state_dim} states / {store.control_dim} controls")
+        return cls(net, d["failure"], store, controls, domain, d["system"], float(d["level"]), d.get("info"))

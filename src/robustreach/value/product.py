@@ -28,7 +28,7 @@ FORMAT = "robustreach-product-v1"
 
 
 # ---- the product's uncertain model ------------------------------------------------------------------
-def _assemble(parts: Sequence[ModelFields], state_slices: list[slice], control_slices: list[slice]) -> ModelFields:
+def assemble_fields(parts: Sequence[ModelFields], state_slices: list[slice], control_slices: list[slice]) -> ModelFields:
     """Per-copy fields side by side: ``f1, D1`` concatenated, ``f2, D2`` block-diagonal."""
     def diag(key: str) -> Tensor:
         return block_diagonal([getattr(p, key) for p in parts], state_slices, control_slices)
@@ -72,7 +72,7 @@ def product_model(models: Sequence[UncertainModel], name: str | None = None) -> 
     states, controls = block_slices([m.state_dim for m in models]), block_slices([m.control_dim for m in models])
 
     def fields(x: Tensor) -> ModelFields:
-        return _assemble([_distinct_fields(m, x[:, s]) for m, s in zip(models, states)], states, controls)
+        return assemble_fields([_distinct_fields(m, x[:, s]) for m, s in zip(models, states)], states, controls)
 
     names = sorted({m.name for m in models})
     info = {"factors": [{"name": m.name, **(m.info or {})} for m in models]}
@@ -189,7 +189,7 @@ class ProductValue(ValueFunction):
     def fields(self, x: Tensor) -> ModelFields:
         x = torch.as_tensor(x, dtype=torch.float32)
         parts = [f.fields(x[:, s]).map(lambda t: t.to(x)) for f, s in zip(self.factors, self.state_slices)]
-        return _assemble(parts, self.state_slices, self.control_slices)
+        return assemble_fields(parts, self.state_slices, self.control_slices)
 
     def query_np(self, x: np.ndarray) -> PointQuery:
         """Every copy's own one-pass query on its block, assembled (the filter's hot path)."""
@@ -205,6 +205,35 @@ class ProductValue(ValueFunction):
             grad[rows, s] = q.gradient[rows]
             f1[:, s], D1[:, s], f2[:, s, c], D2[:, s, c] = q.f1, q.D1, q.f2, q.D2
         return PointQuery(values[np.arange(b), which], grad, f1, f2, D1, D2)
+
+    @torch.no_grad()
+    def sample_band(self, count: int, band: float, generator: torch.Generator, batch: int = 200_000) -> Tensor:
+        """``count`` states uniform on ``{|V| < band}`` (near the boundary), ``(count, n)``.
+
+        Exactly uniform without any high-dimensional rejection: ``|min_i W_i| < band`` (``W_i = V_i -
+        level_i``) implies every ``W_i > -band``, so each copy is drawn uniformly from its own
+        ``{W_i > -band}`` (rejection in 2-D) and the product draws are kept where ``|min_i W_i| < band``.
+        """
+        def copy_states(i: int, want: int) -> Tensor:
+            f, lv = self.factors[i], self._levels()[i]
+            lo, hi = (torch.as_tensor(a, dtype=torch.float32) for a in f.solved_box())
+            got, have = [], 0
+            for _ in range(1000):
+                x = lo + (hi - lo) * torch.rand(batch, len(lo), generator=generator)
+                x = x[f.value(x) - lv > -band]
+                got.append(x)
+                have += x.shape[0]
+                if have >= want:
+                    return torch.cat(got)[:want]
+            raise ValueError(f"copy {i + 1} has (almost) no states with V > level - {band}")
+
+        out, have = [], 0
+        while have < count:
+            x = torch.cat([copy_states(i, batch) for i in range(len(self.factors))], dim=1)
+            x = x[self.value(x).abs() < band]
+            out.append(x)
+            have += x.shape[0]
+        return torch.cat(out)[:count]
 
     def solved_box(self) -> tuple[np.ndarray, np.ndarray]:
         boxes = [f.solved_box() for f in self.factors]
@@ -243,4 +272,4 @@ class ProductValue(ValueFunction):
         return cls(factors, level, payload.get("info"))
 
 
-__all__ = ["ProductValue", "ProductModel", "product_model", "FORMAT"]
+__all__ = ["ProductValue", "ProductModel", "product_model", "assemble_fields", "FORMAT"]

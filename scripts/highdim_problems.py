@@ -1,0 +1,95 @@
+"""The high-dimensional neural benchmarks' problems: products of 2-D copies with their exact references.
+
+Shared by ``bench_highdim.py`` and ``make_highdim_checkpoints.py``. Copies (all over T = 0.7 s):
+
+- ``pendulum``: exactly the shipped robust pendulum (``checkpoints/pendulum/ensemble.ckpt``, learned ensemble
+  bounds alpha = gamma = 3); its reference is the shipped 201 x 201 grid ``checkpoints/pendulum/robust_grid.npz``.
+- ``pendulum_b``, ``pendulum_c``: pendulums with other constants and synthetic state-dependent bounds.
+- ``di_a``, ``di_b``: double integrators with other constants and synthetic bounds.
+
+Every copy other than the shipped one is solved on a 201 x 201 grid (WENO5, TVD-RK3) for its reference;
+``V_ref(x) = min_i V_i(x_i)`` is exact for the product (DESIGN.md section 7).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+HORIZON = 0.7
+PROBLEMS = {
+    2: ["pendulum"],
+    4: ["pendulum", "di_a"],
+    6: ["pendulum", "pendulum_b", "di_a"],
+    10: ["pendulum", "pendulum_b", "di_a", "di_b", "pendulum_c"],
+    "pendulum_x3": ["pendulum", "pendulum", "pendulum"],
+}
+
+
+@dataclass
+class Copy:
+    system: object
+    model: object
+    reference: object  # a GridValue of the copy
+
+
+def _copy(name: str, grid_nodes: int = 201) -> Copy:
+    from robustreach.checkpoints import load_value
+    from robustreach.grid import Grid, GridValue, SolverSettings, solve_brt
+    from robustreach.neural.synthetic import synthetic_robust_model
+    from robustreach.systems import DoubleIntegrator, InvertedPendulum
+    from robustreach.uncertainty import BoundsConfig, build_uncertain_model
+
+    if name == "pendulum":
+        system = InvertedPendulum()
+        model = build_uncertain_model(system, BoundsConfig(kind="ours", ensemble=str(ROOT / "checkpoints/pendulum/ensemble.ckpt"),
+                                                           alpha=3.0, gamma=3.0))
+        return Copy(system, model, load_value(ROOT / "checkpoints/pendulum/robust_grid.npz"))
+    if name == "pendulum_b":
+        system = InvertedPendulum(mass=0.6, length=0.9, friction=0.15, max_torque=0.3)
+        model = synthetic_robust_model(system, d1=0.4, d2=0.3)
+    elif name == "pendulum_c":
+        system = InvertedPendulum(mass=0.45, length=1.1, friction=0.05, max_torque=0.22)
+        model = synthetic_robust_model(system, d1=0.3, d2=0.4)
+    elif name == "di_a":
+        system = DoubleIntegrator(max_accel=1.0, bound=1.0, extent=2.0)
+        model = synthetic_robust_model(system, d1=0.15, d2=0.2, grow_dim=1)
+    elif name == "di_b":
+        system = DoubleIntegrator(max_accel=0.6, bound=0.8, extent=2.0)
+        model = synthetic_robust_model(system, d1=0.1, d2=0.25, grow_dim=1)
+    else:
+        raise ValueError(f"unknown copy {name!r}")
+    grid = Grid.from_domain(system.domain, grid_nodes)
+    settings = SolverSettings(upwind="weno5", integrator="tvd_rk3", compile=False)
+    sol = solve_brt(model, system.failure, grid, settings, HORIZON, device="cpu", progress=False)
+    ref = GridValue.from_solution(sol, grid, system.describe(), system.controls, system.domain,
+                                  {"bounds": model.name, "horizon": HORIZON})
+    return Copy(system, model, ref)
+
+
+def product_problem(key):
+    """``(system, model, reference)`` of the product named by ``key`` (a dimension or ``pendulum_x3``)."""
+    from robustreach.systems.product import ProductSystem
+    from robustreach.value.product import ProductValue, product_model
+
+    cache: dict[str, Copy] = {}
+    copies = [cache.setdefault(name, _copy(name)) for name in PROBLEMS[key]]
+    system = ProductSystem([c.system for c in copies])
+    model = product_model([c.model for c in copies])
+    reference = ProductValue([c.reference for c in copies], info={"copies": PROBLEMS[key]})
+    return system, model, reference
+
+
+def scoring_sets(reference, random: int, band_count: int, band: float, seed: int = 0):
+    """``{"random": Reference, "boundary": Reference}``: uniform states and states with ``|V_ref| < band``."""
+    import torch
+
+    from robustreach.neural.validation import Reference
+
+    g = torch.Generator().manual_seed(seed)
+    x = reference.domain.sample(random, generator=g)
+    sets = {"random": Reference(x.double().numpy(), reference.value(x).double().numpy(), reference)}
+    if band_count:
+        xb = reference.sample_band(band_count, band, g)
+        sets["boundary"] = Reference(xb.double().numpy(), reference.value(xb).double().numpy(), reference)
+    return sets
