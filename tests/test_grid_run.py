@@ -67,7 +67,8 @@ def test_fused_threads_split_the_grid_without_changing_a_bit(monkeypatch):
     monkeypatch.setattr(solver_module.torch, "get_num_threads", lambda: 3)
     monkeypatch.setattr(fused, "POINTS_PER_THREAD", 100)  # split even this small grid
     used, run = [], fused.FusedStep._run
-    monkeypatch.setattr(fused.FusedStep, "_run", lambda self, fn, last: (used.append(len(self._ranges)), run(self, fn, last)))
+    spy = lambda self, fn, last: (used.append(len(self._ranges)), run(self, fn, last))  # noqa: E731
+    monkeypatch.setattr(fused.FusedStep, "_run", spy)
     three = solve_brt(system_model(p), p.failure, grid, settings, 0.3, **QUIET)
     assert set(used) == {3} and torch.equal(one.value, three.value)
 
@@ -75,8 +76,9 @@ def test_fused_threads_split_the_grid_without_changing_a_bit(monkeypatch):
 def test_auto_picks_the_backend_by_device_compiler_and_cost(monkeypatch):
     grid = Grid.from_domain(InvertedPendulum().domain, (21, 21))
     build = lambda stack: (lambda w, dt: w)  # noqa: E731  (never stepped here)
-    pick = lambda compile, steps, device="cpu": steppers.make_stepper(  # noqa: E731
-        SolverSettings(compile=compile), grid, torch.device(device), build, lambda: "kernel", torch.zeros(21, 21), steps)
+    def pick(compile, steps, device="cpu"):
+        return steppers.make_stepper(SolverSettings(compile=compile), grid, torch.device(device), build,
+                                     lambda: "kernel", torch.zeros(21, 21), steps)
     assert pick(False, 10).backend == "eager" and pick(False, 10).compile_at == math.inf
     assert pick(True, 10).compile_at == 0
     monkeypatch.setattr(fused, "library_path", lambda dtype="float32": None)  # no C compiler (nor inductor)

@@ -67,7 +67,7 @@ def solve_grid(system: SystemConfig, model: BoundsConfig, grid: GridConfig, solv
     config = {**resolved_config, "solve": {"settings": settings.to_dict(), **solution.diagnostics()}}
     value = GridValue.from_solution(solution, g, plant.describe(), plant.controls, plant.domain, config)
     path = value.save(out)
-    stop = "converged" if solution.converged else ("did not converge" if solution.converged is False else "horizon reached")
+    stop = {True: "converged", False: "did not converge", None: "horizon reached"}[solution.converged]
     print(f"{uncertain.name}: {solution.steps} steps to time-to-go {solution.stop_time:.3f} s ({stop}), "
           f"{solution.wall_time:.2f} s ({solution.backend}); safe share {(solution.value > 0).float().mean():.1%}; "
           f"wrote {path}")

@@ -141,7 +141,8 @@ class FusedStep:
         dtype = failure.dtype
         name = {torch.float32: "float32", torch.float64: "float64"}[dtype]
         lib = load(name)
-        self._derivs, self._update = getattr(lib, f"rr_derivs_{SUFFIX[name]}"), getattr(lib, f"rr_update_{SUFFIX[name]}")
+        self._derivs = getattr(lib, f"rr_derivs_{SUFFIX[name]}")
+        self._update = getattr(lib, f"rr_update_{SUFFIX[name]}")
         self.shape, self.weights = tuple(shape), tuple(weights)
         # Structure-of-arrays copies: component-major, so every inner loop runs over contiguous nodes.
         self.f1, self.D1 = f1.T.contiguous(), D1.T.contiguous()

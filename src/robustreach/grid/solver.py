@@ -86,7 +86,8 @@ class GridSolution:
 
 def _grid_layout(fields: ModelFields) -> ModelFields:
     """Fields as ``(N, n[, m])`` views over ``(n[, m], N)`` storage: the memory order of the stacked
-    gradients, so the Hamiltonian's elementwise products need no transposed copies."""
+    gradients, so the Hamiltonian's elementwise products need no transposed copies (and the fused kernel
+    none either). Fields already laid out so pass through without a copy."""
     def vec(t: Tensor) -> Tensor:  # (N, n) with strides (1, N)
         return t.T.contiguous().T
 
@@ -113,6 +114,16 @@ def make_euler(grid: Grid, fields: ModelFields, alpha: Tensor, u_lo: Tensor, u_h
         return flux.clamp(max=0.0) if tube else flux
 
     return euler_step(rate)
+
+
+def _magnitude(fields: ModelFields, model: UncertainModel, chunk: int = 1 << 16) -> Tensor:
+    """``max |f_i|`` on the nodes ``(N, n)``, a chunk at a time: the temporaries of the closed form are
+    ``(N, n, m)`` each, and on a 4-D grid they, not the solve, set the process's peak memory."""
+    out = torch.empty_like(fields.f1)
+    for a in range(0, out.shape[0], chunk):
+        part = ModelFields(*(t[a:a + chunk] for t in (fields.f1, fields.f2, fields.D1, fields.D2)))
+        out[a:a + chunk] = part.magnitude(model.controls)
+    return out
 
 
 def _schedule(horizon: float | None, save_times: int | Sequence[float] | None) -> list[float]:
@@ -162,14 +173,15 @@ def solve_brt(model: UncertainModel, failure: Callable[[Tensor], Tensor], grid: 
 
     with torch.no_grad():
         points = grid.points(device, dtype)
-        fields = model.fields(points).map(lambda t: t.to(device=device, dtype=dtype))
+        # One copy of the fields, component-major (what every backend reads), kept as (N, n[, m]) views.
+        fields = _grid_layout(model.fields(points).map(lambda t: t.to(device=device, dtype=dtype)))
         l_values = failure(points).to(device=device, dtype=dtype).reshape(grid.shape)
         if not torch.isfinite(l_values).all():
             raise ValueError("the failure function is not finite on the whole grid")
         if settings.edges == "conservative":
             l_values = fold_edges(l_values, points, grid)
         u_lo, u_hi = model.controls.tensors(device, dtype)
-        magnitude = fields.magnitude(model.controls)
+        magnitude = _magnitude(fields, model)
         alpha = schemes.dissipation(magnitude, grid.shape, grid.periodic)
         dt_max = cfl_time_step(alpha, grid.spacing, settings.cfl)
         marks = _schedule(horizon, save_times)

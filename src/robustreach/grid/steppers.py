@@ -114,9 +114,10 @@ class FusedStepper:
     """The fused C step (:mod:`.fused`) behind the solver's step interface; it may start eager and switch
     to the kernel at step ``build_at`` (auto mode, kernel not yet built)."""
 
-    def __init__(self, make_fused: Callable[[], "fused.FusedStep"], eager: TorchStep, build_at: float,
-                 strict: bool) -> None:
-        self.make_fused, self.eager, self.build_at, self.strict = make_fused, eager, build_at, strict
+    def __init__(self, make_fused: Callable[[], "fused.FusedStep"], make_eager: Callable[[], TorchStep],
+                 build_at: float, strict: bool) -> None:
+        self.make_fused, self.make_eager, self.build_at, self.strict = make_fused, make_eager, build_at, strict
+        self.eager: TorchStep | None = None  # made only if an eager step runs (it holds its own buffers)
         self.kernel: fused.FusedStep | None = None
         self.compile_time, self._rise, self.last_change = 0.0, -math.inf, math.inf
         self.backend = "fused" if build_at <= 0 else "eager"  # built (or loaded) on the first step: timed
@@ -139,6 +140,7 @@ class FusedStepper:
         if self.kernel is None and steps_done >= self.build_at:
             self._switch()
         if self.kernel is None:
+            self.eager = self.eager or self.make_eager()
             new = self.eager(v, h, steps_done)
             self.last_change = self.eager.last_change
             return new
@@ -147,7 +149,7 @@ class FusedStepper:
         return new
 
     def max_increase(self) -> float:
-        return max(self._rise, self.eager.max_increase())
+        return max(self._rise, self.eager.max_increase() if self.eager else -math.inf)
 
     def close(self) -> None:
         if self.kernel is not None:
@@ -167,7 +169,7 @@ def make_stepper(settings: SolverSettings, grid: Grid, device: torch.device, bui
     if mode == "fused":
         if device.type != "cpu":
             raise ValueError("compile='fused' runs on the CPU only; use compile=True (torch.compile) on CUDA")
-        return FusedStepper(make_fused, torch_step(math.inf), 0.0, strict=True)
+        return FusedStepper(make_fused, lambda: torch_step(math.inf), 0.0, strict=True)
     if mode is True or mode is False:
         return torch_step(0.0 if mode else math.inf)
     if device.type != "cpu":  # auto on CUDA
@@ -176,10 +178,10 @@ def make_stepper(settings: SolverSettings, grid: Grid, device: torch.device, bui
     if fused.library_path(settings.dtype) is None:  # no C compiler: inductor cannot build CPU code either
         return torch_step(math.inf)
     if fused.is_cached(settings.dtype):
-        return FusedStepper(make_fused, torch_step(math.inf), 0.0, strict=False)
+        return FusedStepper(make_fused, lambda: torch_step(math.inf), 0.0, strict=False)
     per_step = eager_estimate(num, grid.ndim, stages_per_step)
     if known_steps is None:  # ski rental: build once the eager steps cost what the build does
         build_at = math.ceil(FUSED_BUILD_S / per_step)
     else:
         build_at = 0.0 if known_steps * per_step >= FUSED_BUILD_S else math.inf
-    return FusedStepper(make_fused, torch_step(math.inf), build_at, strict=False)
+    return FusedStepper(make_fused, lambda: torch_step(math.inf), build_at, strict=False)
