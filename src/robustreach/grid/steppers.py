@@ -4,10 +4,11 @@ Every backend computes ``V -> min(RK(V), l)`` with the same formulas and reports
 and largest change of V. The choice for ``SolverSettings.compile = "auto"`` follows measured costs on the
 2-core development CPU (``scripts/bench_grid.py --crossover`` re-measures them):
 
-- CPU: the fused kernel whenever a C compiler exists. Measured (one thread, shared machine): a WENO5
-  stage at 201^2 takes 0.38 ms fused, 0.58 ms inductor-compiled, 5.2 ms eager; at 61x61x48 2.7, 3.4 and
-  53 ms. The kernel loads in 1 ms once built, where ``torch.compile`` spends 4.6 s a process with a warm
-  cache (dynamo traces the step every time) and 12-18 s cold, so on a CPU compiling never wins.
+- CPU: the fused kernel whenever a C compiler exists. Measured (``--crossover``, one thread, a shared
+  2-core machine): a WENO5 stage at 201^2 takes 0.30 ms fused, 0.40 ms inductor-compiled, 3.8 ms eager;
+  at 61x61x48 2.4, 4.5 and 52 ms. The kernel loads in 1 ms once built, where ``torch.compile`` spends
+  4.6-6.6 s a process with a warm cache (dynamo traces the step every time) and 9-22 s cold, so on a
+  CPU compiling never wins.
   Building the kernel costs 0.6 s of CPU once per machine and precision, so before it is cached it is
   built only when the eager solve is expected to take longer than that (tiny grids, short horizons stay);
   convergence runs, whose length is unknown, build it once the eager steps have cost as much (at worst
