@@ -337,7 +337,8 @@ def test_save_load_round_trip(tmp_path):
     gv, sol = pendulum_value(horizon=0.4, save_times=[0.0, 0.2, 0.4])
     path = gv.save(tmp_path / "v.npz")
     back = load_value(path)
-    assert isinstance(back, GridValue) and back.horizon == pytest.approx(0.4) and back.config == {"horizon": 0.4}
+    assert isinstance(back, GridValue) and back.horizon == pytest.approx(0.4) and back.config["horizon"] == 0.4
+    assert back.config["solve"]["edges"] == "conservative" and back.config["solve"]["max_increase"] <= 0
     assert back.system == gv.system and back.domain == gv.domain and back.controls == gv.controls
     rng = np.random.default_rng(1)
     x = np.column_stack([rng.uniform(-4, 4, 20), rng.uniform(-10, 10, 20)])

@@ -8,12 +8,10 @@ from __future__ import annotations
 
 import numbers
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 from .errors import ConfigError, UserError
 
-if TYPE_CHECKING:
-    from .systems import ControlAffineSystem
 
 
 @dataclass
@@ -36,8 +34,10 @@ class SystemConfig:
     keep_in: list[dict] | None = None
     keep_out: list[dict] | None = None
 
-    def build(self) -> ControlAffineSystem:
-        """The system; an unknown name, a misspelt or mistyped constant or a bad declaration raises
+    # The return type is a ControlAffineSystem; it is not annotated because jsonargparse resolves a
+    # dataclass's TYPE_CHECKING imports, which would import torch for every command's --help.
+    def build(self) -> Any:
+        """The :class:`~robustreach.systems.ControlAffineSystem`; an unknown name, a misspelt or mistyped constant or a bad declaration raises
         :class:`ConfigError`."""
         from .systems import SYSTEMS, system_from_config
 

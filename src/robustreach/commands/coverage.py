@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Optional
 
 from ..config import SystemConfig
-from ..uncertainty.build import BoundsConfig
+from ..uncertainty.config import BoundsConfig
 from .registry import command
 
 

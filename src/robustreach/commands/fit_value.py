@@ -4,7 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..config import LoggerConfig, SystemConfig, TrainerConfig, trainer_kwargs
-from ..uncertainty.build import BoundsConfig
+from ..uncertainty.config import BoundsConfig
 from .registry import command
 
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 from ..config import SystemConfig
 from ..grid.settings import PRESETS, SolverSettings
-from ..uncertainty.build import BoundsConfig
+from ..uncertainty.config import BoundsConfig
 from .registry import command
 
 

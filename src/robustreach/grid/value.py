@@ -104,6 +104,8 @@ class GridValue(ValueFunction):
                       domain: StateDomain, config: dict | None = None, fields: ModelFields | None = None,
                       **kwargs: Any) -> "GridValue":
         """Wrap a :func:`solve_brt` result (its fields unless ``fields`` is given)."""
+        diagnostics = solution.diagnostics() if hasattr(solution, "diagnostics") else {}
+        config = {"solve": diagnostics, **(config or {})} if diagnostics else config
         return cls(solution.value, grid, fields if fields is not None else solution.fields, system, controls, domain,
                    config, horizon=solution.horizon, values=solution.values, times=solution.times, **kwargs)
 

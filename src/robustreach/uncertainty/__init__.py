@@ -16,7 +16,7 @@ _EXPORTS = {
     "calibration_scores": "calibrated",
     "held_out_data": "heldout", "check_disjoint": "heldout", "CalibrationOverlapError": "heldout",
     "with_kinematic_rows": "kinematic",
-    "BoundsConfig": "build", "build_uncertain_model": "build",
+    "BoundsConfig": "config", "build_uncertain_model": "build",
     "register_bounds": "registry", "known_kinds": "build", "learned_kinds": "build", "bounds_kind": "build",
     "CoverageReport": "coverage", "coverage_report": "coverage", "coverage_table": "coverage",
     "format_coverage_table": "coverage",

@@ -35,6 +35,16 @@ class BoundsKind:
 
 
 _KINDS: dict[str, BoundsKind] = {}
+# The kinds uncertainty/build.py registers (by importing their modules, which load torch); naming them
+# here lets a config be validated without that import.
+BUILT_IN = ("truth", "ours", "mean", "conformal", "partial", "calibrated")
+
+
+def check_kind_name(name: str) -> None:
+    """Refuse a kind that is neither built in nor registered, listing the known kinds (no heavy import)."""
+    if name not in _KINDS and name not in BUILT_IN:
+        known = list(dict.fromkeys([*BUILT_IN, *_KINDS]))
+        raise ConfigError(f"unknown bounds kind {name!r} (model.kind); known kinds: {', '.join(known)}")
 
 
 def register_bounds(name: str, *, learned: bool = True, help: str = "") -> Callable[[BoundsBuilder], BoundsBuilder]:
