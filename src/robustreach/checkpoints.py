@@ -3,8 +3,10 @@
 A checkpoint is a plain container (``.npz`` without pickles, or a ``torch.save`` dict read with
 ``weights_only=True``) whose ``format`` entry names the :class:`~robustreach.value.ValueFunction` class
 that rebuilds it. :data:`FORMATS` maps tags to classes: a new solver's value is one class with
-``format`` and ``from_payload`` plus one line here. Writing goes through each class's ``save``, which
-uses the atomic writers of :mod:`robustreach.files`.
+``format`` and ``from_payload`` plus one ``"tag": "module:Class"`` line here. A class is imported only
+when a file of its format is loaded, so reading a grid checkpoint never imports torch (the neural
+format's module does). Writing goes through each class's ``save``, which uses the atomic writers of
+:mod:`robustreach.files`.
 
 What is checked on load (any failure raises :class:`CheckpointError` naming the file and the field):
 the format tag; the payload's structure (the class's own checks); that every number the filter relies
@@ -14,27 +16,54 @@ non-negative. :func:`check_system` also checks the system a caller expects.
 """
 from __future__ import annotations
 
+import importlib
 import math
 import zipfile
 import zlib
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .errors import UserError
-from .grid.discrete_value import DiscreteGridValue
-from .grid.value import GridValue
-from .neural.value import NeuralValue
 from .value import ValueFunction
-from .value.product import ProductValue
 
-FORMATS: dict[str, type[ValueFunction]] = {
-    GridValue.format: GridValue,
-    NeuralValue.format: NeuralValue,
-    ProductValue.format: ProductValue,
-    DiscreteGridValue.format: DiscreteGridValue,
-}
+
+class FormatRegistry(Mapping):
+    """Format tag -> :class:`ValueFunction` class, each given as ``"module:Class"`` and imported on first
+    lookup (``tag in FORMATS`` and listing the tags import nothing). The class's own ``format`` must
+    equal its tag."""
+
+    def __init__(self, paths: dict[str, str]) -> None:
+        self.paths = dict(paths)
+        self._classes: dict[str, type[ValueFunction]] = {}
+
+    def __getitem__(self, tag: str) -> type[ValueFunction]:
+        if tag not in self._classes:
+            module, _, name = self.paths[tag].partition(":")
+            cls = getattr(importlib.import_module(module), name)
+            if not (isinstance(cls, type) and issubclass(cls, ValueFunction)) or cls.format != tag:
+                raise TypeError(f"FORMATS[{tag!r}] = {self.paths[tag]!r} is not a ValueFunction with that format")
+            self._classes[tag] = cls
+        return self._classes[tag]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.paths)
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __repr__(self) -> str:
+        return f"FormatRegistry({self.paths!r})"
+
+
+FORMATS = FormatRegistry({
+    "robustreach-grid-v1": "robustreach.grid.value:GridValue",
+    "robustreach-neural-v1": "robustreach.neural.value:NeuralValue",
+    "robustreach-product-v1": "robustreach.value.product:ProductValue",
+    "robustreach-discrete-grid-v1": "robustreach.grid.discrete_value:DiscreteGridValue",
+})
 
 NPZ_SUFFIXES = (".npz",)
 TORCH_SUFFIXES = (".ckpt", ".pt", ".pth")

@@ -10,17 +10,21 @@ lies at ``lo_j``, ``0`` or ``hi_j``. Baselines are the same function with other 
 """
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
-import torch
-from torch import Tensor
+
+from .arrays import namespace
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 
 def _xp(a: Any):
     """The array namespace of ``a``: the same formulas serve torch (solvers) and numpy (the filter's
-    single-state fast path, where torch's per-op overhead would dominate)."""
-    return torch if isinstance(a, Tensor) else np
+    single-state fast path, where torch's per-op overhead would dominate). numpy unless ``a`` is a
+    tensor, decided without importing torch (the grid filter's start-up never loads it)."""
+    return np if type(a) is np.ndarray else namespace(a)
 
 
 class GameSolution(NamedTuple):

@@ -7,12 +7,12 @@ control box) raises with ``on_invalid="raise"`` or is replaced by ``u*`` and fla
 """
 from __future__ import annotations
 
+import sys
 from typing import Any, NamedTuple
 
 import numpy as np
-import torch
-from torch import Tensor
 
+from ..arrays import is_tensor
 from ..value import ValueFunction
 
 # Slack on box and domain checks, relative to the box width: a float32 nominal controller that
@@ -38,6 +38,8 @@ class InputKind(NamedTuple):
         if self.single:
             a = a[0]
         if self.torch:  # from_numpy + .to is the cheapest route; the arrays here are never reused
+            import torch  # a tensor came in, so torch is loaded already (numpy callers never import it)
+
             return torch.from_numpy(np.asarray(a)).to(device=self.device, dtype=torch.bool if boolean else self.dtype)
         if boolean:
             return bool(a) if self.single else a
@@ -47,8 +49,8 @@ class InputKind(NamedTuple):
 
 def to_numpy(x: Any) -> tuple[np.ndarray, bool, Any, Any]:
     """``(array float64, is_torch, dtype, device)``; dtype is what answers are returned in."""
-    if isinstance(x, Tensor):
-        dtype = x.dtype if x.is_floating_point() else torch.float32
+    if is_tensor(x):
+        dtype = x.dtype if x.is_floating_point() else sys.modules["torch"].float32
         return x.numpy(force=True).astype(np.float64, copy=False), True, dtype, x.device
     try:
         a = np.asarray(x)

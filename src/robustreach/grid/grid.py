@@ -2,13 +2,15 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
-import torch
-from torch import Tensor
 
 from ..systems.base import StateDomain
+
+if TYPE_CHECKING:  # a loaded grid value needs no torch; only the tensor methods import it
+    import torch
+    from torch import Tensor
 
 
 @dataclass(frozen=True)
@@ -61,11 +63,17 @@ class Grid:
         """Node coordinates per axis (float64)."""
         return [a + h * np.arange(n, dtype=np.float64) for a, h, n in zip(self.lo, self.spacing, self.shape)]
 
-    def axes(self, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> list[Tensor]:
+    def axes(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> list[Tensor]:
+        """Node coordinates per axis as tensors (``dtype`` defaults to float32)."""
+        import torch
+
+        dtype = torch.float32 if dtype is None else dtype
         return [torch.as_tensor(a, dtype=dtype, device=device) for a in self.axes_np()]
 
-    def points(self, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> Tensor:
+    def points(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Tensor:
         """All nodes as a ``(num_points, ndim)`` tensor in C order (the last axis varies fastest)."""
+        import torch
+
         mesh = torch.meshgrid(*self.axes(device, dtype), indexing="ij")
         return torch.stack([m.reshape(-1) for m in mesh], dim=-1)
 

@@ -16,19 +16,22 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-from torch import Tensor
 
+from ..arrays import is_tensor
 from ..files import save_npz
 from ..systems.base import ControlBox, StateDomain
 from ..uncertainty.model import ModelFields
 from ..value import PointQuery, ValueFunction
 from .grid import Grid
 from ..interpolation import OUTSIDE_MODES, Interpolator, central_gradient
-from .solver import GridSolution
+
+if TYPE_CHECKING:  # loading and querying a grid value never imports torch (a robot's start-up)
+    from torch import Tensor
+
+    from .solver import GridSolution
 
 FORMAT = "robustreach-grid-v1"
 _REQUIRED = ("format", "value", "periodic", "horizon", "f1", "f2", "D1", "D2", "controls_lo", "controls_hi",
@@ -50,7 +53,7 @@ def _node_fields(fields: ModelFields | dict, num: int, n: int) -> dict[str, np.n
 
 
 def _np(t: Tensor | np.ndarray) -> np.ndarray:
-    return t.detach().cpu().numpy() if isinstance(t, Tensor) else np.asarray(t)
+    return t.detach().cpu().numpy() if is_tensor(t) else np.asarray(t)
 
 
 class GridValue(ValueFunction):
@@ -183,6 +186,8 @@ class GridValue(ValueFunction):
     # ---- the ValueFunction interface (torch in, torch out, on the input's device and dtype) ---------
     @staticmethod
     def _back(a: np.ndarray, like: Tensor) -> Tensor:
+        import torch  # ``like`` is a tensor, so torch is already loaded
+
         return torch.from_numpy(np.ascontiguousarray(a)).to(device=like.device, dtype=like.dtype)
 
     def value(self, x: Tensor) -> Tensor:

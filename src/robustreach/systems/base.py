@@ -4,13 +4,15 @@ from __future__ import annotations
 import dataclasses
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
-import torch
-from torch import Tensor
 
 from .failure import FailureSet
+
+if TYPE_CHECKING:
+    import torch
+    from torch import Tensor
 
 
 def _as_tuple(values: Sequence[float] | float, length: int | None = None) -> tuple[float, ...]:
@@ -19,6 +21,14 @@ def _as_tuple(values: Sequence[float] | float, length: int | None = None) -> tup
             raise ValueError("a scalar bound needs a known dimension")
         return (float(values),) * length
     return tuple(float(v) for v in values)
+
+
+def _box_tensors(lo: tuple[float, ...], hi: tuple[float, ...], device: torch.device | str | None,
+                 dtype: torch.dtype | None) -> tuple[Tensor, Tensor]:
+    import torch  # here, not at module level: the grid filter's start-up never needs torch
+
+    dtype = torch.float32 if dtype is None else dtype
+    return torch.tensor(lo, device=device, dtype=dtype), torch.tensor(hi, device=device, dtype=dtype)
 
 
 @dataclass(frozen=True)
@@ -41,12 +51,14 @@ class ControlBox:
     def dim(self) -> int:
         return len(self.lo)
 
-    def tensors(self, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> tuple[Tensor, Tensor]:
-        """``(lo, hi)`` as tensors of shape ``(m,)``."""
-        return (torch.tensor(self.lo, device=device, dtype=dtype), torch.tensor(self.hi, device=device, dtype=dtype))
+    def tensors(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> tuple[Tensor, Tensor]:
+        """``(lo, hi)`` as tensors of shape ``(m,)`` (``dtype`` defaults to float32)."""
+        return _box_tensors(self.lo, self.hi, device, dtype)
 
     def sample(self, count: int, generator: torch.Generator | None = None) -> Tensor:
         """Uniform random controls, shape ``(count, m)``."""
+        import torch
+
         lo, hi = self.tensors()
         return lo + (hi - lo) * torch.rand(count, self.dim, generator=generator)
 
@@ -78,13 +90,16 @@ class StateDomain:
     def dim(self) -> int:
         return len(self.lo)
 
-    def tensors(self, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> tuple[Tensor, Tensor]:
-        return (torch.tensor(self.lo, device=device, dtype=dtype), torch.tensor(self.hi, device=device, dtype=dtype))
+    def tensors(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> tuple[Tensor, Tensor]:
+        """``(lo, hi)`` as tensors of shape ``(n,)`` (``dtype`` defaults to float32)."""
+        return _box_tensors(self.lo, self.hi, device, dtype)
 
     def wrap(self, x: Tensor) -> Tensor:
         """Map periodic coordinates into ``[lo, hi)``; other coordinates are left alone."""
         if not any(self.periodic):
             return x
+        import torch
+
         lo, hi = self.tensors(x.device, x.dtype)
         mask = torch.tensor(self.periodic, device=x.device)
         wrapped = lo + torch.remainder(x - lo, hi - lo)
@@ -99,6 +114,8 @@ class StateDomain:
 
     def contains(self, x: Tensor) -> Tensor:
         """Boolean ``(B,)``: inside the box in every non-periodic dimension."""
+        import torch
+
         lo, hi = self.tensors(x.device, x.dtype)
         mask = torch.tensor(self.periodic, device=x.device)
         inside = (x >= lo) & (x <= hi)
@@ -106,6 +123,8 @@ class StateDomain:
 
     def sample(self, count: int, generator: torch.Generator | None = None) -> Tensor:
         """Uniform random states, shape ``(count, n)``."""
+        import torch
+
         lo, hi = self.tensors()
         return lo + (hi - lo) * torch.rand(count, self.dim, generator=generator)
 
@@ -158,6 +177,8 @@ class ControlAffineSystem(ABC):
         the closed form follows autograd's conventions (``d|t|/dt = 0`` at 0, ties of a minimum share
         the gradient equally).
         """
+        import torch
+
         with torch.enable_grad():
             xt = torch.as_tensor(np.asarray(x, dtype=np.float64)).clone().requires_grad_(True)
             l = self.failure(xt)
@@ -166,6 +187,8 @@ class ControlAffineSystem(ABC):
 
     def dynamics(self, x: Tensor, u: Tensor) -> Tensor:
         """``f1(x) + f2(x) u``, shape ``(B, n)``."""
+        import torch
+
         return self.f1(x) + torch.einsum("bnm,bm->bn", self.f2(x), u)
 
     def step(self, x: Tensor, u: Tensor, dt: float, generator: torch.Generator | None = None) -> Tensor:

@@ -24,13 +24,14 @@ within ``radius`` of ``center``). ``name:`` optionally names the system (default
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
-
-from torch import Tensor
+from typing import TYPE_CHECKING, Any, Mapping
 
 from ..errors import ConfigError, UserError
 from .base import ControlBox, FailureSetSystem, StateDomain
 from .failure import Ball, Bound, Margin
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 DECLARATION_KEYS = ("name", "states", "controls", "keep_in", "keep_out")
 _STATE_KEYS = {"name", "lo", "hi", "periodic", "derivative_of"}

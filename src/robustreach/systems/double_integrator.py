@@ -2,12 +2,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-
-import torch
-from torch import Tensor
+from typing import TYPE_CHECKING
 
 from .base import ControlBox, FailureSetSystem, StateDomain
 from .failure import Bound
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 
 @dataclass
@@ -28,9 +29,13 @@ class DoubleIntegrator(FailureSetSystem):
         self.failure_set = self.keep_set([Bound(0, "abs_le", self.bound)])
 
     def f1(self, x: Tensor) -> Tensor:
+        import torch  # torch only when the dynamics are evaluated (a filter's start-up never does)
+
         return torch.stack([x[..., 1], torch.zeros_like(x[..., 1])], -1)
 
     def f2(self, x: Tensor) -> Tensor:
+        import torch
+
         col = torch.zeros(*x.shape[:-1], 2, 1, dtype=x.dtype, device=x.device)
         col[..., 1, 0] = 1.0
         return col

@@ -15,14 +15,14 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
-import torch
-from torch import Tensor
+
+from ..arrays import namespace
 
 Array = Any  # a torch Tensor or a numpy array of shape (..., n)
 
 
 def _xp(a: Any):
-    return torch if isinstance(a, Tensor) else np
+    return np if type(a) is np.ndarray else namespace(a)  # torch only for a tensor (never imported here)
 
 
 @dataclass(frozen=True)
@@ -101,7 +101,7 @@ class Ball(Margin):
     def value_and_gradient(self, x: Array, wrap: Periodicity, grad: bool) -> tuple[Array, Array | None]:
         xp = _xp(x)
         d = xp.stack([wrap.column(x, i) - c for i, c in zip(self.indices, self.center)], -1)
-        dist = torch.linalg.vector_norm(d, dim=-1) if xp is torch else np.linalg.norm(d, axis=-1)
+        dist = np.linalg.norm(d, axis=-1) if xp is np else xp.linalg.vector_norm(d, dim=-1)
         sign = 1.0 if self.keep_out else -1.0
         value = sign * (dist - self.radius)
         if not grad:
@@ -144,7 +144,7 @@ class FailureSet:
             return parts[0]
         xp = _xp(x)
         values = xp.stack([v for v, _ in parts], -1)
-        value = values.amin(-1) if xp is torch else values.min(-1)
+        value = values.min(-1) if xp is np else values.amin(-1)
         if not grad:
             return value, None
         tied = (values == value[..., None]) * xp.ones_like(values)  # as floats of the batch's dtype

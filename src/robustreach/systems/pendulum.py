@@ -3,12 +3,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-
-import torch
-from torch import Tensor
+from typing import TYPE_CHECKING
 
 from .base import ControlBox, FailureSetSystem, StateDomain
 from .failure import Bound
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 
 @dataclass
@@ -38,11 +39,15 @@ class InvertedPendulum(FailureSetSystem):
         return self.mass * self.length**2 / 3.0
 
     def f1(self, x: Tensor) -> Tensor:
+        import torch  # torch only when the dynamics are evaluated (a filter's start-up never does)
+
         theta, thetadot = x[..., 0], x[..., 1]
         accel = (-self.friction * thetadot + 0.5 * self.mass * self.gravity * self.length * torch.sin(theta)) / self.inertia
         return torch.stack([thetadot, accel], dim=-1)
 
     def f2(self, x: Tensor) -> Tensor:
+        import torch
+
         col = torch.zeros(*x.shape[:-1], 2, 1, dtype=x.dtype, device=x.device)
         col[..., 1, 0] = -1.0 / self.inertia
         return col

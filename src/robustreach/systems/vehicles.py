@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-
-import torch
-from torch import Tensor
+from typing import TYPE_CHECKING
 
 from .base import ControlBox, FailureSetSystem, StateDomain
 from .failure import Bound
+
+if TYPE_CHECKING:
+    import torch
+    from torch import Tensor
 
 
 def arena_keep_in(arena_x: float, arena_y: float) -> list[Bound]:
@@ -40,10 +42,14 @@ class Dubins3D(FailureSetSystem):
         self.failure_set = self.keep_set(arena_keep_in(self.arena_x, self.arena_y))
 
     def f1(self, x: Tensor) -> Tensor:
+        import torch  # torch only when the dynamics are evaluated (a filter's start-up never does)
+
         theta = x[..., 2]
         return torch.stack([self.speed * torch.cos(theta), self.speed * torch.sin(theta), torch.zeros_like(theta)], -1)
 
     def f2(self, x: Tensor) -> Tensor:
+        import torch
+
         col = torch.zeros(*x.shape[:-1], 3, 1, dtype=x.dtype, device=x.device)
         col[..., 2, 0] = 1.0
         return col
@@ -81,11 +87,15 @@ class PayloadTurtleBot(FailureSetSystem):
         self.failure_set = self.keep_set(arena_keep_in(self.arena_x, self.arena_y))
 
     def f1(self, x: Tensor) -> Tensor:
+        import torch  # torch only when the dynamics are evaluated (a filter's start-up never does)
+
         theta, omega = x[..., 2], x[..., 3]
         return torch.stack([self.speed * torch.cos(theta), self.speed * torch.sin(theta),
                             omega + self.yaw_bias, -omega / self.lag], -1)
 
     def f2(self, x: Tensor) -> Tensor:
+        import torch
+
         col = torch.zeros(*x.shape[:-1], 4, 1, dtype=x.dtype, device=x.device)
         col[..., 3, 0] = self.gain / self.lag
         return col
@@ -94,6 +104,8 @@ class PayloadTurtleBot(FailureSetSystem):
         """Euler step plus yaw-rate process noise (Euler-Maruyama)."""
         nxt = x + dt * self.dynamics(x, u)
         if self.noise_std > 0:
+            import torch
+
             noise = torch.randn(x.shape[:-1], generator=generator, dtype=x.dtype).to(x.device)
             nxt[..., 3] = nxt[..., 3] + self.noise_std * math.sqrt(dt) * noise
         return self.domain.wrap(nxt)

@@ -2,14 +2,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
-
-import torch
-from torch import Tensor
+from typing import TYPE_CHECKING, Callable
 
 from ..hamiltonian import (GameSolution, control_gains, drift_term, dynamics_magnitude, hamiltonian_value,
                            robust_hamiltonian)
 from ..systems.base import ControlAffineSystem, ControlBox, StateDomain
+
+if TYPE_CHECKING:  # torch is imported where fields are computed: a grid filter's start-up never loads it
+    from torch import Tensor
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,7 @@ class ModelFields:
         return dynamics_magnitude(self.f1, self.f2, self.D1, self.D2, lo, hi)
 
 
-FieldFunction = Callable[[Tensor], ModelFields]
+FieldFunction = Callable[["Tensor"], ModelFields]
 
 
 @dataclass
@@ -89,9 +89,16 @@ class UncertainModel:
     def control_dim(self) -> int:
         return self.controls.dim
 
-    @torch.no_grad()
     def fields(self, x: Tensor, chunk: int = 65536) -> ModelFields:
-        """Fields at states ``x`` (B, n), evaluated in chunks so large grids fit in memory."""
+        """Fields at states ``x`` (B, n), evaluated in chunks so large grids fit in memory (no autograd)."""
+        import torch
+
+        with torch.no_grad():
+            return self._fields(x, chunk)
+
+    def _fields(self, x: Tensor, chunk: int) -> ModelFields:
+        import torch
+
         if x.ndim != 2 or x.shape[-1] != self.state_dim:
             raise ValueError(f"states must have shape (B, {self.state_dim}), got {tuple(x.shape)}")
         dims = self.input_dims
@@ -107,6 +114,8 @@ class UncertainModel:
     def _fields_chunked(self, x: Tensor, chunk: int) -> ModelFields:
         if x.shape[0] <= chunk:
             return self.fields_fn(x)
+        import torch
+
         parts = [self.fields_fn(x[i:i + chunk]) for i in range(0, x.shape[0], chunk)]
         return ModelFields(*(torch.cat([getattr(p, k) for p in parts]) for k in ("f1", "f2", "D1", "D2")))
 
@@ -118,6 +127,8 @@ class UncertainModel:
 def system_model(system: ControlAffineSystem, name: str = "truth") -> UncertainModel:
     """The known dynamics of a system with zero uncertainty (ground truth, or an analytic nominal model)."""
     def fields(x: Tensor) -> ModelFields:
+        import torch
+
         f1, f2 = system.f1(x), system.f2(x)
         return ModelFields(f1, f2, torch.zeros_like(f1), torch.zeros_like(f2))
 

@@ -3,14 +3,15 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from pathlib import Path
-from typing import Any, ClassVar, NamedTuple
+from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 
 import numpy as np
-import torch
-from torch import Tensor
 
 from ..systems.base import ControlBox, StateDomain
 from ..uncertainty.model import ModelFields
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 
 class PointQuery(NamedTuple):
@@ -86,6 +87,8 @@ class ValueFunction(ABC):
         The filter's hot path. This default goes through the torch methods; a value function that can
         answer in one pass (the grid: one interpolation of a stacked array) overrides it.
         """
+        import torch  # only this default needs torch; the grid's override does not
+
         t = torch.as_tensor(np.asarray(x), dtype=torch.float32)
         f = self.fields(t)
         as_np = lambda a: a.detach().cpu().numpy().astype(np.float64)  # noqa: E731

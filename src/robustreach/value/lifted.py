@@ -2,14 +2,16 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-from torch import Tensor
 
 from ..systems.base import StateDomain
 from ..uncertainty.model import ModelFields
 from .base import PointQuery, ValueFunction
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 
 class LiftedValue(ValueFunction):
@@ -32,6 +34,8 @@ class LiftedValue(ValueFunction):
         """Append zero rows along the state axis (axis 1) for the components the base ignores."""
         shape = list(a.shape)
         shape[1] = self._extra
+        import torch
+
         return torch.cat([a, a.new_zeros(shape)], dim=1)
 
     def value(self, x: Tensor) -> Tensor:
