@@ -43,17 +43,11 @@ def uniform(n: int, lo, hi, seed: int) -> torch.Tensor:
     return lo + (hi - lo) * torch.rand(n, lo.numel(), generator=gen)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny nets on a shared CPU: intra-op threads only add synchronisation (20x slower measured here)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread_module")
 
 
 @pytest.fixture(scope="module")
-def trained(one_thread):
+def trained(one_thread_module):
     """A tiny 5-member ensemble trained on 2000 samples from the sub-box (about 2 s on one core)."""
     data = pendulum_data(2000)
     model, tr = fit_ensemble(data, dict(hidden=(64, 64), lr=3e-3, periodic_inputs=(0,), seed=1),

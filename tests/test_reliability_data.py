@@ -38,14 +38,6 @@ def pendulum_data(n: int = 200, seed: int = 0) -> TransitionDataset:
     return TransitionDataset(x.numpy(), u.numpy(), PENDULUM.dynamics(x, u).numpy(), {"source": "test"})
 
 
-@pytest.fixture
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def quiet(epochs: int, **kw) -> dict:
     return dict(max_epochs=epochs, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
                 enable_progress_bar=False, enable_model_summary=False, **kw)
@@ -58,18 +50,8 @@ def cli(*args: str, env: dict | None = None, cwd: Path | None = None) -> subproc
 
 
 # ------------------------------------------------------------------ crafted checkpoints
-class _Payload:
-    """Unpickling it writes ``marker``: what an attacker's checkpoint would do."""
-
-    def __init__(self, marker: Path) -> None:
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        return (exec, (f"open({self.marker!r}, 'w').write('ran')",))
-
-
 @pytest.fixture
-def crafted(tmp_path, monkeypatch):
+def crafted(tmp_path, monkeypatch, code_payload):
     """A resumable-looking Lightning checkpoint carrying a payload, with the unsafe override set."""
     monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
     marker = tmp_path / "marker"
@@ -77,7 +59,7 @@ def crafted(tmp_path, monkeypatch):
     module = EnsembleModule(2, 1, num_members=2, hidden=(4,))
     torch.save({"state_dict": module.state_dict(), "optimizer_states": [], "loops": {}, "epoch": 0,
                 "global_step": 0, "robustreach": {"kind": "robustreach-ensemble-v1"},
-                "hyper_parameters": dict(module.hparams), "callbacks": {"x": _Payload(marker)}}, path)
+                "hyper_parameters": dict(module.hparams), "callbacks": {"x": code_payload(marker)}}, path)
     # The payload is live: an unrestricted load (what an unset weights_only becomes) runs it.
     torch.load(path)
     assert marker.read_text() == "ran"

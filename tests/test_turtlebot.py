@@ -21,18 +21,11 @@ from robustreach.uncertainty import system_model
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """These problems are tiny: per-op overhead dominates, and two threads on a busy machine stall (a
-    41 x 41 x 32 solve took 30 s with two threads beside other jobs, 1 s with one)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread_module")
 
 
 @pytest.fixture(scope="module")
-def dubins_value():
+def dubins_value(one_thread_module):
     """A small Dubins3D safe set (the filter and lift tests share it)."""
     dubins = Dubins3D()
     cfg = TurtleBotStudyConfig(horizon=3.0, accuracy="medium")

@@ -9,7 +9,6 @@ terminates (MuJoCo's control tasks terminate exactly when they fail).
 """
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol, Sequence
 
@@ -17,6 +16,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError
+from ..import_path import resolve
 from ..systems.base import ControlAffineSystem
 
 Policy = Callable[[np.ndarray], np.ndarray]
@@ -83,13 +83,7 @@ def make_policy(spec: str, safety_filter: Any, rng: np.random.Generator) -> Poli
             return np.where(a > 0, lo, hi)
         return push
     if ":" in spec:
-        module_name, _, attr = spec.partition(":")
-        try:
-            obj: Any = importlib.import_module(module_name)
-            for part in attr.split("."):
-                obj = getattr(obj, part)
-        except Exception as err:  # noqa: BLE001  (a user module may raise anything at import)
-            raise ConfigError(f"policy {spec!r} does not import: {type(err).__name__}: {err}") from err
+        obj = resolve(spec, "policy", ConfigError)
         if not callable(obj):
             raise ConfigError(f"policy {spec!r} is {type(obj).__name__}, not a callable x -> u")
         return lambda x: np.asarray(obj(x), np.float64).reshape(lo.shape)

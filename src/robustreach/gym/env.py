@@ -1,11 +1,11 @@
 """A gymnasium environment seen as a plant: its state vector, its control box, its time step."""
 from __future__ import annotations
 
-import importlib
 from typing import Any, Callable
 
 import numpy as np
 
+from ..import_path import resolve
 from .config import GymError
 
 
@@ -52,13 +52,7 @@ def env_dt(env: Any) -> float:
 
 
 def _import_callable(path: str) -> Callable:
-    module_name, _, attr = path.partition(":")
-    try:
-        obj = importlib.import_module(module_name)
-        for part in attr.split("."):
-            obj = getattr(obj, part)
-    except Exception as err:  # noqa: BLE001  (a user module may raise anything at import)
-        raise GymError(f"state map {path!r} does not import: {type(err).__name__}: {err}") from err
+    obj = resolve(path, "state map", GymError)
     if not callable(obj):
         raise GymError(f"state map {path!r} is {type(obj).__name__}, not a callable (observation, env) -> state")
     return obj
