@@ -1,5 +1,5 @@
 """Discrete-time (sample-and-hold) robust reachability: held-step boxes, the robust Bellman recursion against
-exact discrete-time safe sets, conservative edges, the checkpoint, and the one-step look-ahead filter."""
+exact discrete-time safe sets, conservative edges, periodic seams (filters and checkpoint: test_discrete_filter.py)."""
 from __future__ import annotations
 
 import math
@@ -7,9 +7,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from discrete_problems import CPU, keep_in_q, one_thread, pendulum_like, solve_pendulum  # noqa: F401
 
-from robustreach.checkpoints import CheckpointError, load_value
-from robustreach.filter import SafetyFilter
 from robustreach.filter.discrete import DiscreteSafetyFilter
 from robustreach.grid import Grid
 from robustreach.grid.discrete import DiscreteSettings, solve_discrete
@@ -19,26 +18,12 @@ from robustreach.grid.discrete_boxes import (
     hold_boxes,
     interpolation_gap,
 )
-from robustreach.grid.discrete_certify import certify_sample_and_hold
 from robustreach.grid.discrete_minimum import box_minimum, index_boxes
 from robustreach.grid.discrete_value import DiscreteGridValue
-from robustreach.grid.value import GridValue
 from robustreach.systems import ControlBox, DoubleIntegrator, StateDomain
 from robustreach.uncertainty.model import ModelFields, UncertainModel, system_model
 
-CPU = dict(device="cpu")
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """These problems are tiny: per-op overhead dominates and a second thread only adds contention."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-# ---- exact discrete-time safe sets of x+ = A x + B u by polygon reasoning --------------------------
 def hull(points: np.ndarray) -> np.ndarray:
     """Convex hull, counter-clockwise (Andrew's monotone chain)."""
     pts = sorted(set(map(tuple, np.round(points, 12))))
@@ -88,37 +73,6 @@ def depth(poly: np.ndarray, x: np.ndarray, scale: np.ndarray) -> np.ndarray:
     edge = q - p
     normal = np.stack([edge[:, 1], -edge[:, 0]], 1) / np.linalg.norm(edge, axis=1, keepdims=True)  # outward (CCW)
     return -(np.einsum("ed,bed->be", normal, y[:, None, :] - p[None])).max(1)
-
-
-# ---- models -------------------------------------------------------------------------------------------
-def pendulum_like() -> UncertainModel:
-    """``x1' = x2``, ``x2' = 2 sin x1 + (1 + d2) u + d1`` with state-dependent bounds (a nonlinear test model)."""
-    domain = StateDomain((-1.5, -3.0), (1.5, 3.0), (False, False), ("q", "qdot"))
-
-    def fields(x: torch.Tensor) -> ModelFields:
-        f1 = torch.stack([x[:, 1], 2.0 * torch.sin(x[:, 0])], 1)
-        f2 = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
-        f2[:, 1, 0] = 1.0
-        D1 = torch.zeros_like(f1)
-        D1[:, 1] = 0.2 + 0.2 * x[:, 0].abs()
-        D2 = torch.zeros_like(f2)
-        D2[:, 1, 0] = 0.1
-        return ModelFields(f1, f2, D1, D2)
-
-    return UncertainModel(fields, ControlBox((-2.0,), (2.0,)), domain, "pendulum-like")
-
-
-def keep_in_q(x: torch.Tensor) -> torch.Tensor:
-    return 1.0 - x[:, 0].abs()
-
-
-def solve_pendulum(steps: int | None = 25, **kw) -> tuple[DiscreteGridValue, UncertainModel]:
-    model = pendulum_like()
-    grid = Grid.from_domain(model.domain, (41, 41))
-    settings = DiscreteSettings(dt=0.1, substeps=4, controls_per_axis=5, **kw)
-    sol = solve_discrete(model, keep_in_q, grid, settings, steps=steps, **CPU)
-    system = {"name": "pendulum_like_test"}
-    return DiscreteGridValue.from_solution(sol, grid, system, model.controls, model.domain), model
 
 
 # ---- held-step boxes and the box minimum --------------------------------------------------------------
@@ -270,7 +224,7 @@ def test_a_hold_that_leaves_through_an_artificial_edge_is_unsafe():
 
     model = UncertainModel(fields, ControlBox((-1.0,), (1.0,)), domain, "drift")
     grid = Grid.from_domain(domain, (11, 41))
-    failure = lambda x: 1.0 - x[:, 0].abs()  # noqa: E731
+    failure = lambda x: 1.0 - x[:, 0].abs()
     sol = solve_discrete(model, failure, grid, DiscreteSettings(dt=0.1), steps=1, **CPU)
     x2 = grid.axes_np()[1]
     v = sol.value.numpy()[5]  # x1 = 0: never fails by l
@@ -307,105 +261,3 @@ def test_periodic_axes_wrap_in_the_hold_and_the_look_up():
     assert seam.sum() > 10
     for rows in (slice(None), seam):
         assert (v - exact)[rows].max() < (steps + 1) * h * h / 8 and (exact - v)[rows].max() < 0.25 * h
-
-
-# ---- checkpoint and filters ---------------------------------------------------------------------------
-def test_checkpoint_round_trips_through_load_value_and_both_filters(tmp_path):
-    value, _ = solve_pendulum(steps=5)
-    path = value.save(tmp_path / "discrete.npz")
-    loaded = load_value(path)
-    assert isinstance(loaded, DiscreteGridValue) and loaded.format == "robustreach-discrete-grid-v1"
-    assert loaded.dt == value.dt and np.array_equal(loaded.candidates, value.candidates)
-    assert np.array_equal(loaded.value_grid, value.value_grid) and loaded.horizon == pytest.approx(0.5)
-    x = np.random.default_rng(0).uniform([-1, -3], [1, 3], (64, 2))
-    u = np.random.default_rng(1).uniform(-2, 2, (64, 1))
-    a, b = DiscreteSafetyFilter(value).decide(x, u), DiscreteSafetyFilter.from_checkpoint(path).decide(x, u)
-    assert np.array_equal(a.control, b.control) and np.array_equal(a.next_value, b.next_value)
-    q = SafetyFilter.from_checkpoint(path).value(x)
-    assert np.allclose(q, value.value_np(x))
-    payload = dict(np.load(path))
-    for key, bad in (("dt", np.array(-0.1)), ("dt", np.array(np.nan)), ("candidates", np.array([[9.0]]))):
-        broken = {**payload, key: bad}
-        np.savez(tmp_path / "broken.npz", **broken)
-        with pytest.raises(CheckpointError):
-            load_value(tmp_path / "broken.npz")
-    np.savez(tmp_path / "nodt.npz", **{k: v for k, v in payload.items() if k != "dt"})
-    with pytest.raises(CheckpointError, match="dt"):
-        load_value(tmp_path / "nodt.npz")
-
-
-def test_filter_inputs_kinds_and_the_look_ahead_on_a_continuous_grid_value():
-    value, _ = solve_pendulum(steps=5)
-    filt = DiscreteSafetyFilter(value, outside="safe")
-    u, flag = filt.filter(torch.tensor([0.2, 0.1]), torch.tensor([0.5]))
-    assert isinstance(u, torch.Tensor) and u.shape == (1,) and isinstance(flag, torch.Tensor)
-    d = filt.decide(np.array([5.0, 0.0]), np.array([0.0]))  # beyond the solved box: the best control, flagged
-    assert d.outside and d.intervened and np.array_equal(d.control, filt.safe_control(np.array([1.5, 0.0])))
-    with pytest.raises(ValueError):
-        DiscreteSafetyFilter(value).filter(np.array([np.nan, 0.0]), np.array([0.0]))
-    with pytest.raises(ValueError, match="its own dt"):
-        DiscreteSafetyFilter(value, dt=0.05)
-    plain = GridValue(value.value_grid, value.grid, value.fields_grid_flat(), value.system, value.controls,
-                      value.domain)
-    with pytest.raises(ValueError, match="dt="):
-        DiscreteSafetyFilter(plain)
-    ahead = DiscreteSafetyFilter(plain, dt=value.dt, candidates=value.candidates, interpolation=value.interpolation)
-    x = np.random.default_rng(3).uniform([-1, -3], [1, 3], (32, 2))
-    u = np.random.default_rng(4).uniform(-2, 2, (32, 1))
-    a, b = ahead.decide(x, u), filt.decide(x, u)
-    assert np.array_equal(a.certified, b.certified) and np.array_equal(a.intervened, b.intervened)
-    inside = b.next_value > value.edge_value  # holds that leave the grid are charged from another floor
-    assert np.allclose(a.next_value[inside], b.next_value[inside])
-
-
-def test_filter_keeps_worst_case_held_rollouts_of_the_model_inside_the_set():
-    value, _ = solve_pendulum(steps=None, tolerance=1e-3)
-    filt = DiscreteSafetyFilter(value)
-    table = FieldTable(value.grid, value.fields_grid_flat())
-    rng, gen = np.random.default_rng(2), torch.Generator().manual_seed(2)
-    x = rng.uniform([-1, -3], [1, 3], (4000, 2))
-    x = x[value.value_np(x) > 0][:300]
-    dt, fine, uncertified, failures = value.dt, 10, 0, 0
-    for step in range(40):
-        nominal = rng.uniform(-2, 2, (len(x), 1)) if step % 2 else np.sign(x[:, :1]) * 2.0  # random / push out
-        d = filt.decide(x, nominal)
-        uncertified += int((~d.certified).sum())
-        z = torch.as_tensor(x)
-        u = torch.as_tensor(d.control)
-        p = torch.as_tensor(value.gradient_np(x))
-        h = dt / fine
-        for _ in range(fine):  # the adversary: the sign rule at grad V, or random corners for half the starts
-            s1 = torch.where(torch.arange(len(x))[:, None] % 2 == 0, -torch.sign(p),
-                             torch.randint(0, 2, p.shape, generator=gen).double() * 2 - 1)
-            s2 = -torch.sign(p[:, :, None] * u[:, None, :])
-
-            def rate(y, s1=s1, s2=s2, u=u):
-                f = table.at(y)
-                return f.f1 + s1 * f.D1 + ((f.f2 + s2 * f.D2) @ u[:, :, None]).squeeze(-1)
-
-            k1 = rate(z); k2 = rate(z + h / 2 * k1); k3 = rate(z + h / 2 * k2); k4 = rate(z + h * k3)
-            z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        nxt = z.numpy()
-        after = value.value_np(np.clip(nxt, [-1.5, -3], [1.5, 3]))
-        # The one-step guarantee: a certified decision keeps the next state in the set, whatever the adversary.
-        assert (after[d.certified] > 0).all()
-        failures += int((np.abs(nxt[:, 0]) > 1).sum())
-        x = nxt
-    print(f"uncertified decisions: {uncertified} of {len(x) * 40}")
-    assert failures == 0 and uncertified <= 0.01 * 300 * 40
-
-
-def test_certify_sample_and_hold_finds_a_level_the_rollouts_respect():
-    value, model = solve_pendulum(steps=None, tolerance=1e-3)
-    cert = certify_sample_and_hold(value, model, value.dt, 300, steps=15, levels=8, require="failure",
-                                   failure=keep_in_q)
-    assert cert.certified and cert.level >= value.level and cert.refuted[cert.levels.index(cert.level)] == 0
-    # Any ValueFunction: a plain grid value of the same numbers (its own safety controller held).
-    plain = GridValue(value.value_grid, value.grid, value.fields_grid_flat(), value.system, value.controls,
-                      value.domain)
-    other = certify_sample_and_hold(plain, model, value.dt, 200, steps=10, levels=4, failure=keep_in_q)
-    assert other.levels[0] == plain.level and other.starts_above[0] > 0 and other.rollouts_per_start == 3
-    # A hold ten times longer than solved for refutes low levels of the same value.
-    slow = certify_sample_and_hold(value, model, 10 * value.dt, 300, steps=5, levels=[0.0], require="failure",
-                                   failure=keep_in_q, policy=lambda x: torch.zeros(x.shape[0], 1))
-    assert not slow.certified and slow.refuted[0] > 0

@@ -66,7 +66,10 @@ class DiscreteSettings:
 
     dt: the hold (seconds). substeps: sub-steps of the box integration over the hold. controls_per_axis:
     candidate values per control component (``lo .. hi`` evenly, plus 0). interpolation: ``separable``,
-    ``multilinear`` or ``nodes`` (see :mod:`.discrete_minimum`). edges: ``conservative`` or ``clip``. tolerance: the
+    ``multilinear`` or ``nodes`` (see :mod:`.discrete_minimum`). edges: ``conservative`` or ``clip``. lipschitz:
+    the field bounds of the boxes, ``local`` (over a window of cells around each sub-step, the global ones
+    where that does not verify; :mod:`.discrete_lipschitz`) or ``global`` (one constant per field, component
+    and axis: a sharp feature anywhere widens every box, and may leave no enclosure). tolerance: the
     largest change that ends a convergence run. max_steps: cap of a convergence run. dtype: of ``V``
     during the iteration (float32: its own round-off, about 1e-7 of ``|V|``, is not covered outward). memory: bytes one chunk of the iteration may use (boxes are stored beside it:
     about ``4 (2 n + 3)`` bytes per node and candidate).
@@ -77,6 +80,7 @@ class DiscreteSettings:
     controls_per_axis: int | tuple[int, ...] = 3
     interpolation: Literal["separable", "multilinear", "nodes"] = "separable"
     edges: Literal["conservative", "clip"] = "conservative"
+    lipschitz: Literal["local", "global"] = "local"
     tolerance: float = 1e-6
     max_steps: int = 2000
     dtype: Literal["float32", "float64"] = "float32"
@@ -89,6 +93,8 @@ class DiscreteSettings:
             raise ValueError(f"interpolation must be one of {MODES}, got {self.interpolation!r}")
         if self.edges not in EDGES:
             raise ValueError(f"edges must be one of {EDGES}, got {self.edges!r}")
+        if self.lipschitz not in ("local", "global"):
+            raise ValueError(f"lipschitz must be 'local' or 'global', got {self.lipschitz!r}")
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"dtype must be float32 or float64, got {self.dtype!r}")
 
@@ -110,7 +116,9 @@ class DiscreteSolution:
     value: ``V_K`` (grid shape) after ``steps`` iterations of ``dt``. changes: ``max |V_{k+1} - V_k|`` per
     iteration; max_increase: the largest ``V_{k+1} - V_k`` seen (0 or below: monotone). converged: the
     last change was at most the tolerance. box_time: seconds to compute the held-step boxes; wall_time:
-    seconds of iterating; values, times: optional snapshots ``V_k`` at ``k dt`` (time-to-go).
+    seconds of iterating; values, times: optional snapshots ``V_k`` at ``k dt`` (time-to-go). info:
+    ``unenclosed_share`` (pairs whose hold had no verified enclosure: charged as failure) and ``window``
+    (the local Lipschitz bounds' half-widths in cells; None with global ones).
     """
 
     value: Tensor
@@ -168,26 +176,32 @@ class HeldPairs:
         ta = torch.empty(N * C, n, dtype=torch.float32, device=device)
         tb = torch.empty_like(ta)
         cap = torch.full((N * C,), float("inf"), dtype=torch.float32, device=device)
-        leaving = 0
+        leaving = unenclosed = 0
         chunk = 65536
+        h = settings.dt / settings.substeps
+        local = (table.local_lipschitz(h, candidates.abs().amax(0)) if settings.lipschitz == "local" else None)
+        self.window = None if local is None else local.window
         for c in range(C):  # pair p = node * C + c
             u = candidates[c].to(device, torch.float64)
             rates = table.rate_table(u)
             lookup = table.rate_lookup(u, rates)
-            M, Ainv = hold_matrices(table, u.abs()[None], settings.dt / settings.substeps)
+            M, Ainv = hold_matrices(table, u.abs()[None], h, strict=local is None)
             for a in range(0, N, chunk):
                 b = min(N, a + chunk)
                 box = hold_boxes(table, points[a:b], u.expand(b - a, -1), settings.dt, settings.substeps,
-                                 start_rates=rates[a:b], rates=lookup, matrices=(M, Ainv))
+                                 start_rates=rates[a:b], rates=lookup, matrices=(M, Ainv), local=local)
                 sl, sh = index_boxes(box.lo, box.hi, table.lo, table.h, size, per, pad=INDEX_PAD)
                 f, q, fa, fb = cell_span(sl, sh, size, per)
                 rows = torch.arange(a, b, device=device) * C + c
                 first[rows], span[rows], ta[rows], tb[rows] = f.to(torch.int16), q.to(torch.int16), fa.float(), fb.float()
                 out = box.excess > 0
                 leaving += int(out.sum())
-                if settings.edges == "conservative":
-                    cap[rows] = torch.where(out, edge_value - box.excess, torch.full_like(box.excess, float("inf"))).float()
+                # An unenclosed hold is charged as failure under either edge rule.
+                charged = out if settings.edges == "conservative" else ~box.enclosed
+                unenclosed += int((~box.enclosed).sum())
+                cap[rows] = torch.where(charged, edge_value - box.excess, torch.full_like(box.excess, float("inf"))).float()
         self.leaving_share = leaving / (N * C)
+        self.unenclosed_share = unenclosed / (N * C)
         self.cap = cap
         inside = torch.isinf(cap).nonzero().squeeze(1)
         span = span[inside]
@@ -309,7 +323,8 @@ def solve_discrete(model: UncertainModel | ModelFields, failure: Callable[[Tenso
     return DiscreteSolution(value=v.reshape(grid.shape), failure=l_values.reshape(grid.shape), fields=fields,
                             candidates=candidates, settings=settings, steps=k, converged=converged, changes=changes,
                             max_increase=max_increase, edge_value=edge_value, box_time=box_time, wall_time=wall,
-                            leaving_share=pairs.leaving_share, span=pairs.span, values=values, times=times)
+                            leaving_share=pairs.leaving_share, span=pairs.span, values=values, times=times,
+                            info={"unenclosed_share": pairs.unenclosed_share, "window": pairs.window})
 
 
 __all__ = ["DiscreteSettings", "DiscreteSolution", "HeldPairs", "solve_discrete", "EDGES"]

@@ -17,9 +17,14 @@ rate). With ``off = max(|(h/2) g_est|, |h g(a) - (h/2) g_est|)`` and ``M = Lg + 
 ``rho = (I - h M)^{-1} (r + off + h delta(a) + eta)`` (``eta > 0`` tiny) satisfies
 ``rho > r + off + h (delta(a) + M rho)``, so no trajectory leaves ``a +- rho`` during the sub-step
 (first-exit argument); the rate stays within ``g(a) +- (delta(a) + M rho)`` and the state at time ``t``
-of the sub-step lies in ``c + t g(a) +- (r + t (delta(a) + M rho))``. What is over-approximated: the
-field variation over each sub-step (Lipschitz, with global constants, not the exact range) and the
-shape of the reachable set (its box hull). These boxes also cover the states *between* samples; how
+of the sub-step lies in ``c + t g(a) +- (r + t (delta(a) + M rho))``. Any ``rho`` with that strict
+inequality will do, so with ``local`` (:class:`~robustreach.grid.discrete_lipschitz.LocalLipschitz`) ``M``
+is the bound over a window of cells around the anchor, ``rho`` is found by a fixed-point iteration, and
+both the inequality and ``a +- rho`` lying inside the window are checked; where either fails the global
+constants are used, and where those admit no enclosure either (``I - h M`` not an M-matrix) the hold is
+*unenclosed*: ``enclosed`` False and ``excess`` :attr:`FieldTable.unenclosed`, charged as failure by the
+solver and the filters. What is over-approximated: the field variation over each sub-step (Lipschitz
+bounds, not the exact range) and the shape of the reachable set (its box hull). These boxes also cover the states *between* samples; how
 far their hull reaches beyond a non-periodic edge of the grid is recorded as ``excess``.
 Not covered: the learned model between grid nodes where it differs from its interpolation
 (:func:`interpolation_gap` measures that gap on samples).
@@ -27,6 +32,7 @@ Not covered: the learned model between grid nodes where it differs from its inte
 from __future__ import annotations
 
 import itertools
+import math
 from typing import NamedTuple, Sequence
 
 import torch
@@ -34,6 +40,7 @@ from torch import Tensor
 
 from ..systems.base import ControlBox
 from ..uncertainty.model import ModelFields, UncertainModel
+from .discrete_lipschitz import LocalLipschitz, auto_window
 from .discrete_minimum import PaddedGrid, gather_block
 from .grid import Grid
 
@@ -50,11 +57,14 @@ class RateTable(NamedTuple):
 
 class HoldBox(NamedTuple):
     """Boxes of next states ``[lo, hi]`` ``(B, n)`` (float64) and ``excess`` ``(B,)``: how far (state units,
-    largest over the non-periodic axes) any enclosure of the hold reached beyond the grid; 0 if none."""
+    largest over the non-periodic axes) any enclosure of the hold reached beyond the grid; 0 if none.
+    enclosed ``(B,)``: False where no enclosure could be verified (then ``lo = hi = x`` and ``excess`` is
+    :attr:`FieldTable.unenclosed`; such a hold must count as failure)."""
 
     lo: Tensor
     hi: Tensor
     excess: Tensor
+    enclosed: Tensor | None = None
 
 
 def candidate_controls(controls: ControlBox, per_axis: int | Sequence[int] = 3) -> Tensor:
@@ -102,6 +112,9 @@ class FieldTable:
         self.h = torch.tensor(grid.spacing, dtype=torch.float64, device=self.device)
         self.size = torch.tensor(grid.shape, dtype=torch.int64, device=self.device)
         self.periodic = torch.tensor(grid.periodic, dtype=torch.bool, device=self.device)
+        # The excess reported for an unenclosed hold: farther than any box on the grid can reach beyond it.
+        self.unenclosed = float((self.hi - self.lo).sum()) + 1.0
+        self._local: dict[tuple[int, ...], LocalLipschitz] = {}
         self._pad = PaddedGrid(grid.shape, grid.periodic, (2,) * n)  # so the 2^n corners never wrap
         self._corners = self._pad.offsets((2,) * n)
         self._table_padded = self.padded(self.table)
@@ -177,6 +190,18 @@ class FieldTable:
         err = (6 * self.n + 2) * 2.0 ** -24 * top
         return RateTable(self.padded(rates.float()).contiguous(), err[:self.n] + err[self.n:])
 
+    def local_lipschitz(self, h: float, u_max: Tensor, window: Sequence[int] | None = None) -> LocalLipschitz:
+        """The windowed per-cell bounds of :mod:`.discrete_lipschitz` for sub-steps of ``h`` and controls up to
+        ``u_max`` ``(m,)`` in magnitude (``window``: per-axis half-widths in cells; default from the rates).
+        Built once per window and kept."""
+        f = self.node_fields()
+        if window is None:
+            window = auto_window(self.grid, f.f1, f.f2, f.D1, f.D2, u_max.to(self.device, torch.float64), h)
+        key = tuple(int(w) for w in window)
+        if key not in self._local:
+            self._local[key] = LocalLipschitz(self.grid, f.f1, f.f2, f.D1, f.D2, key)
+        return self._local[key]
+
     def rate_lipschitz(self, u_abs: Tensor) -> Tensor:
         """``M = Lg + Ld`` ``(B, n, n)`` for ``|u|`` ``(B, m)``: row ``i`` bounds the change of rate component
         ``i``'s nominal part and of its uncertainty half-width per unit move along each axis."""
@@ -193,13 +218,18 @@ class FieldTable:
         return torch.where(self.periodic, torch.zeros_like(out), out).amax(-1)
 
 
-def hold_matrices(table: FieldTable, u_abs: Tensor, h: float) -> tuple[Tensor, Tensor]:
-    """``M`` and ``(I - h M)^{-1}`` ``(B, n, n)`` for controls ``|u|`` ``(B, m)`` and sub-steps of ``h``."""
+def hold_matrices(table: FieldTable, u_abs: Tensor, h: float, strict: bool = True) -> tuple[Tensor, Tensor]:
+    """``M`` and ``(I - h M)^{-1}`` ``(B, n, n)`` for controls ``|u|`` ``(B, m)`` and sub-steps of ``h``, with
+    the global Lipschitz constants. ``strict``: raise where no enclosure exists; otherwise those rows of the
+    inverse are NaN (and :func:`hold_boxes` needs local bounds there)."""
     M = table.rate_lipschitz(u_abs)
     eye = torch.eye(table.n, dtype=torch.float64, device=table.device)
     Ainv = torch.linalg.inv(eye - h * M)
     # I - hM is a non-singular M-matrix (a valid enclosure exists) exactly when its inverse is >= 0.
-    if not (torch.isfinite(Ainv).all() and (Ainv >= 0).all()):
+    valid = (torch.isfinite(Ainv) & (Ainv >= 0)).flatten(1).all(1)
+    if not strict:
+        return M, torch.where(valid[:, None, None], Ainv, torch.full_like(Ainv, math.nan))
+    if not valid.all():
         raise ValueError(f"a sub-step of {h:.3g} s is too long for the model's Lipschitz constants "
                          f"(largest {float(M.amax()):.3g} per second): use more substeps")
     return M, Ainv
@@ -210,18 +240,32 @@ def _apply(A: Tensor, v: Tensor) -> Tensor:
     return v @ A[0].T if A.shape[0] == 1 else (A @ v.unsqueeze(-1)).squeeze(-1)
 
 
+def _local_enclosure(M: Tensor, target: Tensor, b: Tensor, h: float) -> tuple[Tensor, Tensor]:
+    """``rho`` ``(B, n)`` and ``ok``: where ``ok``, ``rho > 0`` and ``rho > b + h M rho`` (checked): the solution
+    of ``(I - h M) rho = target`` (``target`` a little above ``b``), raised by 1e-6."""
+    eye = torch.eye(M.shape[-1], dtype=M.dtype, device=M.device)
+    hM = h * M
+    rho, info = torch.linalg.solve_ex(eye - hM, target)
+    rho = rho * (1 + 1e-6)
+    ok = ((info == 0) & torch.isfinite(rho).all(1) & (rho > 0).all(1)
+          & (rho > b + (hM @ rho.unsqueeze(-1)).squeeze(-1)).all(1))
+    return rho, ok
+
+
 @torch.no_grad()
 def hold_boxes(table: FieldTable, x: Tensor, u: Tensor, dt: float, substeps: int = 4,
                start_rates: Tensor | None = None, rates: RateTable | None = None,
-               matrices: tuple[Tensor, Tensor] | None = None) -> HoldBox:
+               matrices: tuple[Tensor, Tensor] | None = None, local: LocalLipschitz | None = None) -> HoldBox:
     """A box holding every state the tabulated model reaches from ``x`` ``(B, n)`` with ``u`` ``(B, m)``
     held for ``dt`` against any uncertainty inside its bounds (see the module docstring for the method).
 
     rates: :meth:`FieldTable.rate_lookup` when every row holds the same control (faster look-ups);
     start_rates: ``[g, delta]`` ``(B, 2n)`` at ``x`` if already known (grid nodes need no interpolation).
     matrices: :func:`hold_matrices` for these controls (rows, or one row for all), if already known.
-    Raises ``ValueError`` when a sub-step is too long for the fields' Lipschitz constants
-    (``h M`` must have spectral radius below 1): pass more ``substeps``.
+    local: windowed Lipschitz bounds (:meth:`FieldTable.local_lipschitz`; the global ones where they do
+    not verify). Without ``local``, raises ``ValueError`` when a sub-step is too long for the fields'
+    global Lipschitz constants (``h M`` must have spectral radius below 1): pass more ``substeps``; with
+    it, such holds come back unenclosed (``enclosed`` False).
     """
     if not (dt > 0 and substeps >= 1):
         raise ValueError(f"need dt > 0 and substeps >= 1, got dt={dt}, substeps={substeps}")
@@ -230,7 +274,8 @@ def hold_boxes(table: FieldTable, x: Tensor, u: Tensor, dt: float, substeps: int
     u = u.to(table.device, torch.float64)
     h = dt / substeps
     u_abs = u.abs()
-    M, Ainv = matrices if matrices is not None else hold_matrices(table, u_abs, h)
+    M, Ainv = matrices if matrices is not None else hold_matrices(table, u_abs, h, strict=local is None)
+    enclosed = torch.ones(c.shape[0], dtype=torch.bool, device=table.device)
 
     def rates_at(z: Tensor) -> Tensor:
         if rates is not None:
@@ -253,17 +298,35 @@ def hold_boxes(table: FieldTable, x: Tensor, u: Tensor, dt: float, substeps: int
         # |y(t) - a| <= |t g(a) - (h/2) g_est| + r + h (delta(a) + M rho), largest at t = 0 or h.
         off = torch.maximum(0.5 * h * g_est.abs(), (h * g - 0.5 * h * g_est).abs())
         b = r + off + h * delta
-        rho = _apply(Ainv, b * (1 + 1e-9) + 1e-12)  # strictly beyond the fixed point
+        target = b * (1 + 1e-9) + 1e-12
+        rho = _apply(Ainv, target)  # strictly beyond the fixed point (NaN where the global M admits none)
+        Mr = M
+        if local is not None:
+            s_a = (a - table.lo) / table.h
+            M_loc = local.at(local.cell_of(s_a), u_abs)
+            rho_loc, ok = _local_enclosure(M_loc, target, b, h)
+            lo_r, hi_r = local.reach(s_a)
+            ok &= ((s_a - rho_loc / table.h >= lo_r) & (s_a + rho_loc / table.h <= hi_r)).all(1)
+            rho = torch.where(ok[:, None], rho_loc, rho)
+            Mr = torch.where(ok[:, None, None], M_loc, M.expand(M_loc.shape[0], -1, -1))
+            enclosed &= torch.isfinite(rho).all(1)
+            rho = torch.where(enclosed[:, None], rho, torch.zeros_like(rho))
         # During the sub-step the state is in c + t g(a) +- (r + t e), t in [0, h]: affine in t, so the
         # hull of its ends holds the whole tube.
-        r_end = r + h * (delta + _apply(M, rho))
+        r_end = r + h * (delta + _apply(Mr, rho))
         c_end = c + h * g
         low = torch.minimum(low, torch.minimum(c - r, c_end - r_end))
         high = torch.maximum(high, torch.maximum(c + r, c_end + r_end))
         r, c, g_est = r_end, c_end, g
     pad = r * 1e-12 + 1e-15  # float64 round-off of the sums, outward
     lo, hi = c - r - pad, c + r + pad
-    return HoldBox(lo, hi, table.beyond(torch.minimum(low - pad, lo), torch.maximum(high + pad, hi)))
+    excess = table.beyond(torch.minimum(low - pad, lo), torch.maximum(high + pad, hi))
+    if local is None:
+        return HoldBox(lo, hi, excess, enclosed)
+    start = x.to(table.device, torch.float64)
+    keep = enclosed[:, None]
+    return HoldBox(torch.where(keep, lo, start), torch.where(keep, hi, start),
+                   torch.where(enclosed, excess, torch.full_like(excess, table.unenclosed)), enclosed)
 
 
 @torch.no_grad()

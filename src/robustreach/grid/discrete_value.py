@@ -47,7 +47,11 @@ class HeldStep:
         self.edge_value = float(min(self.v_flat.min().item(), 0.0) if edge_value is None else edge_value)
         self.candidates = torch.as_tensor(np.asarray(candidates, np.float64)).reshape(-1, self.table.m)
         h = self.dt / self.substeps
-        self._cand_matrices = hold_matrices(self.table, self.candidates.abs(), h)
+        # Local bounds (the global ones where those do not verify) for any held control in the box.
+        u_max = torch.maximum(torch.as_tensor(np.abs(value.controls.lo), dtype=torch.float64),
+                              torch.as_tensor(np.abs(value.controls.hi), dtype=torch.float64))
+        self.local = self.table.local_lipschitz(h, u_max)
+        self._cand_matrices = hold_matrices(self.table, self.candidates.abs(), h, strict=False)
         self._size = torch.tensor(self.grid.shape)
         self._periodic = torch.tensor(self.grid.periodic)
 
@@ -57,11 +61,11 @@ class HeldStep:
         for ``dt`` (a hold that leaves a non-periodic edge is charged ``edge_value - excess``)."""
         x = torch.as_tensor(np.asarray(x, np.float64)) if not isinstance(x, Tensor) else x.double()
         u = torch.as_tensor(np.asarray(u, np.float64)) if not isinstance(u, Tensor) else u.double()
-        box = hold_boxes(self.table, x, u, self.dt, self.substeps, matrices=matrices)
+        box = hold_boxes(self.table, x, u, self.dt, self.substeps, matrices=matrices, local=self.local)
         s_lo, s_hi = index_boxes(box.lo, box.hi, self.table.lo, self.table.h, self._size, self._periodic)
         low = box_minimum(self.v_flat, self.grid.shape, self.grid.periodic, s_lo, s_hi, self.interpolation)
-        if self.edges == "conservative":
-            low = torch.where(box.excess > 0, self.edge_value - box.excess, low)
+        charged = (box.excess > 0) if self.edges == "conservative" else ~box.enclosed
+        low = torch.where(charged, self.edge_value - box.excess, low)
         return low.numpy()
 
     def candidate_values(self, x: np.ndarray) -> np.ndarray:
