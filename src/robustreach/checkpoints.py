@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import UserError
+from .errors import CheckpointError, MissingCheckpointError
 from .value import ValueFunction
 
 
@@ -67,14 +67,6 @@ FORMATS = FormatRegistry({
 
 NPZ_SUFFIXES = (".npz",)
 TORCH_SUFFIXES = (".ckpt", ".pt", ".pth")
-
-
-class CheckpointError(UserError, ValueError):
-    """A checkpoint that is missing, unreadable (truncated, foreign, tampered) or for another system."""
-
-
-class MissingCheckpointError(CheckpointError, FileNotFoundError):
-    """No file at the checkpoint path (both a ``CheckpointError`` and a ``FileNotFoundError``)."""
 
 
 def read_payload(path: str | Path) -> dict[str, Any]:

@@ -18,4 +18,13 @@ class ConfigError(UserError, ValueError):
     """
 
 
-__all__ = ["UserError", "ConfigError"]
+class CheckpointError(UserError, ValueError):
+    """The one checkpoint error: a file that is missing, unreadable (truncated, foreign, tampered, holding
+    code) or for another system. The message names the file and what is wrong."""
+
+
+class MissingCheckpointError(CheckpointError, FileNotFoundError):
+    """No file at the checkpoint path (both a ``CheckpointError`` and a ``FileNotFoundError``)."""
+
+
+__all__ = ["UserError", "ConfigError", "CheckpointError", "MissingCheckpointError"]

@@ -18,18 +18,15 @@ from typing import Any, Iterable
 
 import torch
 
-from .errors import UserError
+from .errors import CheckpointError, MissingCheckpointError
 
 # The keys Lightning writes into a full training checkpoint (``Trainer.save_checkpoint``, weights_only=False).
 RESUME_KEYS = ("state_dict", "optimizer_states", "loops", "epoch", "global_step")
 
 
-class CheckpointReadError(UserError, ValueError):
-    """A checkpoint file cannot be read safely; the message names the file and says why."""
-
-
-class CheckpointNotFoundError(CheckpointReadError, FileNotFoundError):
-    """No file at the checkpoint path (also a ``FileNotFoundError``)."""
+# The one checkpoint error of robustreach (errors.py), under the names this module has always used.
+CheckpointReadError = CheckpointError
+CheckpointNotFoundError = MissingCheckpointError
 
 
 def _looks_like_text(head: bytes) -> bool:
