@@ -1,7 +1,7 @@
 # Set-up is part of every target: a local virtual environment is created (or reused) on first use.
-# An already installed torch is reused; otherwise the CPU build torch==2.13.0 is installed (from the CPU
-# wheel index: the default index's torch pulls gigabytes of CUDA libraries). The `gym` extra adds
-# gymnasium with MuJoCo (robustreach.gym and its tests).
+# An already installed torch is reused; otherwise torch==2.13.0 is installed: pinned exactly, so that pip
+# takes the CPU build this workplace keeps on disk (an open range would pull a CUDA build of several GB;
+# no other index is reachable here). The `gym` extra adds gymnasium with MuJoCo (robustreach.gym, tests).
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
@@ -13,7 +13,7 @@ setup: $(STAMP)
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv --system-site-packages $(VENV)
-	@$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
+	@$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[test,gym]'
 	@touch $(STAMP)
 
