@@ -132,3 +132,20 @@ def test_outside_safe_applies_u_star_at_the_nearest_solved_state(grid_checkpoint
     assert not lenient.decide(inside, np.zeros(1)).outside
     with pytest.raises(FilterInputError, match="NaN"):
         lenient.filter(np.array([math.nan, 0.0]), np.zeros(1))
+
+
+def test_atomic_writes_keep_the_usual_file_permissions(tmp_path):
+    import os
+    import stat
+
+    from robustreach.files import write_text
+
+    umask = os.umask(0o022)
+    try:
+        path = write_text(tmp_path / "metrics.json", "{}")
+        assert stat.S_IMODE(os.stat(path).st_mode) == 0o644
+        os.chmod(path, 0o600)
+        write_text(path, "{}")  # replacing a file keeps its mode
+        assert stat.S_IMODE(os.stat(path).st_mode) == 0o600
+    finally:
+        os.umask(umask)

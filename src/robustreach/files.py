@@ -26,6 +26,7 @@ def atomic_write(path: str | Path, mode: str = "wb", encoding: str | None = None
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.chmod(tmp, _default_mode(path))  # mkstemp makes 0600; a saved file gets the usual permissions
         kwargs = {} if mode == "wb" else {"encoding": encoding or "utf-8"}
         with os.fdopen(fd, mode, **kwargs) as fh:
             yield fh
@@ -37,6 +38,16 @@ def atomic_write(path: str | Path, mode: str = "wb", encoding: str | None = None
             os.unlink(tmp)
         raise
     _fsync_dir(path.parent)
+
+
+def _default_mode(path: Path) -> int:
+    """The mode a plain ``open(path, "w")`` would give: the existing file's, else 0666 less the umask."""
+    try:
+        return path.stat().st_mode & 0o7777
+    except FileNotFoundError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
 
 
 def _fsync_dir(folder: Path) -> None:
