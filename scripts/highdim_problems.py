@@ -36,6 +36,7 @@ class Copy:
 def _copy(name: str, grid_nodes: int = 201) -> Copy:
     from robustreach.checkpoints import load_value
     from robustreach.grid import Grid, GridValue, SolverSettings, solve_brt
+    from robustreach.neural.fields import tabulated_model
     from robustreach.neural.synthetic import synthetic_robust_model
     from robustreach.systems import DoubleIntegrator, InvertedPendulum
     from robustreach.uncertainty import BoundsConfig, build_uncertain_model
@@ -44,7 +45,9 @@ def _copy(name: str, grid_nodes: int = 201) -> Copy:
         system = InvertedPendulum()
         model = build_uncertain_model(system, BoundsConfig(kind="ours", ensemble=str(ROOT / "checkpoints/pendulum/ensemble.ckpt"),
                                                            alpha=3.0, gamma=3.0))
-        return Copy(system, model, load_value(ROOT / "checkpoints/pendulum/robust_grid.npz"))
+        # The ensemble's fields through the 201 x 201 table the checkpoint stores: equal on the grid's
+        # nodes, and interpolated in between as the grid solver does (seconds, not minutes, for the pool).
+        return Copy(system, tabulated_model(model, 201), load_value(ROOT / "checkpoints/pendulum/robust_grid.npz"))
     if name == "pendulum_b":
         system = InvertedPendulum(mass=0.6, length=0.9, friction=0.15, max_torque=0.3)
         model = synthetic_robust_model(system, d1=0.4, d2=0.3)
@@ -73,7 +76,10 @@ def product_problem(key):
     from robustreach.value.product import ProductValue, product_model
 
     cache: dict[str, Copy] = {}
-    copies = [cache.setdefault(name, _copy(name)) for name in PROBLEMS[key]]
+    for name in PROBLEMS[key]:
+        if name not in cache:  # copies of one kind share one model (and one field table)
+            cache[name] = _copy(name)
+    copies = [cache[name] for name in PROBLEMS[key]]
     system = ProductSystem([c.system for c in copies])
     model = product_model([c.model for c in copies])
     reference = ProductValue([c.reference for c in copies], info={"copies": PROBLEMS[key]})
@@ -93,3 +99,51 @@ def scoring_sets(reference, random: int, band_count: int, band: float, seed: int
         xb = reference.sample_band(band_count, band, g)
         sets["boundary"] = Reference(xb.double().numpy(), reference.value(xb).double().numpy(), reference)
     return sets
+
+
+def recipe(key, steps: int, **overrides):
+    """The neural solver's settings for a product (what the study found to matter; see bench_highdim.py)."""
+    from robustreach.neural import ValueTrainingConfig
+
+    base = dict(steps=steps, batch_points=4096, pool_size=200_000, sampling="boundary",
+                residual_fraction=0.5, residual_candidates=32768, residual_keep=0.25, residual_refresh_every=50,
+                validation_interval=steps, table_resolution=201, compile=True)
+    return ValueTrainingConfig(**{**base, **overrides})
+
+
+def score(value, sets: dict, level: float = 0.0) -> dict:
+    """Set metrics of ``{V_net > level}`` against each scoring set, plus the false-safe count."""
+    import numpy as np
+    import torch
+
+    from robustreach.neural.validation import safe_set_metrics
+
+    out = {}
+    for name, ref in sets.items():
+        v = value.value(torch.as_tensor(ref.states, dtype=torch.float32)).double().numpy()
+        m = safe_set_metrics(v, ref.value, level)
+        m["false_safe_count"] = int(np.sum((v > level) & (ref.value <= 0)))
+        m["safe_count"], m["reference_safe_count"] = int(np.sum(v > level)), int(np.sum(ref.value > 0))
+        out[name] = m
+    return out
+
+
+def filter_latency_us(value, calls: int = 2000, seed: int = 0) -> float:
+    """Median wall time of one ``SafetyFilter.filter`` call on one state (numpy in, numpy out)."""
+    import time
+
+    import numpy as np
+
+    from robustreach.filter import SafetyFilter
+
+    filt = SafetyFilter(value)
+    g = np.random.default_rng(seed)
+    lo, hi = np.array(value.domain.lo), np.array(value.domain.hi)
+    xs = g.uniform(lo, hi, size=(calls, value.domain.dim))
+    u = np.zeros(value.controls.dim)
+    times = []
+    for x in xs:
+        t = time.perf_counter()
+        filt.filter(x, u)
+        times.append(time.perf_counter() - t)
+    return float(np.median(times) * 1e6)

@@ -5,7 +5,7 @@ from dataclasses import asdict, dataclass
 
 from .networks import NetworkConfig
 
-SAMPLING = ("uniform", "residual", "level", "boundary")
+SAMPLING = ("uniform", "residual", "level", "boundary", "safe")
 
 
 @dataclass
@@ -30,8 +30,12 @@ class ValueTrainingConfig:
     same, scoring closeness to the zero level set ``-|V|`` instead of the residual) or ``boundary``
     (``level`` where a ``proposal_fraction`` of the candidates are Gaussian perturbations, of
     ``proposal_scale`` times each domain width, of the points kept last time: the adaptive points then
-    follow the network's zero level set into regions of tiny volume, as the safe set of a 6-D product).
-    The adaptive points are kept as unit times ``tau / tau_max``, so they follow the curriculum.
+    follow the network's zero level set into regions of tiny volume, as the safe set of a 6-D product)
+    or ``safe`` (the same proposals, keeping random points of the network's own safe set
+    ``{V > -safe_band}``: at 6-D uniform points are 99.7% unsafe, and the network collapses to "unsafe
+    everywhere" unless its safe set keeps a share of every batch).
+    The adaptive points are kept as unit times ``tau / tau_max``, so they follow the curriculum; fresh
+    candidates get unit times uniform in ``[candidate_time_min, 1]``.
     Validation: every ``validation_interval`` steps against the reference, if one is given, with a
     level-set picture every ``figure_interval`` validations (0 = only at the end).
     Checkpoint: the model fields are tabulated at ``table_resolution`` nodes a dim.
@@ -63,6 +67,8 @@ class ValueTrainingConfig:
     residual_refresh_every: int = 100
     proposal_fraction: float = 0.5
     proposal_scale: float = 0.05
+    candidate_time_min: float = 0.0
+    safe_band: float = 0.05
     validation_interval: int = 500
     figure_interval: int = 0
     table_resolution: int = 201

@@ -51,7 +51,7 @@ class CollocationData(L.LightningDataModule):
     def __init__(self, model: UncertainModel, failure: Callable[[Tensor], Tensor], config: ValueTrainingConfig) -> None:
         super().__init__()
         self.model, self.failure, self.config = model, failure, config
-        proposals = config.proposal_fraction if config.sampling == "boundary" else 0.0
+        proposals = config.proposal_fraction if config.sampling in ("boundary", "safe") else 0.0
         self.adaptive = AdaptivePoints(model, failure, proposals, config.proposal_scale)
         self.pool: PointPool | None = None
         self.generator: torch.Generator | None = None
@@ -92,7 +92,8 @@ class CollocationData(L.LightningDataModule):
         assert self.pool is not None and self.generator is not None
         cfg = self.config
         self.adaptive.refresh(self.pool, scorer, cfg.residual_candidates,
-                              int(cfg.residual_keep * cfg.residual_candidates), tau_max, self.generator)
+                              int(cfg.residual_keep * cfg.residual_candidates), tau_max, self.generator,
+                              cfg.candidate_time_min)
         self.scans += 1
 
     def resample_pool(self) -> None:

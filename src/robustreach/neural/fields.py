@@ -96,7 +96,12 @@ class ProductFields:
 
     @classmethod
     def tabulate(cls, model: ProductModel, generator: torch.Generator, resolution: int) -> "ProductFields":
-        return cls([TabulatedFields.tabulate(m, generator, resolution) for m in model.factors])
+        """One table a copy; copies that share one model object share its table (tabulated once)."""
+        tables: dict[int, TabulatedFields] = {}
+        for m in model.factors:
+            if id(m) not in tables:
+                tables[id(m)] = TabulatedFields.tabulate(m, generator, resolution)
+        return cls([tables[id(m)] for m in model.factors])
 
     def fields(self, x: Tensor) -> ModelFields:
         parts = [p.fields(x[:, s]) for p, s in zip(self.parts, self.state_slices)]
@@ -131,6 +136,17 @@ def tabulate_fields(model: UncertainModel, generator: torch.Generator, resolutio
     return TabulatedFields.tabulate(model, generator, resolution)
 
 
+def tabulated_model(model: UncertainModel, resolution: int = 201, seed: int = 0) -> UncertainModel:
+    """``model`` with its fields read from a table (as a neural checkpoint stores them).
+
+    For an expensive model (an ensemble of networks) used many times, e.g. as several copies of a
+    product: the pool of a 6-D fit needs the fields at 600,000 copy states, about 5 minutes of ensemble
+    evaluations on a shared 2-core CPU, against seconds of interpolation.
+    """
+    store = TabulatedFields.tabulate(model, torch.Generator().manual_seed(seed), resolution)
+    return model.with_fields(store.fields, model.name, {**(model.info or {}), "tabulated": resolution})
+
+
 def fields_from_dict(d: dict) -> FieldStore:
     """Rebuild what :meth:`to_dict` of either store wrote."""
     if d["kind"] == ProductFields.kind:
@@ -140,5 +156,5 @@ def fields_from_dict(d: dict) -> FieldStore:
     return TabulatedFields(StateTable.from_state_dict(d["table"]), int(d["state_dim"]), int(d["control_dim"]))
 
 
-__all__ = ["TabulatedFields", "ProductFields", "tabulate_fields", "fields_from_dict", "pack_fields",
+__all__ = ["TabulatedFields", "ProductFields", "tabulate_fields", "tabulated_model", "fields_from_dict", "pack_fields",
            "unpack_fields", "unpack_fields_np"]

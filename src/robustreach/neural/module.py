@@ -94,12 +94,17 @@ class ValueModule(L.LightningModule):
 
     @torch.no_grad()
     def score(self, batch: PointBatch) -> Tensor:
-        """Adaptive-point score of candidates (times-to-go in ``batch.tau``): ``|residual|`` or ``-|V|``."""
+        """Adaptive-point score of candidates (times-to-go in ``batch.tau``): ``|residual|``, ``-|V|``, or
+        (``safe``) a random order that puts ``{V > -safe_band}`` first."""
         batch = batch.to(self.device)
         if self.config.sampling == "residual":
             lo, hi = self.model.controls.tensors(self.device)
             return hji_residual(self.net, batch, lo, hi)[0].abs().cpu()
-        return -self.net.value(batch.x, batch.tau, batch.l, clamp=False).abs().cpu()
+        v = self.net.value(batch.x, batch.tau, batch.l, clamp=False).cpu()
+        if self.config.sampling == "safe":
+            # A random subset of the network's own safe set (plus a band), before any other candidate.
+            return (v > -self.config.safe_band).float() + 0.5 * torch.rand(v.shape)
+        return -v.abs()
 
     # ---- training --------------------------------------------------------------------------------
     def residual_loss(self, batch: PointBatch, u_lo: Tensor, u_hi: Tensor) -> Tensor:

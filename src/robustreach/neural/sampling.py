@@ -88,7 +88,12 @@ class PointPool(PointSet):
         self.resample()
 
     def resample(self) -> None:
-        """Draw new pool states and evaluate the model fields and the failure function on them (once)."""
+        """Draw new pool states and evaluate the model fields and the failure function on them (once).
+
+        Uniform over the whole domain, the failure set included: a value there is not just ``l`` (the
+        VI transports values along trajectories into the failure set), and a pool restricted to
+        ``{l > -0.05}`` left the network optimistic (4-D product: IoU 0.11 against 0.57 uniform, 400 steps).
+        """
         fresh = PointSet.evaluate(self.model, self.failure, self.model.domain.sample(self.pool_size, generator=self.generator))
         self.x, self.l, self.grad_l, self.fields = fresh.x, fresh.l, fresh.grad_l, fresh.fields
 
@@ -131,15 +136,19 @@ class AdaptivePoints:
         x = torch.where(x < lo, 2 * lo - x, torch.where(x > hi, 2 * hi - x, x))  # reflect once
         x = dom.wrap(torch.minimum(torch.maximum(x, lo), hi))
         u = self.unit_time[pick] + self.proposal_scale * torch.randn(count, generator=generator)
-        return x, u.abs().clamp(max=1.0)
+        return x, 1.0 - (1.0 - u).abs().clamp(max=1.0)  # reflected at 1, kept in [0, 1]
 
     @torch.no_grad()
     def refresh(self, pool: PointPool, scorer: Scorer, candidates: int, keep: int, tau_max: float,
-                generator: torch.Generator) -> None:
-        """Score ``candidates`` pairs (pool states, and perturbations of kept points) and keep the top ``keep``."""
+                generator: torch.Generator, time_min: float = 0.0) -> None:
+        """Score ``candidates`` pairs (pool states, and perturbations of kept points) and keep the top ``keep``.
+
+        Fresh candidates get unit times uniform in ``[time_min, 1]`` (near 1: the zero level set at the
+        curriculum's frontier ``tau_max``, which moves inward as it grows).
+        """
         n_prop = int(self.proposal_fraction * candidates) if self.ready else 0
         idx = pool.random_indices(candidates - n_prop)
-        u_pool = torch.rand(idx.numel(), generator=generator)
+        u_pool = time_min + (1.0 - time_min) * torch.rand(idx.numel(), generator=generator)
         scores = [scorer(pool.batch(idx, tau_max * u_pool))]
         if n_prop:
             xp, up = self._proposals(n_prop, generator)

@@ -1,0 +1,62 @@
+"""Regenerate the shipped high-dimensional checkpoint: ``checkpoints/highdim/pendulum_x3_neural.ckpt``.
+
+The 6-D product of three copies of exactly the shipped robust pendulum problem
+(``checkpoints/pendulum/ensemble.ckpt``, alpha = gamma = 3, T = 0.7 s), state
+``[theta1, thetadot1, theta2, thetadot2, theta3, thetadot3]``, one torque per copy. The neural value is fitted
+with the high-dimensional recipe (``highdim_problems.recipe``), certified by worst-case rollouts under the
+learned model (its level is the certified one), scored against the exact reference ``min_i V_i`` of the
+shipped 201 x 201 grid, and written with one field table per copy (``SafetyFilter.from_checkpoint`` loads it).
+
+    nice python scripts/make_highdim_checkpoints.py [--steps 6000] [--out checkpoints/highdim]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+OUT = HERE.parent / "checkpoints" / "highdim"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=OUT)
+    parser.add_argument("--steps", type=int, default=6000)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--certify-samples", type=int, default=20_000)
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="ValueTrainingConfig overrides (JSON)")
+    args = parser.parse_args()
+
+    import torch
+
+    sys.path.insert(0, str(HERE))
+    from highdim_problems import HORIZON, filter_latency_us, product_problem, recipe, score, scoring_sets
+
+    from robustreach.config import quiet_lightning
+    from robustreach.neural import CertificationConfig, certify, fit_value
+
+    torch.set_num_threads(args.threads)
+    quiet_lightning()
+    system, model, reference = product_problem("pendulum_x3")
+    sets = scoring_sets(reference, 1_000_000, 100_000, 0.05)
+    overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
+    started = time.perf_counter()
+    value = fit_value(model, system, HORIZON, recipe(6, args.steps, **overrides), system=system.describe())
+    fit_s = time.perf_counter() - started
+    before = score(value, sets)
+    cert = certify(value, config=CertificationConfig(tune_samples=args.certify_samples, samples=args.certify_samples))
+    value.level = cert.delta
+    after = score(value, sets, cert.delta)
+    value.info.update(certificate=cert.to_dict(), scores={"before": before, "after": after}, fit_wall_s=fit_s,
+                      reference="min_i V_i of checkpoints/pendulum/robust_grid.npz (exact for the product)")
+    path = value.save(args.out / "pendulum_x3_neural.ckpt")
+    print(json.dumps({"checkpoint": str(path), "size_mb": path.stat().st_size / 1e6, "fit_wall_s": fit_s,
+                      "certificate": cert.to_dict(), "before": before, "after": after,
+                      "filter_latency_us": filter_latency_us(value)}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
