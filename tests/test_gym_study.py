@@ -35,12 +35,18 @@ def test_metrics_json_has_the_issue_layout(study):
         row = on_disk["policies"][policy]
         assert set(row["failure_rate"]) == {"unfiltered", "mean_filter", "ours_grid_filter", "ours_neural_filter",
                                             "ours_continuous_filter", "calibrated_grid_filter"}
-        assert all(0.0 <= r <= 1.0 for r in row["failure_rate"].values())
+        for name, rate in row["failure_rate"].items():
+            # A filter whose set is empty has no start inside it, and no rate; every other rate is a share.
+            starts = on_disk["starts"].get(name, on_disk["starts"].get(on_disk["unfiltered_starts_from"] or "", 0))
+            assert (rate is None) == (starts == 0), name
+            assert rate is None or 0.0 <= rate <= 1.0
         assert row["intervention_rate"]["unfiltered"] is None
     assert set(on_disk["safe_share"]) >= {"ours_grid", "mean_grid", "ours_neural", "ours_continuous"}
     for name in ("robust_grid.npz", "mean_grid.npz", "calibrated_grid.npz", "continuous_grid.npz",
-                 "robust_neural.ckpt", "sets.png", "episode.png"):
+                 "robust_neural.ckpt", "sets.png"):
         assert (out / name).exists(), name
+    # The filtered-vs-unfiltered episode needs a start inside our set.
+    assert (out / "episode.png").exists() == (on_disk["starts"]["ours_grid_filter"] > 0)
 
 
 def test_saved_discrete_values_recompute_the_reported_shares_and_keep_their_hold(study):
