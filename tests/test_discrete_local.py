@@ -1,5 +1,6 @@
 """Local (windowed) Lipschitz bounds of the held-step boxes: they hold on their window, a sharp feature far away
-no longer widens a box, held rollouts stay inside the local boxes, and a hold no bound can enclose is failure."""
+no longer widens a box, held rollouts stay inside the local boxes, and a hold no bound can enclose is failure;
+kinematic rows (a position's rate is its velocity) are integrated exactly."""
 from __future__ import annotations
 
 import numpy as np
@@ -146,3 +147,25 @@ def test_local_and_global_agree_where_the_fields_are_affine():
     a = hold_boxes(table, x0, u, 0.2, 4)
     b = hold_boxes(table, x0, u, 0.2, 4, local=table.local_lipschitz(0.05, torch.tensor([1.0])))
     assert torch.allclose(a.lo, b.lo, rtol=0, atol=1e-6) and torch.allclose(a.hi, b.hi, rtol=0, atol=1e-6)
+
+
+def test_kinematic_rows_are_detected_and_integrated_exactly():
+    model = pendulum_like()  # q' = qdot exactly: a kinematic row
+    grid = Grid.from_domain(model.domain, (21, 21))
+    table = FieldTable.from_model(model, grid)
+    kin = table.kinematics
+    assert kin is not None and kin.rows.tolist() == [0] and kin.cols.tolist() == [1] and float(kin.slack[0]) < 1e-6
+    x0 = torch.tensor([[0.3, 0.5], [-0.7, -1.2], [0.05, 2.0]], dtype=torch.float64)
+    u = torch.tensor([[2.0], [-2.0], [0.5]], dtype=torch.float64)
+    exact = hold_boxes(table, x0, u, 0.1, 4)
+    table.kinematics = None  # the generic (Lipschitz) bound for the same row
+    generic = hold_boxes(table, x0, u, 0.1, 4)
+    # The position's box grows by the velocity's uncertainty only: far tighter than Lipschitz times motion.
+    assert ((exact.hi - exact.lo)[:, 0] < 0.6 * (generic.hi - generic.lo)[:, 0]).all()
+    assert ((exact.lo >= generic.lo - 1e-12) & (exact.hi <= generic.hi + 1e-12)).all()
+    # (test_discrete.py's rollouts of the tabulated model check that these boxes hold every reached state.)
+    table.kinematics = kin
+    # A velocity tube beyond the grid is clamped there, so the exact integral does not hold: not enclosed.
+    edge = hold_boxes(table, torch.tensor([[0.0, 2.95]], dtype=torch.float64), torch.tensor([[2.0]], dtype=torch.float64),
+                      0.1, 4)
+    assert not edge.enclosed[0] and float(edge.excess[0]) > 0

@@ -117,7 +117,7 @@ class DiscreteSolution:
     iteration; max_increase: the largest ``V_{k+1} - V_k`` seen (0 or below: monotone). converged: the
     last change was at most the tolerance. box_time: seconds to compute the held-step boxes; wall_time:
     seconds of iterating; values, times: optional snapshots ``V_k`` at ``k dt`` (time-to-go). info:
-    ``unenclosed_share`` (pairs whose hold had no verified enclosure: charged as failure) and ``window``
+    ``unenclosed_share`` (pairs whose hold had no verified enclosure at all: charged as failure) and ``window``
     (the local Lipschitz bounds' half-widths in cells; None with global ones).
     """
 
@@ -198,7 +198,7 @@ class HeldPairs:
                 leaving += int(out.sum())
                 # An unenclosed hold is charged as failure under either edge rule.
                 charged = out if settings.edges == "conservative" else ~box.enclosed
-                unenclosed += int((~box.enclosed).sum())
+                unenclosed += int((box.excess >= table.unenclosed).sum())
                 cap[rows] = torch.where(charged, edge_value - box.excess, torch.full_like(box.excess, float("inf"))).float()
         self.leaving_share = leaving / (N * C)
         self.unenclosed_share = unenclosed / (N * C)

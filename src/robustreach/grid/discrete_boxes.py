@@ -40,6 +40,7 @@ from torch import Tensor
 
 from ..systems.base import ControlBox
 from ..uncertainty.model import ModelFields, UncertainModel
+from .discrete_kinematic import Kinematics
 from .discrete_lipschitz import LocalLipschitz, auto_window
 from .discrete_minimum import PaddedGrid, gather_block
 from .grid import Grid
@@ -58,8 +59,9 @@ class RateTable(NamedTuple):
 class HoldBox(NamedTuple):
     """Boxes of next states ``[lo, hi]`` ``(B, n)`` (float64) and ``excess`` ``(B,)``: how far (state units,
     largest over the non-periodic axes) any enclosure of the hold reached beyond the grid; 0 if none.
-    enclosed ``(B,)``: False where no enclosure could be verified (then ``lo = hi = x`` and ``excess`` is
-    :attr:`FieldTable.unenclosed`; such a hold must count as failure)."""
+    enclosed ``(B,)``: False where no enclosure could be verified (``excess`` is then
+    :attr:`FieldTable.unenclosed`) or a kinematic row's velocity left the grid (``excess`` > 0); then
+    ``lo = hi = x`` and the hold must count as failure."""
 
     lo: Tensor
     hi: Tensor
@@ -107,6 +109,8 @@ class FieldTable:
         self.n, self.m = n, f["f2"].shape[-1]
         self.table = torch.cat([f["f1"], f["f2"].reshape(num, -1), f["D1"], f["D2"].reshape(num, -1)], 1).contiguous()
         self.lipschitz = {k: self._lipschitz(v) for k, v in f.items()}
+        # Rows whose rate is a state (a position's velocity): integrated exactly (.discrete_kinematic).
+        self.kinematics = Kinematics.detect(grid, f["f1"], f["f2"], f["D1"], f["D2"])
         self.lo = torch.tensor(grid.lo, dtype=torch.float64, device=self.device)
         self.hi = torch.tensor(grid.hi, dtype=torch.float64, device=self.device)
         self.h = torch.tensor(grid.spacing, dtype=torch.float64, device=self.device)
@@ -224,7 +228,7 @@ def hold_matrices(table: FieldTable, u_abs: Tensor, h: float, strict: bool = Tru
     inverse are NaN (and :func:`hold_boxes` needs local bounds there)."""
     M = table.rate_lipschitz(u_abs)
     eye = torch.eye(table.n, dtype=torch.float64, device=table.device)
-    Ainv = torch.linalg.inv(eye - h * M)
+    Ainv = torch.linalg.inv(eye - enclosure_matrix(table, M, h))
     # I - hM is a non-singular M-matrix (a valid enclosure exists) exactly when its inverse is >= 0.
     valid = (torch.isfinite(Ainv) & (Ainv >= 0)).flatten(1).all(1)
     if not strict:
@@ -240,11 +244,16 @@ def _apply(A: Tensor, v: Tensor) -> Tensor:
     return v @ A[0].T if A.shape[0] == 1 else (A @ v.unsqueeze(-1)).squeeze(-1)
 
 
-def _local_enclosure(M: Tensor, target: Tensor, b: Tensor, h: float) -> tuple[Tensor, Tensor]:
-    """``rho`` ``(B, n)`` and ``ok``: where ``ok``, ``rho > 0`` and ``rho > b + h M rho`` (checked): the solution
-    of ``(I - h M) rho = target`` (``target`` a little above ``b``), raised by 1e-6."""
-    eye = torch.eye(M.shape[-1], dtype=M.dtype, device=M.device)
-    hM = h * M
+def enclosure_matrix(table: FieldTable, M: Tensor, h: float) -> Tensor:
+    """``K`` of the a priori enclosure ``rho > b + K rho``: ``h M``, kinematic rows ``(h^2 / 2) M_j``."""
+    return h * M if table.kinematics is None else table.kinematics.matrix(M, h)
+
+
+def _local_enclosure(hM: Tensor, target: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+    """``rho`` ``(B, n)`` and ``ok``: where ``ok``, ``rho > 0`` and ``rho > b + K rho`` (checked, ``K = hM``
+    the enclosure's matrix): the solution of ``(I - K) rho = target`` (``target`` a little above ``b``),
+    raised by 1e-6."""
+    eye = torch.eye(hM.shape[-1], dtype=hM.dtype, device=hM.device)
     rho, info = torch.linalg.solve_ex(eye - hM, target)
     rho = rho * (1 + 1e-6)
     ok = ((info == 0) & torch.isfinite(rho).all(1) & (rho > 0).all(1)
@@ -276,6 +285,7 @@ def hold_boxes(table: FieldTable, x: Tensor, u: Tensor, dt: float, substeps: int
     u_abs = u.abs()
     M, Ainv = matrices if matrices is not None else hold_matrices(table, u_abs, h, strict=local is None)
     enclosed = torch.ones(c.shape[0], dtype=torch.bool, device=table.device)
+    kin = table.kinematics
 
     def rates_at(z: Tensor) -> Tensor:
         if rates is not None:
@@ -292,19 +302,23 @@ def hold_boxes(table: FieldTable, x: Tensor, u: Tensor, dt: float, substeps: int
     for _ in range(substeps):
         # Anchor the sub-step at its predicted midpoint a = c + (h/2) g_est, where the rate g(a) is read.
         a = c + 0.5 * h * g_est
+        if kin is not None:
+            a = kin.anchor(a, c, g_est, h)
         gd = rates_at(a)
         g, delta = gd[:, :n], gd[:, n:]
         # While the state stays in a +- rho: rate in g(a) +- (delta(a) + M rho), so
         # |y(t) - a| <= |t g(a) - (h/2) g_est| + r + h (delta(a) + M rho), largest at t = 0 or h.
         off = torch.maximum(0.5 * h * g_est.abs(), (h * g - 0.5 * h * g_est).abs())
         b = r + off + h * delta
+        if kin is not None:
+            b = kin.offsets(b, a, c, r, g, delta, h)
         target = b * (1 + 1e-9) + 1e-12
         rho = _apply(Ainv, target)  # strictly beyond the fixed point (NaN where the global M admits none)
         Mr = M
         if local is not None:
             s_a = (a - table.lo) / table.h
             M_loc = local.at(local.cell_of(s_a), u_abs)
-            rho_loc, ok = _local_enclosure(M_loc, target, b, h)
+            rho_loc, ok = _local_enclosure(enclosure_matrix(table, M_loc, h), target, b)
             lo_r, hi_r = local.reach(s_a)
             ok &= ((s_a - rho_loc / table.h >= lo_r) & (s_a + rho_loc / table.h <= hi_r)).all(1)
             rho = torch.where(ok[:, None], rho_loc, rho)
@@ -313,20 +327,26 @@ def hold_boxes(table: FieldTable, x: Tensor, u: Tensor, dt: float, substeps: int
             rho = torch.where(enclosed[:, None], rho, torch.zeros_like(rho))
         # During the sub-step the state is in c + t g(a) +- (r + t e), t in [0, h]: affine in t, so the
         # hull of its ends holds the whole tube.
-        r_end = r + h * (delta + _apply(Mr, rho))
+        e = delta + _apply(Mr, rho)
+        r_end = r + h * e
         c_end = c + h * g
         low = torch.minimum(low, torch.minimum(c - r, c_end - r_end))
         high = torch.maximum(high, torch.maximum(c + r, c_end + r_end))
+        if kin is not None:
+            kin.advance(c, r, g, e, c_end, r_end, low, high, h)
         r, c, g_est = r_end, c_end, g
     pad = r * 1e-12 + 1e-15  # float64 round-off of the sums, outward
     lo, hi = c - r - pad, c + r + pad
     excess = table.beyond(torch.minimum(low - pad, lo), torch.maximum(high + pad, hi))
-    if local is None:
-        return HoldBox(lo, hi, excess, enclosed)
-    start = x.to(table.device, torch.float64)
-    keep = enclosed[:, None]
-    return HoldBox(torch.where(keep, lo, start), torch.where(keep, hi, start),
-                   torch.where(enclosed, excess, torch.full_like(excess, table.unenclosed)), enclosed)
+    excess = torch.where(enclosed, excess, torch.full_like(excess, table.unenclosed))
+    valid = enclosed
+    if kin is not None:  # a velocity beyond the grid is clamped there: the exact integral no longer holds
+        j, tol = kin.cols, 1e-9 * (table.hi - table.lo)[kin.cols]
+        valid = valid & ~((low[:, j] < table.lo[j] - tol) | (high[:, j] > table.hi[j] + tol)).any(1)
+    if bool(valid.all()):
+        return HoldBox(lo, hi, excess, valid)
+    start, keep = x.to(table.device, torch.float64), valid[:, None]
+    return HoldBox(torch.where(keep, lo, start), torch.where(keep, hi, start), excess, valid)
 
 
 @torch.no_grad()
@@ -343,4 +363,5 @@ def interpolation_gap(model: UncertainModel, table: FieldTable, samples: int = 4
     return ModelFields(*((getattr(exact, k) - getattr(approx, k)).abs().amax(0) for k in _FIELDS))
 
 
-__all__ = ["HoldBox", "RateTable", "FieldTable", "hold_boxes", "hold_matrices", "candidate_controls", "interpolation_gap"]
+__all__ = ["HoldBox", "RateTable", "FieldTable", "hold_boxes", "hold_matrices", "enclosure_matrix", "candidate_controls",
+           "interpolation_gap"]
