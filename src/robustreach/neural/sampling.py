@@ -25,6 +25,17 @@ from ..uncertainty.model import ModelFields, UncertainModel
 from .networks import failure_with_gradient
 
 Failure = Callable[[Tensor], Tensor]
+# States per model evaluation: an ensemble of 5 x 2 sub-nets 512 wide holds 10 x chunk x 512 floats a layer
+# (65,536 states: 1.3 GiB a layer, the TurtleBot stage's 4.4 GiB peak; 8,192: 170 MiB).
+FIELD_CHUNK = 8192
+
+
+def fields_in_chunks(model: UncertainModel, x: Tensor, chunk: int = FIELD_CHUNK) -> ModelFields:
+    """``model.fields(x)`` a ``chunk`` of states at a time (peak memory flat in the number of states)."""
+    if x.shape[0] <= chunk:
+        return model.fields(x).map(lambda t: t.detach().to(torch.float32))
+    parts = [model.fields(x[i:i + chunk]).map(lambda t: t.detach().to(torch.float32)) for i in range(0, x.shape[0], chunk)]
+    return ModelFields(*(torch.cat([getattr(p, k) for p in parts]) for k in ("f1", "f2", "D1", "D2")))
 
 
 @dataclass
@@ -53,10 +64,10 @@ class PointSet:
         self.fields = fields.map(lambda t: t.detach().to(torch.float32))
 
     @classmethod
-    def evaluate(cls, model: UncertainModel, failure: Failure, x: Tensor) -> "PointSet":
+    def evaluate(cls, model: UncertainModel, failure: Failure, x: Tensor, chunk: int = FIELD_CHUNK) -> "PointSet":
         x = x.detach().to(torch.float32)
         l, grad_l = failure_with_gradient(failure, x)
-        return cls(x, l, grad_l, model.fields(x))
+        return cls(x, l, grad_l, fields_in_chunks(model, x, chunk))
 
     @property
     def size(self) -> int:

@@ -75,7 +75,8 @@ class StateTable:
             shape = [len(a) for a in axes]
         else:
             pts, shape = centre.unsqueeze(0), []
-        vals = torch.cat([fn(pts[j:j + 65536]) for j in range(0, pts.shape[0], 65536)])
+        # Small chunks: fn may be an ensemble whose activations are chunk x width x members floats.
+        vals = torch.cat([fn(pts[j:j + 8192]) for j in range(0, pts.shape[0], 8192)])
         return cls(dims, axes, [domain.periodic[i] for i in dims], vals.reshape(*shape, -1))
 
     def __call__(self, x: Tensor) -> Tensor:
