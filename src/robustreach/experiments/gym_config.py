@@ -13,7 +13,7 @@ from ..neural.config import ValueTrainingConfig
 DECLARATIONS: dict[str, dict] = {
     "InvertedPendulum-v5": {
         "name": "inverted_pendulum_v5",
-        "states": [{"name": "x", "lo": -1.0, "hi": 1.0}, {"name": "theta", "lo": -0.3, "hi": 0.3},
+        "states": [{"name": "x", "lo": -0.95, "hi": 0.95}, {"name": "theta", "lo": -0.25, "hi": 0.25},
                    {"name": "xdot", "lo": -6.0, "hi": 6.0, "derivative_of": "x"},
                    {"name": "thetadot", "lo": -8.0, "hi": 8.0, "derivative_of": "theta"}],
         "controls": {"names": ["force"], "lo": [-3.0], "hi": [3.0]},
@@ -49,24 +49,26 @@ class GymStudyConfig:
         neural: also solve ours with the neural solver (certified for the hold); value: its training.
         certify_samples: starts of the neural value's sample-and-hold certification and of its margin.
         episodes, steps: closed loop per policy and filter (the env's own dt per step).
-        policies: nominal policies (``random``, ``push``).
+        policies: nominal policies: ``random`` (uniform), ``push`` (the largest action toward the nearest rail
+            end), ``push_value`` (bang-bang against our value), ``zero``.
         seed: data, ensemble and episodes.
         trainer: how Lightning trains (default: one CPU device).
     """
 
     env: str = "InvertedPendulum-v5"
     system: dict | None = None
-    collection: GymCollectConfig = field(default_factory=lambda: GymCollectConfig(samples=5000, hold=1, run_steps=20))
+    collection: GymCollectConfig = field(default_factory=lambda: GymCollectConfig(samples=5000, hold=2, run_steps=20,
+                                                                                  labels="central"))
     calibration_samples: int = 2000
     ensemble: EnsembleConfig = field(default_factory=_default_ensemble)
     alpha: float = 3.0
     gamma: float = 3.0
     calibration_level: float = 0.99
     grid_shape: list[int] = field(default_factory=lambda: [31, 31, 31, 31])
-    holds: int = 50
+    holds: int = 75
     substeps: int = 4
-    controls_per_axis: int = 5
-    continuous_horizon: float = 2.0
+    controls_per_axis: int = 9
+    continuous_horizon: float = 1.0
     accuracy: str = "high"
     neural: bool = True
     value: ValueTrainingConfig = field(default_factory=_default_value)
@@ -87,7 +89,7 @@ class GymStudyConfig:
 
     def quick(self) -> "GymStudyConfig":
         """The reduced run (``--quick``): a coarser grid, a shorter neural fit, 50 episodes a policy."""
-        return replace(self, grid_shape=[21, 21, 21, 21], holds=30, episodes=50, certify_samples=500,
+        return replace(self, grid_shape=[21, 21, 21, 21], episodes=50, certify_samples=500,
                        ensemble=replace(self.ensemble, max_epochs=30),
                        value=replace(self.value, steps=1500, batch_points=4096, pool_size=50_000,
                                      validation_interval=500, table_resolution=21))

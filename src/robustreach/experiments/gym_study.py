@@ -2,14 +2,17 @@
 
 The env holds each action for ``dt`` (0.04 s for ``InvertedPendulum-v5``). Pipeline:
 
-1. data only through the gymnasium adapter (``set_state`` resets over the declared box, random actions);
+1. data only through the gymnasium adapter (``set_state`` resets over the declared box, random actions
+   held for two steps, central-difference labels, so contact with the slider's rail ends is left out);
 2. the ensemble; bounds ours (alpha = gamma = 3), mean dynamics and calibrated (held-out calibration);
-3. the discrete-time robust safe set on the grid (ours: the recommended checkpoint; mean; calibrated),
-   the continuous-time grid set for comparison, and ours with the neural solver, certified for the hold
-   (its level raised until held-control worst-case rollouts on the learned model stay inside) and
-   filtered with a measured one-hold margin;
+3. the discrete-time robust value on the grid over ``holds`` holds (ours: the recommended checkpoint;
+   mean; calibrated), the continuous-time grid value for comparison (its least-restrictive filter
+   evaluated once a hold), and ours with the neural solver (continuous time), its level certified for the
+   hold (raised until held-control worst-case rollouts on the learned model avoid failure) and filtered by
+   the one-step look-ahead on its tabulation;
 4. closed loop in the unmodified env: ``episodes`` of ``steps`` env steps from starts inside each set,
-   set through MuJoCo's state, under each nominal policy, unfiltered and filtered.
+   set through MuJoCo's state, under each nominal policy, unfiltered and filtered, all episodes of a row
+   stepped together (:mod:`.gym_episodes`).
 """
 from __future__ import annotations
 
@@ -21,12 +24,13 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError
-from ..evaluate.closed_loop import inside_starts, make_policy, run_episode, summarise
+from ..evaluate.closed_loop import inside_starts, summarise
 from ..files import write_json
 from ..filter import SafetyFilter
 from ..filter.discrete import DiscreteSafetyFilter
 from ..filter.hold_margin import hold_margin
 from ..grid import Grid
+from ..grid.value import GridValue
 from ..grid.discrete import DiscreteSettings, solve_discrete
 from ..grid.discrete_boxes import candidate_controls
 from ..grid.discrete_value import DiscreteGridValue
@@ -39,6 +43,7 @@ from ..uncertainty.calibrated import calibrated_bounds
 from ..uncertainty.coverage import coverage_table
 from .common import device_arguments, solve_on_grid
 from .gym_config import GymStudyConfig
+from .gym_episodes import BatchPolicy, run_episodes
 from .gym_figures import plot_episode_pair, plot_set_slice
 
 FILTERS = ("mean_filter", "ours_grid_filter", "ours_neural_filter", "ours_continuous_filter", "calibrated_grid_filter")
@@ -84,7 +89,8 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     models = {"ours": build_uncertain_model(system, BoundsConfig(kind="ours", **bounds), ensemble),
               "mean": build_uncertain_model(system, BoundsConfig(kind="mean", **bounds), ensemble),
               "calibrated": calibrated_bounds(ensemble, system, calibration, cfg.calibration_level, training=data)}
-    metrics: dict = {"config": _plain(asdict(cfg)), "env": cfg.env, "dt": dt, "data": {"samples": len(data)},
+    metrics: dict = {"config": _plain(asdict(cfg)), "env": cfg.env, "dt": dt,
+                     "data": {"samples": len(data), "labels": data.meta["collection"]["labels"]},
                      "coverage": coverage_table(models, {"set_state resets over the box (as training)": heldout,
                                                          "env resets, long runs (off distribution)": off})}
 
@@ -100,17 +106,14 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     cont.value.save(out / "continuous_grid.npz")
     t = lap("continuous_s", t)
 
-    gen = torch.Generator().manual_seed(cfg.seed)
-    candidates = candidate_controls(system.controls, cfg.controls_per_axis)
     filters = {"mean_filter": DiscreteSafetyFilter(values["mean_grid"], outside="safe"),
                "ours_grid_filter": DiscreteSafetyFilter(values["ours_grid"], outside="safe"),
                "calibrated_grid_filter": DiscreteSafetyFilter(values["calibrated_grid"], outside="safe"),
                "ours_continuous_filter": SafetyFilter(values["ours_continuous"], outside="safe")}
     if cfg.neural:
-        neural = _neural(models["ours"], system, cfg, dt, cont.value, gen, candidates, metrics, log)
+        neural, filters["ours_neural_filter"] = _neural(models["ours"], system, cfg, dt, cont.value, grid, metrics, log)
         neural.save(out / "robust_neural.ckpt")
         values["ours_neural"] = neural
-        filters["ours_neural_filter"] = SafetyFilter(neural, threshold=metrics["neural"]["hold_margin"], outside="safe")
         t = lap("neural_s", t)
     points = grid.points()
     metrics["safe_share"] = {k: float((v.value(points).numpy() > v.level).mean()) for k, v in values.items()}
@@ -120,24 +123,28 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     rng = np.random.default_rng(cfg.seed)
     starts = {name: _starts(f, cfg.episodes, rng) for name, f in filters.items()}
     metrics["starts"] = {name: len(s) for name, s in starts.items()}
+    metrics["start_states"] = {name: np.asarray(s).tolist() for name, s in starts.items()}
     unfiltered_from = next((n for n in ("ours_grid_filter", *filters) if len(starts[n])), None)
     metrics["unfiltered_starts_from"] = unfiltered_from
     metrics["policies"] = {}
     for policy in cfg.policies:
-        row: dict = {"failure_rate": {}, "intervention_rate": {}, "mean_time_to_failure": {}}
+        row: dict = {"failure_rate": {}, "intervention_rate": {}, "mean_time_to_failure": {}, "outside_rate": {}}
         runs = {"unfiltered": (None, starts[unfiltered_from] if unfiltered_from else []),
                 **{n: (f, starts[n]) for n, f in filters.items()}}
         for name, (filt, xs) in runs.items():
             if not len(xs):  # an empty set has no start inside it: nothing to measure
-                row["failure_rate"][name] = row["mean_time_to_failure"][name] = row["intervention_rate"][name] = None
+                for key in row:
+                    row[key][name] = None
                 continue
             ref = filt or filters["ours_grid_filter"]  # the push policy pushes against our value
-            eps = [run_episode(plant, make_policy(policy, ref, np.random.default_rng([cfg.seed, i])), fail, cfg.steps,
-                               x0, filt, seed=cfg.seed * 100_003 + i) for i, x0 in enumerate(xs)]
+            pol = BatchPolicy(policy, ref.value_function, [[cfg.seed, i] for i in range(len(xs))])
+            eps = run_episodes(cfg.env, collection.kwargs, system.state_dim, pol, fail, cfg.steps, xs,
+                               [cfg.seed * 100_003 + i for i in range(len(xs))], filt)
             s = summarise(eps, dt)
             row["failure_rate"][name], row["mean_time_to_failure"][name] = s["failure_rate"], s["mean_time_to_failure"]
             row["intervention_rate"][name] = s["intervention_rate"] if filt is not None else None
-            row.setdefault("outside_rate", {})[name] = s["outside_rate"] if filt is not None else None
+            row["outside_rate"][name] = s["outside_rate"] if filt is not None else None
+            row.setdefault("failures", {})[name] = s["failures"]
         metrics["policies"][policy] = row
         log(f"{policy}: failure rates {row['failure_rate']}")
     t = lap("closed_loop_s", t)
@@ -161,25 +168,42 @@ def _starts(safety_filter, count: int, rng: np.random.Generator) -> np.ndarray:
         return np.zeros((0, safety_filter.value_function.state_dim))
 
 
-def _neural(model, system, cfg: GymStudyConfig, dt: float, reference, gen, candidates, metrics: dict, log):
-    """Ours with the neural solver; level certified for the hold; the filter's measured one-hold margin."""
+def _neural(model, system, cfg: GymStudyConfig, dt: float, reference, grid: Grid, metrics: dict, log):
+    """Ours with the neural solver (continuous time), its level certified for the hold, and its filter.
+
+    The level: raised until held-control worst-case rollouts on the learned model (the value's own safety
+    controller held for ``dt``) avoid the failure set for ``cfg.holds`` holds from every tested start above
+    it (:func:`~robustreach.grid.discrete_certify.certify_sample_and_hold`, empirical). The filter: the
+    one-step look-ahead of :class:`DiscreteSafetyFilter` on the neural value tabulated on the study's grid
+    (the worst value over each held step's box of the tabulated model); the measured one-hold drop of
+    :func:`~robustreach.filter.hold_margin.one_hold_drop` is reported beside it.
+    """
     from ..grid.discrete_certify import certify_sample_and_hold
     from ..neural.fit import fit_value
 
     neural = fit_value(model, system, cfg.continuous_horizon, cfg.value, reference=reference,
                        trainer_kwargs=device_arguments(cfg.trainer), system=system.describe())
     cert = certify_sample_and_hold(neural, model, dt, cfg.certify_samples, steps=cfg.holds, substeps=cfg.substeps,
-                                   seed=cfg.seed)
+                                   require="failure", failure=system.failure, seed=cfg.seed)
     neural.level = cert.level
+    points = grid.points()
+    nodes = neural.value(points).reshape(grid.shape)
+    fields = model.fields(points)
+    table = GridValue(nodes, grid, fields, system.describe(), system.controls, system.domain,
+                      {"tabulated_from": "robust_neural.ckpt"}, horizon=cfg.continuous_horizon, level=cert.level)
+    candidates = candidate_controls(system.controls, cfg.controls_per_axis)
+    filt = DiscreteSafetyFilter(table, outside="safe", dt=dt, candidates=candidates.numpy(), substeps=cfg.substeps)
+    gen = torch.Generator().manual_seed(cfg.seed)
     lo, hi = (torch.as_tensor(b, dtype=torch.float32) for b in neural.solved_box())
     x = lo + (hi - lo) * torch.rand(20 * cfg.certify_samples, system.state_dim, generator=gen)
     v = neural.value(x)
     near = x[(v > neural.level) & (v < neural.level + 0.1 * float(v.abs().max()))][: cfg.certify_samples]
-    margin = hold_margin(neural, model, dt, near, candidates, cfg.substeps)
+    drop = hold_margin(neural, model, dt, near, candidates, cfg.substeps, safety_factor=1.0)
     metrics["neural"] = {"certificate": cert.describe(), "level": cert.level, "certified": cert.certified,
-                         "hold_margin": margin, "train_time_s": neural.info.get("train_time_s")}
-    log(f"neural: {cert.describe()}; one-hold margin {margin:.4f}")
-    return neural
+                         "one_hold_drop": drop, "filter": "one-step look-ahead on the value tabulated on the grid",
+                         "train_time_s": neural.info.get("train_time_s")}
+    log(f"neural: {cert.describe()}; largest measured one-hold drop {drop:.4f}")
+    return neural, filt
 
 
 def _plain(obj):

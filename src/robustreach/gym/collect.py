@@ -2,7 +2,8 @@
 
 The control is the action, held for one env step; the label is the finite difference
 ``(x(t + dt) - x(t)) / dt`` over ``dt = env.unwrapped.dt`` (first order: off the derivative at ``x(t)``
-by about ``dt / 2 * xddot``). Exploration: uniform random actions in the system's control box, each
+by about ``dt / 2 * xddot``), or with ``labels="central"`` ``(x(t + dt) - x(t - dt)) / (2 dt)`` over two
+steps of the same held action (second order). Exploration: uniform random actions in the system's control box, each
 held for ``hold`` steps; runs of ``run_steps`` steps start from uniform random states of the system's
 domain where the env can be set to a state (MuJoCo's ``set_state``), so that the data covers the
 domain and not only the env's reset distribution.
@@ -62,6 +63,9 @@ def collect_transitions(system: ControlAffineSystem, config: GymCollectConfig, e
     check_controls(env, system)
     dt = env_dt(env)
     reset = config.reset if config.reset != "auto" else ("domain" if state.can_set else "env")
+    central = config.labels == "central"
+    if central and config.hold < 2:
+        raise GymError("gym.labels=central needs gym.hold >= 2 (both steps of a label hold the same action)")
     if reset == "domain" and not state.can_set:
         raise GymError("gym.reset=domain needs an env whose state can be set (MuJoCo's set_state); use reset=env")
     rng = np.random.default_rng(config.seed)
@@ -83,20 +87,24 @@ def collect_transitions(system: ControlAffineSystem, config: GymCollectConfig, e
                 raise GymError(f"the env's reset states lie outside system {system.name!r}'s domain; widen the domain "
                                "or use gym.reset=domain")
             continue
+        before = None  # central: the state one step back under the same held action
         for k in range(config.run_steps):
             if k % config.hold == 0:
                 u = rng.uniform(lo, hi).astype(dtype)  # what the env applies, recorded exactly
+                before = None
             obs, _, terminated, truncated, _ = env.step(u)
             x_next = state.read(obs)
-            xs.append(system.domain.wrap_np(x))
-            us.append(u.astype(np.float64))
-            labels.append(_delta(x_next, x, system) / dt)
-            x = x_next
+            if not central or (before is not None and _inside(x_next, system)):
+                xs.append(system.domain.wrap_np(x))
+                us.append(u.astype(np.float64))
+                labels.append(_delta(x_next, before, system) / (2 * dt) if central else _delta(x_next, x, system) / dt)
+            before, x = x, x_next
             if terminated or truncated or len(xs) >= config.samples or not _inside(x, system):
                 break
     meta = {"system": system.describe(), "source": f"gym:{config.env or type(env.unwrapped).__name__}",
             "collection": {**asdict(config), "dt": dt, "runs": runs, "state_mode": state.mode,
-                           "reset_used": reset, "labels": "forward difference over dt"}}
+                           "reset_used": reset,
+                           "labels": "central difference over 2 dt" if central else "forward difference over dt"}}
     return TransitionDataset(np.array(xs), np.array(us), np.array(labels), meta)
 
 

@@ -39,6 +39,10 @@ class GymCollectConfig(GymEnvConfig):
             state leaves the declared domain).
         reset: ``auto`` (``domain`` where the env can be set to a state, else ``env``), ``domain`` (uniform
             random states of the system's domain via ``set_state``), ``env`` (the env's own resets).
+        labels: ``forward`` (``(x(t + dt) - x(t)) / dt`` at ``x(t)``: first order, off the derivative by about
+            ``dt / 2 * xddot``) or ``central`` (``(x(t + dt) - x(t - dt)) / (2 dt)`` at ``x(t)``, both steps under
+            the same held action, so it needs ``hold >= 2``: second order; a label is kept only if both
+            neighbours lie inside the domain, so contact with something beyond it, e.g. a rail end, is left out).
         seed: seeds the env, the actions and the reset states.
     """
 
@@ -46,4 +50,5 @@ class GymCollectConfig(GymEnvConfig):
     hold: int = 1
     run_steps: int = 20
     reset: Literal["auto", "domain", "env"] = "auto"
+    labels: Literal["forward", "central"] = "forward"
     seed: int = 0
