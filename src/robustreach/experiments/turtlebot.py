@@ -9,7 +9,9 @@ code sees it only through recorded trajectories. Pipeline:
 2. our robust safe set (alpha = gamma = 3) with the neural solver, its level certified by worst-case
    rollouts on the learned model, cross-checked by a coarse 4-D grid; the mean-dynamics set (grid); the
    Dubins3D set at the nominal speed and turn limit (3-D grid); and, since this is a simulation, the
-   true vehicle's set (grid, noise-free) as a diagnostic;
+   true vehicle's set (grid, noise-free) as a diagnostic; the ``calibrated`` bounds' set (grid), whose
+   split-conformal multipliers come from held-out runs, with its bounds' coverage on further held-out
+   runs (:mod:`.turtlebot_calibrated`);
 3. closed-loop tests on the true vehicle: safety controllers from inside each set, and the nominal
    ``u = 0`` filtered least-restrictively by the Dubins3D value and by ours.
 
@@ -41,12 +43,13 @@ from ..uncertainty.model import UncertainModel
 from ..value import LiftedValue, ValueFunction
 from . import common
 from .common import GridSolve, load_solve, values_on
+from .turtlebot_calibrated import calibrated_model, coverage_metrics, record_held_out
 from .turtlebot_config import TurtleBotDataConfig, TurtleBotEvalConfig, TurtleBotStudyConfig
 from .turtlebot_figures import make_figures, pick_spread, vehicle_loop
 
 ENTRIES = ("mean_controller", "ours_controller", "dubins_filter", "ours_filter")
 LABELS = {"ours": "ours (neural, certified)", "ours_grid": "ours (4-D grid check)", "mean": "mean dynamics",
-          "dubins": "Dubins3D", "truth": "true vehicle (simulation only)"}
+          "dubins": "Dubins3D", "truth": "true vehicle (simulation only)", "calibrated": "calibrated (4-D grid)"}
 
 
 def train_ensemble(data: TransitionDataset, cfg: TurtleBotStudyConfig):
@@ -59,9 +62,11 @@ def train_ensemble(data: TransitionDataset, cfg: TurtleBotStudyConfig):
 
 
 def solve_on_grid(model: UncertainModel, failure: Callable[[Tensor], Tensor], grid: Grid, system: dict,
-                  cfg: TurtleBotStudyConfig) -> GridSolve:
-    """A grid solve over ``cfg.horizon`` with the convergence check at ``cfg.convergence_check``."""
-    return common.solve_on_grid(model, failure, grid, system, cfg.accuracy, cfg.horizon, cfg.convergence_check)
+                  cfg: TurtleBotStudyConfig, config: dict | None = None) -> GridSolve:
+    """A grid solve over ``cfg.horizon`` with the convergence check at ``cfg.convergence_check``
+    (``config``: extra entries for the value's config, e.g. a calibration record)."""
+    return common.solve_on_grid(model, failure, grid, system, cfg.accuracy, cfg.horizon, cfg.convergence_check,
+                                config)
 
 
 def fit_neural(model: UncertainModel, system: ControlAffineSystem, cfg: TurtleBotStudyConfig,
@@ -121,7 +126,8 @@ def set_agreement(safe: np.ndarray, reference: np.ndarray) -> dict:
 def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print, resume: bool = False) -> dict:
     """Run the study; write ``metrics.json``, ``safe_sets.png``, ``rollouts.png``, ``filtering.png``, the
     ensemble (``ensemble.ckpt``) and the value checkpoints (``robust_neural.ckpt`` and the grid values
-    ``ours_grid.npz``, ``mean_grid.npz``, ``truth_grid.npz``, ``dubins_grid.npz``) into ``out``.
+    ``ours_grid.npz``, ``mean_grid.npz``, ``truth_grid.npz``, ``dubins_grid.npz``, ``calibrated_grid.npz``
+    with its calibration record) into ``out``.
 
     ``resume``: reuse the ensemble, grid values and neural value an interrupted run of the same config
     left in ``out`` (their stage times are then missing from ``wall_times_s``; data are re-recorded,
@@ -157,29 +163,42 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print, r
     bounds = dict(ensemble=None, alpha=cfg.alpha, gamma=cfg.gamma)
     ours_model = build_uncertain_model(vehicle, BoundsConfig(kind="ours", **bounds), ensemble)
     mean_model = build_uncertain_model(vehicle, BoundsConfig(kind="mean", **bounds), ensemble)
+    models = {"ours_grid": ours_model, "mean": mean_model, "dubins": None}
+    if cfg.truth:
+        models["truth"] = system_model(vehicle)
+    if cfg.calibrated:  # held-out runs like the training runs (other seeds): calibration and coverage
+        runs = record_held_out(vehicle, cfg)
+        models["calibrated"] = calibrated_model(ensemble, vehicle, runs, data, cfg)
     grid = Grid.from_domain(vehicle.domain, cfg.grid_shape)
     desc = vehicle.describe()
     solves: dict[str, GridSolve] = {}
-    for name, model in (("ours_grid", ours_model), ("mean", mean_model), ("dubins", None)) + \
-            ((("truth", system_model(vehicle)),) if cfg.truth else ()):
+    for name, model in models.items():
         path = out / f"{name.removesuffix('_grid')}_grid.npz"
         if resume and path.exists():
             solves[name] = load_solve(path)
             log(f"{LABELS[name]}: resumed from {path}")
             continue
-        solves[name] = solve_dubins(cfg) if name == "dubins" else solve_on_grid(model, vehicle.failure, grid, desc, cfg)
+        record = {"calibration": model.info["calibration"]} if name == "calibrated" else None
+        solves[name] = solve_dubins(cfg) if name == "dubins" else \
+            solve_on_grid(model, vehicle.failure, grid, desc, cfg, record)
         solves[name].value.save(path)
         t = lap(f"grid_{name}_s", t)
         log(f"{LABELS[name]}: {json.dumps(solves[name].check)}")
 
     values: dict[str, ValueFunction] = {"mean": solves["mean"].value, "ours_grid": solves["ours_grid"].value,
                                         "dubins": LiftedValue(solves["dubins"].value, vehicle.domain)}
-    if cfg.truth:
-        values["truth"] = solves["truth"].value
+    values.update({k: solves[k].value for k in ("truth", "calibrated") if k in solves})
     metrics: dict = {"config": json.loads(json.dumps(asdict(cfg), default=str)),
                      "data": {"samples": len(data), "trajectories": data.meta["trajectories"],
                               "omega_quantiles_1_50_99": omega_q},
                      "convergence": {k: s.check for k, s in solves.items()}}
+    if cfg.calibrated:  # level, kappa, n and the set's description; coverage of the bounds on held-out runs
+        metrics["calibration"] = models["calibrated"].info["calibration"]
+        metrics["bounds_coverage"] = coverage_metrics({"ours": ours_model, "calibrated": models["calibrated"]}, runs)
+        for where, table in metrics["bounds_coverage"].items():
+            shares = {k: {c: round(v["coverage"], 4) for c, v in r["per_component"].items()}
+                      for k, r in table["models"].items()}
+            log(f"bounds coverage, {where}: {json.dumps(shares)}")
     if cfg.neural:
         path = out / "robust_neural.ckpt"
         if resume and path.exists():
@@ -233,6 +252,9 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print, r
             "dubins_filter_outside_ours": ("dubins", dubins_only, True),
             "ours_grid_controller": ("ours_grid", inside["ours_grid"], False),
             "ours_grid_filter": ("ours_grid", inside["ours_grid"], True)}
+    if "calibrated" in values:
+        plan.update({"calibrated_controller": ("calibrated", inside["calibrated"], False),
+                     "calibrated_filter": ("calibrated", inside["calibrated"], True)})
     if "ours_uncertified" in values:
         plan.update({"ours_uncertified_controller": ("ours_uncertified", inside["ours_uncertified"], False),
                      "ours_uncertified_filter": ("ours_uncertified", inside["ours_uncertified"], True)})

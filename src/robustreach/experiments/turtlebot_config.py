@@ -81,6 +81,11 @@ class TurtleBotStudyConfig:
             deployed) from ``certify_samples`` sampled safe states all stay in the arena over the horizon
             (:func:`robustreach.neural.certify`, steps of ``certify_dt``). Uses the learned model only.
         truth: also solve the true vehicle's set (a simulation-only diagnostic).
+        calibrated: also solve the ``calibrated`` bounds' set on the 4-D grid (issue 17): the ensemble's
+            spread times split-conformal multipliers from ``calibration_trajectories`` held-out runs
+            recorded like the training runs (another seed), at level ``calibration_level`` (1 - epsilon)
+            per component; its bounds' coverage is measured on two further held-out sets
+            (:mod:`robustreach.experiments.turtlebot_calibrated`).
         evaluation: the closed-loop tests.
         trainer: how Lightning trains the ensemble and the value network (accelerator, devices, strategy;
             default: one CPU device, the setting of the recorded results).
@@ -108,6 +113,9 @@ class TurtleBotStudyConfig:
     certify_samples: int = 2000
     certify_dt: float = 0.01
     truth: bool = True
+    calibrated: bool = True
+    calibration_level: float = 0.99
+    calibration_trajectories: int = 120
     evaluation: TurtleBotEvalConfig = field(default_factory=TurtleBotEvalConfig)
     trainer: TrainerConfig | None = None
     slice_theta: float = 0.7
