@@ -14,10 +14,15 @@ least disturbed by whoever else shares the cores.
 
 Both solve the same problem: truth dynamics, WENO5 + TVD-RK3, CFL 0.8, the tube form, and the failure
 function with our conservative edge margin folded in (computed here and handed to hj as its target).
-Dissipation: ours is ``solve-grid``'s default (global LF); hj's ``global_lax_friedrichs`` is per node for
-affine dynamics. The safe sets are compared with ours on a finer grid (local LF, least dissipative),
-interpolated onto the coarse nodes: the share of nodes whose sign differs. Peak memory is each process's
-maximum resident set (``wait4``).
+Dissipation: ours is ``solve-grid``'s default (per-node Lax-Friedrichs, ``--dissipation`` picks another);
+hj's ``global_lax_friedrichs`` is per node too for affine dynamics (global over the gradient box only).
+The safe sets are compared with ours on a finer grid (per-node LF), interpolated onto the coarse nodes:
+the share of nodes whose sign differs. Peak memory is each process's maximum resident set (``wait4``).
+
+``--reference-dir`` keeps the reference solves between runs; with ``--keep-hj`` it keeps hj's values,
+whole-process time and peak memory too (``<problem>_hj_<shape>.npz``, keyed by the problem, the target,
+the CFL number, this worker's code and hj's version), so a later run reuses them instead of running hj
+again (its 4-D solve takes about 10 minutes on one core); the table marks cached hj figures.
 
 hj_reachability is never a runtime dependency: give its interpreter with ``--hj-python`` (a separate
 venv: ``python3 -m venv /tmp/hjvenv && /tmp/hjvenv/bin/pip install hj_reachability==0.7.0 jax``); without
@@ -45,8 +50,10 @@ PROBLEMS = {
     "pendulum201": ("inverted_pendulum", [201, 201], 0.7, [401, 401]),
     "pendulum401": ("inverted_pendulum", [401, 401], 0.7, [801, 801]),
     "dubins3d": ("dubins3d", [61, 61, 48], 5.0, [91, 91, 72]),
-    "turtlebot4d": ("payload_turtlebot", [41, 41, 32, 15], 10.0, [51, 51, 40, 17]),
+    "turtlebot4d": ("payload_turtlebot", [41, 41, 32, 15], 10.0, [81, 81, 64, 29]),
 }
+DISSIPATION = "node"  # solve-grid's default, and the references' (the least dissipative monotone rule)
+REFERENCE_DISSIPATION = "node"
 LABELS = {"pendulum201": "true pendulum 201^2, 0.7 s", "pendulum401": "true pendulum 401^2, 0.7 s",
           "dubins3d": "Dubins3D arena 61x61x48, 5 s", "turtlebot4d": "TurtleBot 4-D truth 41x41x32x15, 10 s"}
 
@@ -68,7 +75,8 @@ def run_process(cmd: list[str], threads: int, env: dict | None = None) -> tuple[
     return wall, usage.ru_maxrss / 1024, text
 
 
-def ours_cmd(system: str, shape: list[int], horizon: float, out: Path, threads: int, dissipation: str = "global"):
+def ours_cmd(system: str, shape: list[int], horizon: float, out: Path, threads: int,
+             dissipation: str = DISSIPATION) -> list[str]:
     return [sys.executable, "-m", "robustreach", "--threads", str(max(threads, 1)), "solve-grid",
             f"--system.name={system}", "--model.kind=truth", f"--grid.shape={json.dumps(shape)}",
             f"--grid.horizon={horizon}", "--grid.accuracy=very_high", "--grid.progress=false",
@@ -148,21 +156,47 @@ def disagreement(values: np.ndarray, reference, shape: list[int]) -> float:
     return float(((values > 0) != ref).mean())
 
 
+def hj_cache_key(info: dict, horizon: float, target: np.ndarray, version: str) -> str:
+    """What hj's result depends on: the problem, its target, the CFL number, the worker's code, hj's version."""
+    import hashlib
+    import inspect
+
+    digest = hashlib.sha256(json.dumps({**info, "horizon": horizon, "cfl": CFL, "hj": version},
+                                       sort_keys=True).encode())
+    digest.update(np.ascontiguousarray(target, dtype=np.float32).tobytes())
+    digest.update(inspect.getsource(hj_worker).encode())
+    return digest.hexdigest()[:20]
+
+
+def load_hj_cache(path: Path, key: str) -> tuple[np.ndarray, dict] | None:
+    """hj's kept values and their record, if ``path`` holds them for this very problem (``key``)."""
+    if not path.exists():
+        return None
+    with np.load(path) as data:
+        meta = json.loads(str(data["meta"]))
+        return (data["values"].copy(), meta) if meta.get("key") == key else None
+
+
 def bench_problem(key: str, args: argparse.Namespace, tmp: Path) -> dict:
     from robustreach.checkpoints import load_value
+    from robustreach.files import save_npz, write_text
 
     system, shape, horizon, ref_shape = PROBLEMS[key]
     caches = tmp / f"cache_{key}"
     env = {**os.environ, "ROBUSTREACH_CACHE_DIR": str(caches), "TORCHINDUCTOR_CACHE_DIR": str(caches / "inductor")}
     env.pop("PYTHONDONTWRITEBYTECODE", None)
-    hj_spec = hj_env = None
+    ref_dir = Path(args.reference_dir) if args.reference_dir else tmp
+    hj_spec = hj_env = hj_cached = hj_key = None
+    hj_keep = ref_dir / f"{key}_hj_{'x'.join(map(str, shape))}.npz"
     if args.hj_python:  # hj gets our failure function with the edge margin as its target: the same problem
         target, info = edge_target(system, shape)
         np.save(tmp / f"{key}_target.npy", target)
         hj_spec = tmp / f"{key}_hj.json"
-        hj_spec.write_text(json.dumps({**info, "horizon": horizon, "target": str(tmp / f"{key}_target.npy"),
-                                       "out": str(tmp / f"{key}_hj.npy")}))
+        write_text(hj_spec, json.dumps({**info, "horizon": horizon, "target": str(tmp / f"{key}_target.npy"),
+                                        "out": str(tmp / f"{key}_hj.npy")}))
         hj_env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+        hj_key = hj_cache_key(info, horizon, target, args.hj_version)
+        hj_cached = load_hj_cache(hj_keep, hj_key) if args.keep_hj else None
     row: dict = {"problem": key}
     out = tmp / f"{key}_ours.npz"
     # Repeats interleave ours and hj and keep the fastest of each (the least disturbed by other users).
@@ -170,29 +204,41 @@ def bench_problem(key: str, args: argparse.Namespace, tmp: Path) -> dict:
         run_env = {**env, "ROBUSTREACH_CACHE_DIR": str(caches / f"rr{r}"),
                    "TORCHINDUCTOR_CACHE_DIR": str(caches / f"inductor{r}")}
         for run in ("cold", "warm"):  # cold: this repeat's caches are empty; warm: the same command again
-            wall, rss, text = run_process(ours_cmd(system, shape, horizon, out, args.threads), args.threads, run_env)
+            cmd = ours_cmd(system, shape, horizon, out, args.threads, args.dissipation)
+            wall, rss, text = run_process(cmd, args.threads, run_env)
             if wall < row.get(f"ours_{run}", math.inf):
                 row[f"ours_{run}"], row[f"ours_{run}_mb"] = wall, rss
                 row[f"ours_{run}_log"] = text.strip().splitlines()[0]
-        if hj_spec is not None:
+        if hj_spec is not None and hj_cached is None:
             wall, rss, _ = run_process([args.hj_python, __file__, "--hj-worker", str(hj_spec)], args.threads, hj_env)
             if wall < row.get("hj", math.inf):
                 row["hj"], row["hj_mb"] = wall, rss
+    if hj_cached is not None:
+        hj_values, meta = hj_cached
+        row["hj_cached"] = f"hj cached in {hj_keep}, measured {meta['measured']} at load {meta['load']:.1f}"
+        for k in ("hj", "hj_mb"):
+            if meta.get(k) is not None:
+                row[k] = meta[k]
+    elif hj_spec is not None:
+        hj_values = np.load(tmp / f"{key}_hj.npy")
+        if args.keep_hj:
+            meta = {"key": hj_key, "hj": row["hj"], "hj_mb": row["hj_mb"], "repeats": args.repeat,
+                    "threads": args.threads, "load": os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan,
+                    "measured": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+            save_npz(hj_keep, values=hj_values, meta=np.array(json.dumps(meta)))
     ours = load_value(out).value_grid
     if not args.no_reference:  # kept in --reference-dir between runs (it does not depend on what is timed)
-        ref_dir = Path(args.reference_dir) if args.reference_dir else tmp
-        ref_out = ref_dir / f"{key}_reference_{'x'.join(map(str, ref_shape))}.npz"
+        ref_out = ref_dir / f"{key}_reference_{'x'.join(map(str, ref_shape))}_{REFERENCE_DISSIPATION}.npz"
         made = "reused"
         if not ref_out.exists():
             ref_dir.mkdir(parents=True, exist_ok=True)
-            wall, _, _ = run_process(ours_cmd(system, ref_shape, horizon, ref_out, args.threads, "local"),
+            wall, _, _ = run_process(ours_cmd(system, ref_shape, horizon, ref_out, args.threads, REFERENCE_DISSIPATION),
                                      args.threads, env)
             made = f"{wall:.0f} s"
         reference = load_value(ref_out)
-        row["reference"] = f"ours {'x'.join(map(str, ref_shape))} local LF ({made}, {ref_out})"
+        row["reference"] = f"ours {'x'.join(map(str, ref_shape))} {REFERENCE_DISSIPATION} LF ({made}, {ref_out})"
         row["ours_disagree"] = disagreement(ours, reference, shape)
     if hj_spec is not None:
-        hj_values = np.load(tmp / f"{key}_hj.npy")
         if not args.no_reference:
             row["hj_disagree"] = disagreement(hj_values, reference, shape)
         row["ours_vs_hj"] = float(((hj_values > 0) != (ours > 0)).mean())
@@ -259,16 +305,23 @@ def print_table(rows: list[dict]) -> None:
             ratio = f"{r[f'ours_{run}'] / r['hj']:.2f}" if "hj" in r else "-"
             dis = f"{cell(r, 'ours_disagree', '{:.4f}')} vs {cell(r, 'hj_disagree', '{:.4f}')}"
             mem = f"{r[f'ours_{run}_mb']:.0f} MB / " + (f"{r['hj_mb']:.0f} MB" if "hj" in r else "-")
-            print(f"| {LABELS[r['problem']]}, {what} | {r[f'ours_{run}']:.2f} s | {cell(r, 'hj', '{:.2f} s')} | "
+            hj = cell(r, 'hj', '{:.2f} s') + (" (cached)" if "hj_cached" in r else "")
+            print(f"| {LABELS[r['problem']]}, {what} | {r[f'ours_{run}']:.2f} s | {hj} | "
                   f"{ratio} | {dis} | {mem} |")
     for r in rows:
         print(f"{r['problem']}: ours says \"{r['ours_warm_log']}\"; reference {r.get('reference', 'skipped')}; "
               f"ours vs hj sign disagreement {cell(r, 'ours_vs_hj', '{:.4f}')}")
+        if "hj_cached" in r:
+            print(f"{r['problem']}: {r['hj_cached']}")
     for r in rows:
         if "hj" in r:
             warm, cold = r["ours_warm"] / r["hj"], r["ours_cold"] / r["hj"]
             print(f"targets {r['problem']}: warm {warm:.2f} (<= 0.5: {'met' if warm <= 0.5 else 'NOT met'}), "
                   f"fresh machine {cold:.2f} (<= 1.0: {'met' if cold <= 1.0 else 'NOT met'})")
+        if "ours_disagree" in r and "hj_disagree" in r:
+            ok = r["ours_disagree"] <= r["hj_disagree"]
+            print(f"targets {r['problem']}: disagreement {r['ours_disagree']:.5f} vs hj {r['hj_disagree']:.5f} "
+                  f"(<= hj: {'met' if ok else 'NOT met'})")
 
 
 def main() -> None:
@@ -278,6 +331,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="cores both programs are pinned to (and our --threads)")
     parser.add_argument("--no-reference", action="store_true", help="skip the finer reference solves")
     parser.add_argument("--reference-dir", default=None, help="keep (and reuse) the reference solves here")
+    parser.add_argument("--keep-hj", action="store_true",
+                        help="keep hj's values, time and memory in --reference-dir and reuse them (hj is not rerun)")
+    parser.add_argument("--dissipation", default=DISSIPATION, choices=("node", "local", "global"),
+                        help="our solve's Lax-Friedrichs rule (solve-grid's default: node)")
     parser.add_argument("--repeat", type=int, default=2,
                         help="interleaved repeats of each process (ours cold, ours warm, hj); the fastest is kept")
     parser.add_argument("--crossover", action="store_true", help="measure the costs behind solver.compile: auto")
@@ -290,6 +347,9 @@ def main() -> None:
         return crossover_worker(args.crossover_worker)
     if args.crossover:
         return crossover(args.threads)
+    if args.keep_hj and not args.reference_dir:
+        parser.error("--keep-hj keeps hj's values in --reference-dir: give one")
+    args.hj_version = None
     if args.hj_python and not Path(args.hj_python).exists():
         print(f"hj_reachability: {args.hj_python} does not exist; hj columns skipped")
         args.hj_python = None
@@ -300,7 +360,8 @@ def main() -> None:
             print(f"hj_reachability: not importable under {args.hj_python}; hj columns skipped")
             args.hj_python = None
         else:
-            print(f"hj_reachability {check.stdout.strip()} under {args.hj_python}")
+            args.hj_version = check.stdout.strip()
+            print(f"hj_reachability {args.hj_version} under {args.hj_python}")
     load = os.getloadavg() if hasattr(os, "getloadavg") else (math.nan,) * 3
     print(f"{os.cpu_count()} cores, load average {load[0]:.1f} at start; both programs pinned to "
           f"{args.threads or 'all'} core(s); whole processes, wall clock")

@@ -120,12 +120,13 @@ def test_double_integrator_safe_set_matches_analytic_and_refines():
         assert not (wrong & ~near_boundary(truth, 2)).any(), "misclassified cells away from the boundary"
         errors.append(wrong.mean())
     assert errors[1] < 0.7 * errors[0]
-    # Local Lax-Friedrichs (alpha varies with x2 here) gives a safe set as good.
+    # The neighbourhood and grid-max coefficients (alpha varies with x2 here) give a safe set as good.
     grid = Grid.from_domain(di.domain, (41, 41))
-    local = solve_brt(system_model(di), di.failure, grid, SolverSettings(dissipation="local"), None, **QUIET)
     truth = di.analytic_safe(grid.points(dtype=torch.float64)).reshape(41, 41).numpy()
-    wrong = (local.value.numpy() > 0) != truth
-    assert not (wrong & ~near_boundary(truth, 2)).any() and wrong.mean() <= errors[0] * 1.2
+    for kind in ("local", "global"):
+        other = solve_brt(system_model(di), di.failure, grid, SolverSettings(dissipation=kind), None, **QUIET)
+        wrong = (other.value.numpy() > 0) != truth
+        assert not (wrong & ~near_boundary(truth, 2)).any() and wrong.mean() <= errors[0] * 1.2
 
 
 def test_periodic_advection_with_uncertainty_matches_exact_value_across_the_seam():
@@ -142,7 +143,7 @@ def test_periodic_advection_with_uncertainty_matches_exact_value_across_the_seam
 
 
 @pytest.mark.parametrize("accuracy", ["low", "medium", "high", "very_high"])
-@pytest.mark.parametrize("dissipation", ["global", "local"])
+@pytest.mark.parametrize("dissipation", ["node", "local", "global"])
 def test_every_preset_and_dissipation_approximates_the_exact_value(accuracy, dissipation):
     model = advection_model()
     grid = Grid.from_domain(model.domain, (64, 5))

@@ -46,7 +46,8 @@ def test_fused_step_matches_the_torch_step(upwind):
         assert solve_brt(model, failure_3d, grid, SolverSettings(), 0.3, **QUIET).backend == "eager"
         return
     cases = [dict(), dict(dissipation="local", boundary="constant", integrator="tvd_rk2"),
-             dict(formulation="vi", edges="extrapolate", integrator="tvd_rk1"), dict(dtype="float64")]
+             dict(dissipation="global", formulation="vi", edges="extrapolate", integrator="tvd_rk1"),
+             dict(dtype="float64")]
     for extra in cases:
         base = SolverSettings(upwind=upwind, **extra)
         ref = solve_brt(model, failure_3d, grid, base.replace(compile=False), 0.3, **QUIET)

@@ -1,10 +1,25 @@
-"""Lax-Friedrichs numerical Hamiltonians (global and local) for the time-to-go formulation.
+"""Lax-Friedrichs numerical Hamiltonians (per node, neighbourhood, global) for the time-to-go formulation.
 
 With time-to-go ``tau`` the value obeys ``dV/dtau = H(x, grad V)`` (backward in real time), so the
 monotone Lax-Friedrichs flux is ``Hhat = H(x, (p- + p+) / 2) + sum_i alpha_i (p+_i - p-_i) / 2``: the
 dissipation enters with a plus sign (a minus sign is anti-diffusive and blows up; see the tests).
 ``alpha_i`` bounds ``|dH/dp_i|``; for the robust game that is ``max |f_i|`` over controls and
 uncertainty (``ModelFields.magnitude``), which does not depend on ``p``, so it is computed once.
+
+Which nodes the bound is taken over (``SolverSettings.dissipation``):
+
+- ``node`` (the default): ``alpha_i(x)`` at each node, as hj_reachability's ``global_lax_friedrichs``
+  for affine dynamics (its "global" is over the gradient box, its magnitudes are per state). The flux at
+  a node evaluates ``H`` at that node only, so ``Hhat`` is nondecreasing in each ``p+_i`` and
+  nonincreasing in each ``p-_i`` as soon as ``alpha_i`` bounds ``|dH/dp_i|`` there; with first-order
+  differences and the CFL step ``cfl / max_x sum_i alpha_i(x) / dx_i`` (:func:`cfl_time_step`, as
+  hj_reachability's) the forward-Euler stage is then monotone: the weight of the node's own value,
+  ``1 - h sum_i alpha_i / dx_i``, stays >= 0 at every node. A larger ``alpha`` adds
+  ``(alpha - |dH/dp|) (p+ - p-) / 2``: a diffusion of order ``alpha dx`` that lowers V at kinks and
+  shrinks the safe set, and buys no stability.
+- ``local``: the max over the node and its two neighbours along axis ``i`` (more dissipative where
+  ``|f_i|`` varies along its own axis, e.g. a yaw rate's lag term).
+- ``global``: the max over the whole grid (one coefficient per axis; the most dissipative).
 """
 from __future__ import annotations
 
@@ -25,11 +40,12 @@ def global_coefficients(magnitude: Tensor, shape: Sequence[int], periodic: Seque
 
 
 def local_alpha(magnitude: Tensor, shape: Sequence[int], periodic: Sequence[bool]) -> Tensor:
-    """Local LF: ``alpha_i`` at a node is the max of ``|f_i|`` over the node and its two neighbours along
-    axis ``i`` (the nodes the axis-``i`` stencil couples), wrapped on periodic axes, clamped at edges.
+    """Neighbourhood LF: ``alpha_i`` at a node is the max of ``|f_i|`` over the node and its two
+    neighbours along axis ``i``, wrapped on periodic axes, clamped at edges. ``(N, n) -> (n, *shape)``.
 
-    The neighbourhood max (rather than the pointwise value) keeps the flux monotone where ``|f_i|``
-    changes quickly between nodes. ``(N, n) -> (n, *shape)``.
+    The flux at a node needs only that node's bound (:func:`node_alpha`); the neighbourhood max is the
+    interface rule of conservation laws and only adds dissipation here. Kept to compare with results
+    solved with it (the benchmark references before the per-node default).
     """
     n = len(shape)
     field = magnitude.T.reshape(n, *shape)
@@ -45,16 +61,23 @@ def local_alpha(magnitude: Tensor, shape: Sequence[int], periodic: Sequence[bool
     return torch.stack(out)
 
 
+def node_alpha(magnitude: Tensor, shape: Sequence[int], periodic: Sequence[bool]) -> Tensor:
+    """Per-node LF: ``alpha_i`` at a node is ``max |f_i|`` at that node, the least dissipation that keeps
+    the node's flux monotone. ``(N, n) -> (n, *shape)``."""
+    return magnitude.T.reshape(len(shape), *shape)
+
+
 # name -> (magnitude (N, n), shape, periodic) -> alpha broadcastable to (n, *shape)
 DISSIPATIONS: dict[str, Callable[[Tensor, Sequence[int], Sequence[bool]], Tensor]] = {
     "global": global_coefficients,
     "local": local_alpha,
+    "node": node_alpha,
 }
 
 
 def dissipation_coefficients(magnitude: Tensor, shape: Sequence[int], periodic: Sequence[bool],
                              kind: str) -> Tensor:
-    """``alpha`` broadcastable to ``(n, *shape)`` for ``kind`` = ``global`` or ``local``."""
+    """``alpha`` broadcastable to ``(n, *shape)`` for ``kind`` = ``node``, ``local`` or ``global``."""
     if kind not in DISSIPATIONS:
         raise ValueError(f"unknown dissipation {kind!r}; known: {sorted(DISSIPATIONS)}")
     return DISSIPATIONS[kind](magnitude, shape, periodic)

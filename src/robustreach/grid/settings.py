@@ -16,7 +16,7 @@ CompileFlag = Union[bool, Literal["auto", "fused"]]
 
 UPWIND_NAMES = ("first_order", "eno2", "eno3", "weno3", "weno5")
 INTEGRATOR_NAMES = ("tvd_rk1", "tvd_rk2", "tvd_rk3")
-DISSIPATION_NAMES = ("global", "local")
+DISSIPATION_NAMES = ("node", "local", "global")
 BOUNDARY_NAMES = ("linear", "constant")
 EDGE_NAMES = ("conservative", "extrapolate")
 FORMULATION_NAMES = ("tube", "vi")
@@ -53,7 +53,9 @@ class SolverSettings:
             (``preset("low", upwind="weno5")`` is WENO5 with RK1): a preset never overrides a choice.
         upwind: ``first_order | eno2 | eno3 | weno3 | weno5`` (unset: from ``accuracy``).
         integrator: ``tvd_rk1 | tvd_rk2 | tvd_rk3`` (unset: from ``accuracy``).
-        dissipation: ``global | local`` Lax-Friedrichs.
+        dissipation: Lax-Friedrichs coefficients (:mod:`robustreach.grid.dissipation`): ``node`` (the
+            default; per node, as hj_reachability), ``local`` (max over each axis' neighbours) or
+            ``global`` (max over the grid; the default before, the most dissipative).
         cfl: fraction of the stable time step.
         tolerance: convergence threshold on ``max |V_new - V_old| / dt`` (value units per second) when
             solving to convergence.
@@ -74,7 +76,7 @@ class SolverSettings:
     accuracy: Optional[Accuracy] = None
     upwind: Optional[Upwind] = None
     integrator: Optional[Integrator] = None
-    dissipation: Literal["global", "local"] = "global"
+    dissipation: Literal["node", "local", "global"] = "node"
     cfl: float = 0.8
     tolerance: float = 1e-3
     max_horizon: float = 100.0
