@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -66,6 +67,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--grid", type=int, default=201)
     parser.add_argument("--certify-samples", type=int, default=10_000, help="0 skips certification")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="ValueTrainingConfig overrides (JSON values), e.g. value_floor=0.3 batch_points=2048")
     parser.add_argument("--out", type=Path, default=Path("results/bench_neural"))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -87,19 +90,21 @@ def main() -> None:
     print(f"model {model_info}; grid {args.grid}^2 solve {grid_s:.1f} s, grid safe share {np.mean(ref.value > 0):.4f}")
 
     runs, value = [], None
-    print(f"{'steps':>6} {'train s':>8} {'wall s':>7} {'IoU':>7} {'false-safe':>10} {'recovered':>9}")
+    print(f"{'steps':>6} {'train s':>8} {'wall s':>7} {'CPU s':>7} {'IoU':>7} {'false-safe':>10} {'recovered':>9} {'load':>5}")
     for steps in sorted(args.steps):
-        config = ValueTrainingConfig(steps=steps, batch_points=args.batch_points,
-                                     validation_interval=min(args.validation_interval, steps), compile=args.compile)
-        start = time.perf_counter()
+        overrides = {k: json.loads(v) for k, v in (a.split("=", 1) for a in args.set)}
+        config = ValueTrainingConfig(**{"batch_points": args.batch_points, "compile": args.compile, **overrides,
+                                        "steps": steps, "validation_interval": min(args.validation_interval, steps)})
+        start, cpu = time.perf_counter(), time.process_time()
         value = fit_value(model, system, horizon, config, reference=ref,
                           trainer_kwargs={"default_root_dir": str(args.out / f"logs_{steps}")})
-        wall = time.perf_counter() - start
+        wall, cpu = time.perf_counter() - start, time.process_time() - cpu
         final = value.info["history"][-1]
-        runs.append({"steps": steps, "train_s": value.info["train_time_s"], "wall_s": wall,
+        runs.append({"steps": steps, "train_s": value.info["train_time_s"], "wall_s": wall, "cpu_s": cpu,
+                     "load_after": os.getloadavg()[0],
                      "history": value.info["history"], **{k: final[k] for k in ("iou", "false_safe", "recovered", "value_mse")}})
-        print(f"{steps:6d} {value.info['train_time_s']:8.1f} {wall:7.1f} {final['iou']:7.4f} "
-              f"{100 * final['false_safe']:9.2f}% {100 * final['recovered']:8.2f}%")
+        print(f"{steps:6d} {value.info['train_time_s']:8.1f} {wall:7.1f} {cpu:7.1f} {final['iou']:7.4f} "
+              f"{100 * final['false_safe']:9.2f}% {100 * final['recovered']:8.2f}% {os.getloadavg()[0]:5.1f}", flush=True)
     assert value is not None
     value.save(args.out / "value.ckpt")
     report = {"model": model_info, "grid": {"shape": args.grid, "solve_s": grid_s}, "runs": runs,

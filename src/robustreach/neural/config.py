@@ -19,6 +19,9 @@ class ValueTrainingConfig:
     Network: ``network`` is ``siren`` or ``mlp``; ``hidden`` the hidden widths; ``activation`` the MLP's
     (tanh / relu / softplus); ``first_omega`` / ``hidden_omega`` the SIREN frequencies; ``output_scale``
     the size of the learnt correction in ``V = l + (tau / T) * output_scale * NN``.
+    ``value_floor`` (``c > 0``; 0 = none): fit ``max(V, -c)``, the exact value of the floored failure
+    function ``max(l, -c)`` (same zero level set; flat where ``V < -c``, see ``networks.floored``);
+    ``pool_flat_keep``: with a floor, the share of pool states with ``l < -2c`` (where ``V = -c``) kept.
     Optimisation: ``steps`` iterations of ``batch_points`` collocation points, Adam at ``lr``, cosine decay
     to ``lr * lr_final_ratio`` over the last ``lr_decay_fraction`` of the steps, ``loss`` ``l1`` or ``l2``.
     Curriculum: the largest time-to-go sampled grows linearly from 0 to the horizon over the first
@@ -51,6 +54,8 @@ class ValueTrainingConfig:
     first_omega: float = 10.0
     hidden_omega: float = 30.0
     output_scale: float = 1.0
+    value_floor: float = 0.0
+    pool_flat_keep: float = 1.0
     steps: int = 3000
     batch_points: int = 4096
     lr: float = 1e-3
@@ -84,6 +89,8 @@ class ValueTrainingConfig:
             raise ValueError("residual_fraction and proposal_fraction must lie in [0, 1]")
         if self.loss not in ("l1", "l2"):
             raise ValueError(f"loss must be 'l1' or 'l2', got {self.loss!r}")
+        if self.value_floor < 0:
+            raise ValueError(f"value_floor must be >= 0 (0 = none), got {self.value_floor}")
         if self.steps < 1 or self.batch_points < 1:
             raise ValueError("steps and batch_points must be positive")
         if not 0.0 <= self.curriculum_fraction <= 1.0:

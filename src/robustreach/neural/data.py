@@ -63,7 +63,9 @@ class CollocationData(L.LightningDataModule):
             return
         rank = self.trainer.global_rank if self.trainer is not None else 0
         self.generator = torch.Generator().manual_seed(self.config.seed + 7919 * rank)
-        self.pool = PointPool(self.model, self.failure, self.config.pool_size, self.generator)
+        cfg = self.config
+        flat_below = -2.0 * cfg.value_floor if cfg.value_floor > 0 else None  # V = -c, grad V = 0 well below
+        self.pool = PointPool(self.model, self.failure, cfg.pool_size, self.generator, flat_below, cfg.pool_flat_keep)
         if self._pending is not None:
             self._restore(self._pending)
 

@@ -44,7 +44,8 @@ class ValueModule(L.LightningModule):
                  config: ValueTrainingConfig, reference: Any = None) -> None:
         super().__init__()
         self.config, self.model, self.failure, self.horizon = config, model, failure, float(horizon)
-        self.net = ValueNetwork(config.network_config(), model.domain, horizon, config.output_scale)
+        self.net = ValueNetwork(config.network_config(), model.domain, horizon, config.output_scale,
+                                config.value_floor or None)
         if config.bf16_hidden:
             self.net.layers.hidden_dtype = torch.bfloat16
         # Only the plain config goes into Lightning checkpoints; the model is rebuilt by the caller.
@@ -62,7 +63,8 @@ class ValueModule(L.LightningModule):
                 self._ref_l[name] = self.failure(torch.as_tensor(ref.points(), dtype=torch.float32)).detach().float()
 
     def configure_optimizers(self):
-        opt = torch.optim.Adam(self.net.parameters(), lr=self.config.lr)
+        # fused: one kernel for all parameters (the per-tensor loop was ~6% of a 2-D pendulum step)
+        opt = torch.optim.Adam(self.net.parameters(), lr=self.config.lr, fused=True)
         steps, frac, final = self.config.steps, self.config.lr_decay_fraction, self.config.lr_final_ratio
         start = steps * (1.0 - frac)
 

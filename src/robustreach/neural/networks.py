@@ -183,22 +183,43 @@ def build_layers(config: NetworkConfig, in_features: int) -> _Layers:
     return layers
 
 
+def floored(l: Tensor, grad_l: Tensor | None, floor: float | None) -> tuple[Tensor, Tensor | None]:
+    """``max(l, -floor)`` and its gradient (zero below the floor); unchanged if ``floor`` is None.
+
+    Why this is exact: the BRT value is a max-min over strategies of ``min_t l(x(t))``, and the
+    nondecreasing map ``max(., -c)`` commutes with every min and max in it, so the value of the floored
+    failure function is ``max(V, -c)``: the same sign everywhere, the same zero level set, but flat at
+    ``-c`` over the failure set's interior and deep inside the BRT, which the network then need not
+    learn (at 6-D that is 99.8% of the box).
+    """
+    if floor is None:
+        return l, grad_l
+    lf = torch.clamp(l, min=-floor)
+    return lf, None if grad_l is None else torch.where((l > -floor).unsqueeze(-1), grad_l, torch.zeros_like(grad_l))
+
+
 class ValueNetwork(nn.Module):
     """``V(x, tau) = l(x) + (tau / T) * scale * NN(x, tau)``: the boundary condition ``V(x, 0) = l(x)`` is exact.
 
     ``tau`` is time-to-go in ``[0, T]``. ``l(x)`` (and its gradient) are supplied by the caller, so the
     network does not need to know the failure function; :meth:`value` and :meth:`value_and_derivatives`
     take them as arguments. ``scale`` sets the size of the learnt correction (about the range of ``l``).
+    ``floor`` (``c > 0``, or None): the network represents ``max(V, -c)``, the value of the floored
+    failure function ``max(l, -c)`` (:func:`floored`), so ``l`` is floored on the way in.
     """
 
-    def __init__(self, config: NetworkConfig, domain: StateDomain, horizon: float, scale: float = 1.0) -> None:
+    def __init__(self, config: NetworkConfig, domain: StateDomain, horizon: float, scale: float = 1.0,
+                 floor: float | None = None) -> None:
         super().__init__()
         if horizon <= 0:
             raise ValueError(f"horizon must be positive, got {horizon}")
+        if floor is not None and not floor > 0:
+            raise ValueError(f"the value floor must be positive (or None), got {floor}")
         self.config = config
         self.domain = domain
         self.horizon = float(horizon)
         self.scale = float(scale)
+        self.floor = None if floor is None else float(floor)
         self.embed = InputEmbedding(domain, horizon)
         self.layers = build_layers(config, self.embed.out_features)
 
@@ -213,11 +234,13 @@ class ValueNetwork(nn.Module):
         yet), so clamping can only move the network closer to it, pointwise; training uses the raw form,
         whose residual term ``l - V`` already penalises ``V > l`` and keeps a gradient there.
         """
+        l = floored(l, None, self.floor)[0]
         v = l + (tau / self.horizon) * self.scale * self.correction(x, tau)
         return torch.minimum(v, l) if clamp else v
 
     def value_and_derivatives(self, x: Tensor, tau: Tensor, l: Tensor, grad_l: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``V``, ``grad_x V`` ``(B, n)`` and ``dV/dtau`` ``(B,)`` by forward tangents (differentiable in the weights)."""
+        l, grad_l = floored(l, grad_l, self.floor)
         h, dh = self.embed.forward_with_tangents(x, tau)
         nn_val, gh = self.layers.forward_with_input_gradient(h)
         dnn = torch.einsum("kbf,bf->kb", dh, gh)  # d NN / d (x, tau), (n + 1, B)

@@ -75,6 +75,7 @@ class NumpyValueNetwork:
         # in the torch order: per dim (sin, cos) if periodic, else one linear feature; time last.
         dom = net.domain
         self.n, self.horizon, self.scale = dom.dim, float(net.horizon), float(net.scale)
+        self.floor = net.floor
         cols: list[tuple[int, float, float, bool]] = []  # (input, slope, offset, wave)
         for i, (lo, hi, periodic) in enumerate(zip(dom.lo, dom.hi, dom.periodic)):
             width = float(hi) - float(lo)
@@ -110,6 +111,9 @@ class NumpyValueNetwork:
         """
         x = np.asarray(x, dtype=np.float64)
         tau = np.asarray(tau, dtype=np.float64)
+        if self.floor is not None:  # as networks.floored
+            grad_l = np.where((l > -self.floor)[:, None], grad_l, 0.0)
+            l = np.maximum(l, -self.floor)
         arg = np.concatenate((x, tau[:, None]), axis=1) @ self.embed_map
         arg += self.embed_offset
         h = np.where(self.wave, np.sin(arg), arg)

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from ..hamiltonian import hamiltonian_value
-from .networks import ValueNetwork
+from .networks import ValueNetwork, floored
 from .sampling import PointBatch
 
 
@@ -24,4 +24,5 @@ def hji_residual(net: ValueNetwork, batch: PointBatch, u_lo: Tensor, u_hi: Tenso
     v, grad_x, dv_dtau = net.value_and_derivatives(batch.x, batch.tau, batch.l, batch.grad_l)
     f = batch.fields
     H = hamiltonian_value(grad_x, f.f1, f.f2, f.D1, f.D2, u_lo, u_hi)
-    return torch.minimum(H - dv_dtau, batch.l - v), v
+    l = floored(batch.l, None, net.floor)[0]  # the VI of the failure function the network solves
+    return torch.minimum(H - dv_dtau, l - v), v

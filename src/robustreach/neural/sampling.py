@@ -92,11 +92,35 @@ class PointPool(PointSet):
     """Uniform states over the model's domain with their fields, drawn from the caller's generator
     (seeded per rank, so data-parallel processes hold different pools)."""
 
-    def __init__(self, model: UncertainModel, failure: Failure, size: int, generator: torch.Generator) -> None:
+    def __init__(self, model: UncertainModel, failure: Failure, size: int, generator: torch.Generator,
+                 flat_below: float | None = None, flat_keep: float = 1.0) -> None:
         if size < 1:
             raise ValueError(f"pool size must be positive, got {size}")
+        if not 0.0 < flat_keep <= 1.0:
+            raise ValueError(f"flat_keep must lie in (0, 1], got {flat_keep}")
         self.model, self.failure, self.generator, self.pool_size = model, failure, generator, int(size)
+        self.flat_below, self.flat_keep = flat_below, float(flat_keep)
         self.resample()
+
+    def _draw_states(self) -> Tensor:
+        """Uniform states; with ``flat_below``, those with ``l < flat_below`` kept at rate ``flat_keep``.
+
+        With a value floor ``c`` the value is exactly ``-c`` with zero gradient wherever ``l <= -c``, so
+        states deep in that region teach the network one constant; thinning them puts the pool where
+        the value has shape (the thinning uses only the failure function, never a solution).
+        """
+        dom = self.model.domain
+        if self.flat_below is None or self.flat_keep >= 1.0:
+            return dom.sample(self.pool_size, generator=self.generator)
+        parts, have = [], 0
+        while have < self.pool_size:
+            x = dom.sample(self.pool_size, generator=self.generator)
+            with torch.no_grad():
+                l = self.failure(x)
+            keep = (l >= self.flat_below) | (torch.rand(x.shape[0], generator=self.generator) < self.flat_keep)
+            parts.append(x[keep])
+            have += int(keep.sum())
+        return torch.cat(parts)[:self.pool_size]
 
     def resample(self) -> None:
         """Draw new pool states and evaluate the model fields and the failure function on them (once).
@@ -105,7 +129,7 @@ class PointPool(PointSet):
         VI transports values along trajectories into the failure set), and a pool restricted to
         ``{l > -0.05}`` left the network optimistic (4-D product: IoU 0.11 against 0.57 uniform, 400 steps).
         """
-        fresh = PointSet.evaluate(self.model, self.failure, self.model.domain.sample(self.pool_size, generator=self.generator))
+        fresh = PointSet.evaluate(self.model, self.failure, self._draw_states())
         self.x, self.l, self.grad_l, self.fields = fresh.x, fresh.l, fresh.grad_l, fresh.fields
 
     def random_indices(self, count: int) -> Tensor:

@@ -26,7 +26,7 @@ from ..files import torch_save
 from ..systems.base import ControlAffineSystem, ControlBox, StateDomain
 from ..uncertainty.model import ModelFields, UncertainModel
 from ..value import PointQuery, ValueFunction
-from .networks import NetworkConfig, ValueNetwork, failure_with_gradient
+from .networks import NetworkConfig, ValueNetwork, failure_with_gradient, floored
 from .numpy_forward import NumpyValueNetwork
 from .fields import FieldStore, fields_from_dict, tabulate_fields
 from .table import StateTable
@@ -237,6 +237,7 @@ class NeuralValue(ValueFunction):
         l, grad_l = failure_with_gradient(self.failure, xt)
         with torch.no_grad():
             v, g, _ = self.net.value_and_derivatives(xt, t, l, grad_l)
+            l, grad_l = floored(l, grad_l, self.net.floor)  # min(V, l) of the function the network holds
             clamped = v > l
             v, g = torch.where(clamped, l, v), torch.where(clamped[:, None], grad_l, g)
         return PointQuery(v.numpy().astype(np.float64), g.numpy().astype(np.float64), *self._fields_np(xs))
@@ -268,7 +269,7 @@ class NeuralValue(ValueFunction):
         return {
             "format": FORMAT,
             "network": {"config": self.net.config.to_dict(), "state_dict": self.net.state_dict(),
-                        "horizon": self.net.horizon, "scale": self.net.scale},
+                        "horizon": self.net.horizon, "scale": self.net.scale, "floor": self.net.floor},
             "system": self.system,
             "controls": {"lo": list(self.controls.lo), "hi": list(self.controls.hi)},
             "domain": {"lo": list(self.domain.lo), "hi": list(self.domain.hi),
@@ -302,7 +303,7 @@ class NeuralValue(ValueFunction):
         controls = ControlBox(tuple(d["controls"]["lo"]), tuple(d["controls"]["hi"]))
         netd = d["network"]
         cfg = NetworkConfig(**{**netd["config"], "hidden": tuple(netd["config"]["hidden"])})
-        net = ValueNetwork(cfg, domain, netd["horizon"], netd["scale"])
+        net = ValueNetwork(cfg, domain, netd["horizon"], netd["scale"], netd.get("floor"))
         net.load_state_dict(netd["state_dict"])
         if not math.isclose(float(d["horizon"]), net.horizon):
             raise ValueError("horizon disagrees with the network's")
