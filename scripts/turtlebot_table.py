@@ -23,9 +23,10 @@ def main(path: str) -> None:
     m = json.load(open(path))
     truth = m.get("versus_truth", {})
     cal = m.get("calibration") or {}
+    interior = m.get("versus_truth_interior", {})
     print("| set | share of the state domain | share of the arena | false safe vs truth | recovered of truth "
-          "| contained in truth |")
-    print("|---|---|---|---|---|---|")
+          "| contained in truth | false safe off the grid edges |")
+    print("|---|---|---|---|---|---|---|")
     for k, label in SETS.items():
         if k in m["coverage"]:
             t = truth.get(k, {})
@@ -33,7 +34,9 @@ def main(path: str) -> None:
             rec = f"{t['recovered']:.1%}" if t else "-"
             inside = ("yes" if t["contained"] else "no") if "contained" in t else "-"
             label = label.format(level=cal.get("level"))
-            print(f"| {label} | {m['coverage'][k]:.1%} | {m['coverage_of_arena'][k]:.1%} | {fs} | {rec} | {inside} |")
+            fs_in = f"{interior[k]['false_safe']:.2%}" if k in interior else "-"
+            print(f"| {label} | {m['coverage'][k]:.1%} | {m['coverage_of_arena'][k]:.1%} | {fs} | {rec} | {inside} "
+                  f"| {fs_in} |")
     print("\n| closed loop on the true vehicle (20 s) | starts | left the arena | exit rate |")
     print("|---|---|---|---|")
     for k, label in TESTS.items():
@@ -56,6 +59,8 @@ def main(path: str) -> None:
     n = m.get("neural", {})
     cert = n.get("certification") or {}
     print("\nneural vs grid:", json.dumps(m["neural_vs_grid"]))
+    if "neural_vs_grid_interior" in m:
+        print("neural vs grid off the grid edges:", json.dumps(m["neural_vs_grid_interior"]))
     print("certification:", json.dumps(cert))
     print("convergence (set change over the last 20% of the horizon):",
           {k: round(v["set_change"], 4) for k, v in m["convergence"].items()})

@@ -103,14 +103,18 @@ def test_coverage_record_matches_the_held_out_runs(study):
 def test_calibrated_set_and_closed_loop_are_recomputed_from_the_saved_values(study):
     cfg, out, metrics = study
     vehicle = cfg.system.build()
-    values = {k: load_value(out / f"{k}_grid.npz") for k in ("calibrated", "truth")}
-    nodes = Grid.from_domain(vehicle.domain, cfg.grid_shape).points()
-    on_nodes = values_on(values, nodes)
-    safe = on_nodes["calibrated"] > 0
-    assert metrics["coverage"]["calibrated"] == pytest.approx(float(safe.mean()))
-    expected = compare_sets(safe, on_nodes["truth"] > 0).to_dict()
-    for key in ("recovered", "false_safe", "contained", "safe_share"):
-        assert metrics["versus_truth"]["calibrated"][key] == pytest.approx(expected[key])
+    values = {k: load_value(out / f"{k.removesuffix('_grid')}_grid.npz") for k in ("calibrated", "truth", "ours_grid")}
+    grid = Grid.from_domain(vehicle.domain, cfg.grid_shape)
+    # Grid sets are their solver's node values (V > 0), on the same nodes as the truth's.
+    safe = {k: v.value_grid > 0 for k, v in values.items()}
+    for k in safe:
+        assert metrics["coverage"][k] == pytest.approx(float(safe[k].mean()))
+    interior = np.zeros(grid.shape, dtype=bool)
+    interior[1:-1, 1:-1, :, 1:-1] = True  # off the non-periodic edge planes (heading is periodic)
+    for name, mask in (("versus_truth", np.ones(grid.shape, dtype=bool)), ("versus_truth_interior", interior)):
+        expected = compare_sets(safe["calibrated"][mask], safe["truth"][mask]).to_dict()
+        for key in ("recovered", "false_safe", "contained", "safe_share"):
+            assert metrics[name]["calibrated"][key] == pytest.approx(expected[key])
     ev = cfg.evaluation
     cand = sample_arena_states(vehicle, ev.candidates, ev.start_omega, torch.Generator().manual_seed(ev.seed))
     inside = np.flatnonzero(values_on({"c": values["calibrated"]}, cand)["c"] > 0)[: ev.starts]

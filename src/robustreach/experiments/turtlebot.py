@@ -221,9 +221,17 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print, r
     else:
         values["ours"] = values["ours_grid"]
 
-    # Sets on the 4-D grid nodes: coverage and the neural-vs-grid agreement.
+    # Sets on the 4-D grid nodes: coverage and the neural-vs-grid agreement. Grid sets take their solver's
+    # node values: interpolating at a node can turn the exact 0 of a conservative edge into +1e-16.
     nodes = grid.points()
-    on_nodes = values_on(values, nodes)
+    exact = {id(s.value): s.nodes.reshape(-1).astype(np.float64) for k, s in solves.items() if k != "dubins"}
+    on_nodes = {k: exact[id(values[k])] - float(values[k].level) if id(values[k]) in exact else v
+                for k, v in values_on(values, nodes).items()}
+    # Off the grid's non-periodic edge planes: the arena walls (failure for every set) and |omega| = 1.2,
+    # where conservative edges make every grid set unsafe while the neural solver has no edge.
+    index = np.indices(grid.shape).reshape(len(grid.shape), -1)
+    interior = np.all([(index[d] > 0) & (index[d] < n - 1) for d, n in enumerate(grid.shape)
+                       if not grid.periodic[d]], axis=0)
     in_arena = (vehicle.failure(nodes) >= 0).numpy()
     metrics["coverage"] = {k: float((v > 0).mean()) for k, v in on_nodes.items()}
     metrics["coverage_of_arena"] = {k: float((v[in_arena] > 0).mean()) for k, v in on_nodes.items()}
@@ -232,10 +240,14 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print, r
     certified = "ours_uncertified" in on_nodes
     compared = {"uncertified": "ours_uncertified", "certified": "ours"} if certified else {"uncertified": "ours"}
     metrics["neural_vs_grid"] = {name: set_agreement(on_nodes[key] > 0, grid_safe) for name, key in compared.items()}
+    metrics["neural_vs_grid_interior"] = {name: set_agreement(on_nodes[key][interior] > 0, grid_safe[interior])
+                                          for name, key in compared.items()}
     if cfg.truth:
         truth_safe = on_nodes["truth"] > 0
         metrics["versus_truth"] = {k: compare_sets(v > 0, truth_safe).to_dict()
                                    for k, v in on_nodes.items() if k != "truth"}
+        metrics["versus_truth_interior"] = {k: compare_sets(v[interior] > 0, truth_safe[interior]).to_dict()
+                                            for k, v in on_nodes.items() if k != "truth"}
     log(f"coverage {json.dumps(metrics['coverage'])}; neural vs grid {json.dumps(metrics['neural_vs_grid'])}")
     t = lap("set_metrics_s", t)
 
