@@ -187,3 +187,85 @@ def test_calibration_record_round_trips_through_model_info_and_a_grid_checkpoint
     loaded = load_value(value.save(tmp_path / "v.npz"))
     assert CalibrationRecord.from_dict(loaded.config["model"]["info"]["calibration"]) == record
     np.testing.assert_allclose(loaded.fields_grid["D1"].reshape(-1, 2), fields.D1.numpy(), rtol=1e-6)
+
+
+def constant_error_data(ens, system, scale, count, gen):
+    """Samples whose error is ``scale z`` whatever the spread: the best bound is a constant box."""
+    x, u = system.domain.sample(count, gen), system.controls.sample(count, gen)
+    f1, f2 = ens.nominal(x)
+    z = -torch.log1p(-torch.rand(count, 2, generator=gen)) * torch.sign(torch.rand(count, 2, generator=gen) - 0.5)
+    return TransitionDataset(x.numpy(), u.numpy(), (f1 + torch.einsum("bnm,bm->bn", f2, u) + scale * z).numpy())
+
+
+def test_width_floor_follows_how_the_error_scales_with_the_spread():
+    from robustreach.uncertainty.calibrated import FLOOR_FRACTIONS, width_floor
+
+    from robustreach.uncertainty.bounds import conformal_quantile
+    from robustreach.uncertainty.calibrated import calibration_scores, spread_scale
+
+    s, ens = InvertedPendulum(), SpreadEnsemble()
+    gen = torch.Generator().manual_seed(9)
+    proportional = synthetic_data(ens, s, torch.zeros(2), 2000, gen)  # error = spread x z
+    floor, chosen_prop = width_floor(ens, s, proportional, 0.9)
+    # Recompute: the chosen floor is the candidate with the narrowest mean half-width on the rule's states.
+    g = torch.Generator().manual_seed(0)
+    x, u = s.domain.sample(4096, g), s.controls.sample(4096, g)
+    spread = spread_scale(ens, x, u)
+    med = spread.median(0).values
+    widths = torch.stack([conformal_quantile(calibration_scores(ens, proportional, f * med), 0.9) * (spread + f * med).mean(0)
+                          for f in FLOOR_FRACTIONS])
+    assert chosen_prop.tolist() == pytest.approx([FLOOR_FRACTIONS[i] for i in widths.argmin(0)])
+    torch.testing.assert_close(floor, torch.tensor([FLOOR_FRACTIONS[i] for i in widths.argmin(0)]) * med)
+    # An error that ignores the spread is best bounded by a (near-)constant box: a large floor;
+    # one that follows the spread takes a smaller floor (marginal coverage still favours some floor).
+    _, chosen_const = width_floor(ens, s, constant_error_data(ens, s, 0.3, 2000, gen), 0.9)
+    assert torch.all(chosen_const >= 3.0), chosen_const  # beyond 3 x the median spread the box is ~constant
+    assert torch.all(chosen_prop < chosen_const), (chosen_prop, chosen_const)
+
+
+def test_width_rule_takes_kappa_on_the_samples_it_did_not_tune_on():
+    from robustreach.uncertainty.bounds import conformal_quantile
+    from robustreach.uncertainty.calibrated import calibration_scores
+
+    s, ens = InvertedPendulum(), SpreadEnsemble()
+    cal = constant_error_data(ens, s, 0.3, 400, torch.Generator().manual_seed(10))
+    model = calibrated_bounds(ens, s, cal, 0.9, floor_rule="width", floor_seed=4)
+    rec = model.info["calibration"]
+    assert rec["floor_rule"] == "width" and rec["tune_samples"] == 200 and rec["samples"] == 200
+    assert "n = 200" in rec["guarantee"]
+    rest = cal.subset(torch.randperm(400, generator=torch.Generator().manual_seed(4)).numpy()[200:])
+    floor = torch.tensor(rec["floor"])
+    torch.testing.assert_close(torch.tensor(rec["kappa"]),
+                               conformal_quantile(calibration_scores(ens, rest, floor), 0.9), rtol=1e-6, atol=0)
+    fixed = calibrated_bounds(ens, s, cal, 0.9)
+    assert fixed.info["calibration"]["floor_rule"] == "fixed" and fixed.info["calibration"]["floor_fraction"] == [0.1, 0.1]
+    # The constant error makes the chosen floor large, and the bound narrower on average than the fixed 0.1.
+    x = s.domain.sample(2000, torch.Generator().manual_seed(11))
+    assert float(model.fields(x).D1.mean()) < float(fixed.fields(x).D1.mean())
+
+
+def test_width_rule_covers_at_the_finite_sample_rate_of_the_rest():
+    # 40 samples, 20 to tune and 20 for kappa: rank ceil(21 * 0.9) = 19, coverage 19/21 on fresh samples.
+    s, ens = InvertedPendulum(), SpreadEnsemble()
+    gen = torch.Generator().manual_seed(12)
+    covered = []
+    for i in range(300):
+        model = calibrated_bounds(ens, s, constant_error_data(ens, s, 0.3, 40, gen), 0.9, floor_rule="width", floor_seed=i)
+        covered.append(coverage_report(model, constant_error_data(ens, s, 0.3, 400, gen)).per_component)
+    c = torch.tensor(covered)
+    mean, se = c.mean(0), c.std(0) / math.sqrt(len(c))
+    assert torch.all((mean - 19 / 21).abs() <= 4 * se), (mean, se)
+
+
+def test_floor_rule_is_checked():
+    from robustreach.errors import ConfigError
+    from robustreach.uncertainty import BoundsConfig
+
+    s, ens = InvertedPendulum(), SpreadEnsemble()
+    cal = synthetic_data(ens, s, torch.tensor([0.02, 0.1]), 150, torch.Generator().manual_seed(13))
+    with pytest.raises(ValueError, match="in both the tuning part and the rest"):
+        calibrated_bounds(ens, s, cal, 0.99, floor_rule="width")  # 75 + 75 < 99 each
+    with pytest.raises(ValueError, match="floor rule"):
+        calibrated_bounds(ens, s, cal, 0.9, floor_rule="median")
+    with pytest.raises(ConfigError, match="floor_rule"):
+        BoundsConfig(kind="calibrated", floor_rule="median")

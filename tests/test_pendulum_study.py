@@ -62,3 +62,27 @@ def test_orderings_that_hold_by_construction(metrics):
     for row in [on_disk["methods"], *on_disk["ablation"]]:
         assert row["partial"]["recovered"] <= row["ours"]["recovered"] + 1e-12
         assert row["mean"]["recovered"] >= row["ours"]["recovered"] - 1e-12
+
+
+def test_ablation_rows_report_coverage_with_intervals_and_the_multipliers(metrics):
+    from robustreach.experiments.pendulum import COVERED
+    from robustreach.uncertainty.coverage import clopper_pearson
+
+    on_disk, _ = metrics
+    for row in on_disk["ablation"]:
+        for kind in COVERED:
+            cov = row[kind]["coverage"]
+            assert cov["samples"] == 5000
+            for c in [*cov["per_component"].values(), cov["joint"]]:
+                assert c["coverage"] == pytest.approx(c["covered"] / cov["samples"])
+                assert c["interval"] == pytest.approx(list(clopper_pearson(c["covered"], cov["samples"])))
+                assert c["interval"][0] <= c["coverage"] <= c["interval"][1]
+            joint = cov["joint"]["covered"]
+            assert joint <= min(c["covered"] for c in cov["per_component"].values())
+        record = row["calibrated"]["calibration"]
+        assert record["samples"] == 500 and all(k > 0 for k in record["kappa"]) and all(f > 0 for f in record["floor"])
+    # The reused main-run row (M = 200, seed 0) carries the main run's calibration and coverage.
+    main = on_disk["ablation"][1]
+    assert main["calibrated"]["calibration"]["kappa"] == on_disk["methods"]["calibrated"]["calibration"]["kappa"]
+    assert main["ours"]["coverage"]["per_component"] == \
+        next(iter(on_disk["coverage"].values()))["models"]["ours"]["per_component"]

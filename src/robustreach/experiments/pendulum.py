@@ -30,6 +30,8 @@ LABELS = {"truth": "ground truth", "ours": "ours", "mean": "B1 mean dynamics", "
           "partial": "B3 partial game", "calibrated": "calibrated (split conformal on the spread)",
           "ours_neural": "ours (neural)"}
 CLOSED_LOOP = ("ours", "mean", "calibrated")  # the ablation's closed-loop rows
+COVERED = ("ours", "calibrated", "conformal")  # the ablation's rows with held-out coverage
+IN_DISTRIBUTION = "rollouts like training (in distribution)"
 
 
 @dataclass
@@ -140,6 +142,32 @@ def set_metrics(value: np.ndarray, truth_safe: np.ndarray) -> dict:
     return compare_sets(value > 0, truth_safe).to_dict()
 
 
+def heldout_rollouts(system: ControlAffineSystem, cfg: PendulumStudyConfig, seed: int):
+    """5,000 held-out transitions drawn like the training data (seed ``seed + 10_000``)."""
+    return collect_rollouts(system, replace(cfg.collection, num_samples=5000, seed=seed + 10_000))
+
+
+def ablation_row(system: ControlAffineSystem, grid: Grid, truth_safe: np.ndarray, cfg: PendulumStudyConfig,
+                 samples: int, seed: int, trained=None) -> dict:
+    """One (M, seed) row of the ablation: every method's set against the ground truth, held-out coverage
+    (with Clopper-Pearson intervals) of the bounds in ``COVERED``, the calibration record's multipliers and
+    closed-loop failures from 500 starts for ``CLOSED_LOOP``. ``trained``: ``(ensemble, data)`` to reuse."""
+    ens, data = trained if trained is not None else train_ensemble(system, cfg, samples, seed)
+    heldout = heldout_rollouts(system, cfg, seed)
+    row: dict = {"M": samples, "seed": seed}
+    for kind in METHODS:
+        model = method_model(system, kind, ens, cfg, seed, training=data)
+        solved = grid_value(model, system, grid, cfg)
+        row[kind] = set_metrics(solved.value_grid, truth_safe)
+        if kind in COVERED:
+            row[kind]["coverage"] = coverage_report(model, heldout).to_dict()
+        if "calibration" in model.info:
+            row[kind]["calibration"] = {k: model.info["calibration"][k] for k in ("kappa", "floor", "samples")}
+        if kind in CLOSED_LOOP:
+            row[kind]["closed_loop"] = closed_loop_failures(solved, system, cfg, starts=500, seed=seed)
+    return row
+
+
 def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> dict:
     """Run the study; write ``metrics.json``, ``safe_sets.png``, ``ablation.png``, the main run's grid
     values (``truth_grid.npz``, ``<method>_grid.npz``) and ``robust_neural.ckpt`` into ``out``."""
@@ -161,7 +189,7 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
     ensemble, data = train_ensemble(system, cfg, cfg.train_samples, cfg.seed)
     metrics: dict = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "methods": {}}
     solved_values: dict[str, GridValue] = {}
-    heldout = collect_rollouts(system, replace(cfg.collection, num_samples=5000, seed=cfg.seed + 10_000))
+    heldout = heldout_rollouts(system, cfg, cfg.seed)
     # Off the training distribution: long rollouts from near upright (coverage is promised only on the
     # calibration distribution; this shows what happens off it).
     off = collect_rollouts(system, replace(cfg.collection, num_samples=5000, seed=cfg.seed + 30_000, max_steps=300,
@@ -179,7 +207,7 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
             metrics["methods"][kind]["calibration"] = model.info["calibration"]
         metrics["methods"][kind]["closed_loop"] = closed_loop_failures(solved, system, cfg, seed=cfg.seed)
         log(f"{LABELS[kind]:>20}: {json.dumps(metrics['methods'][kind])}")
-    metrics["coverage"] = coverage_table(models, {"rollouts like training (in distribution)": heldout,
+    metrics["coverage"] = coverage_table(models, {IN_DISTRIBUTION: heldout,
                                                   "long rollouts from near upright (off distribution)": off})
     if cfg.neural:
         from ..neural.fit import fit_value
@@ -202,24 +230,18 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
     rows = []
     for samples in cfg.ablation_sizes:
         for seed in range(cfg.ablation_seeds):
-            ens, data_m = (ensemble, data) if (samples == cfg.train_samples and seed == cfg.seed) else \
-                train_ensemble(system, cfg, samples, seed)
-            heldout_m = collect_rollouts(system, replace(cfg.collection, num_samples=5000, seed=seed + 10_000))
-            row = {"M": samples, "seed": seed}
-            for kind in METHODS:
-                if ens is ensemble:
+            if samples == cfg.train_samples and seed == cfg.seed:
+                row = {"M": samples, "seed": seed}
+                for kind in METHODS:  # the main run is this row: reuse it
                     row[kind] = {k: metrics["methods"][kind][k] for k in ("recovered", "false_safe", "contained",
                                                                            "safe_share", "closed_loop")}
-                    if kind == "calibrated":
-                        row[kind]["coverage"] = metrics["methods"][kind]["bounds_coverage"]
-                    continue
-                model = method_model(system, kind, ens, cfg, seed, training=data_m)
-                solved = grid_value(model, system, grid, cfg)
-                row[kind] = set_metrics(solved.value_grid, truth_safe)
-                if kind == "calibrated":
-                    row[kind]["coverage"] = coverage_report(model, heldout_m).per_component
-                if kind in CLOSED_LOOP:
-                    row[kind]["closed_loop"] = closed_loop_failures(solved, system, cfg, starts=500, seed=seed)
+                    if kind in COVERED:
+                        row[kind]["coverage"] = metrics["coverage"][IN_DISTRIBUTION]["models"][kind]
+                    if "calibration" in metrics["methods"][kind]:
+                        row[kind]["calibration"] = {k: metrics["methods"][kind]["calibration"][k]
+                                                    for k in ("kappa", "floor", "samples")}
+            else:
+                row = ablation_row(system, grid, truth_safe, cfg, samples, seed)
             rows.append(row)
             log(f"ablation M={samples} seed={seed}: " + ", ".join(
                 f"{k} {row[k]['recovered']:.3f}/{row[k]['false_safe']:.3f}" for k in METHODS))

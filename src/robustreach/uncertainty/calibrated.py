@@ -18,6 +18,15 @@ are exchangeable and the guarantee is exact: ``floor_j = floor_fraction x`` the 
 uniform states and controls of the domain, of ``sigma1_j + sum_k sigma2_jk |u_k|``; a row whose
 members agree exactly everywhere gets ``1e-6 (1 + median |f1bar_j|)`` instead of 0.
 
+Floor chosen from data (``floor_rule="width"``). The calibration set is split at random (seeded) into
+a tuning part (``tune_share``) and the rest. On the tuning part, for each component and each fraction
+``f`` of ``FLOOR_FRACTIONS``, ``kappa_j(f)`` is computed as above and the fraction with the narrowest mean
+half-width ``kappa_j(f) (spread_j + f median spread_j)`` over the floor rule's uniform domain states and
+controls is kept; ``kappa`` is then taken on the rest alone. The floor is a function of the tuning part
+only, so the rest's scores stay exchangeable with a test sample's and the guarantee is exact with
+``n`` = the rest's size. A larger floor makes the bound less state-dependent (the limit is a constant
+box on the realised error); the rule lets the data say how far the error follows the spread.
+
 Joint coverage. Per component the level is ``1 - eps``. With ``joint=True`` every learned component is
 calibrated at ``1 - eps / k`` (``k`` learned rows) and the union bound gives all of them at once with
 probability ``>= 1 - eps``. A union bound rather than one max-score multiplier: the components'
@@ -60,6 +69,9 @@ class CalibrationRecord:
     description: str
     overlap_check: str
     guarantee: str
+    floor_rule: str = "fixed"
+    floor_fraction: list[float | None] | None = None
+    tune_samples: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -119,6 +131,36 @@ def calibration_scores(ensemble: EnsembleLike, data: TransitionDataset, floor: T
     return err.abs() / (s1 + torch.einsum("bnm,bm->bn", s2, u.abs().to(s2)) + floor.to(s1))
 
 
+FLOOR_FRACTIONS = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
+FLOOR_RULES = ("fixed", "width")
+
+
+@torch.no_grad()
+def width_floor(ensemble: EnsembleLike, system: ControlAffineSystem, tune: TransitionDataset, level: float,
+                fractions: tuple[float, ...] = FLOOR_FRACTIONS, samples: int = 4096,
+                seed: int = 0) -> tuple[Tensor, Tensor]:
+    """``floor_j`` from ``tune`` samples: of ``f x`` the median spread (``f`` in ``fractions``), the one whose
+    calibrated half-width ``kappa_j(f) (spread_j + floor_j)`` is narrowest on average over seeded uniform
+    domain states and controls. Returns ``(floor, chosen f)``, one entry a component."""
+    if not fractions or min(fractions) <= 0:
+        raise ValueError(f"floor fractions must be positive, got {fractions}")
+    gen = torch.Generator().manual_seed(seed)
+    x = system.domain.sample(samples, gen)
+    u = system.controls.sample(samples, gen)
+    spread = spread_scale(ensemble, x, u)
+    base, tiny = (spread_floor(ensemble, system, f, samples, seed) for f in (1.0, 0.0))
+    best = torch.full((system.state_dim,), math.inf, dtype=spread.dtype)
+    floor, chosen = base.clone(), torch.zeros_like(base)
+    for f in fractions:
+        candidate = torch.maximum(f * base, tiny)
+        kappa = conformal_quantile(calibration_scores(ensemble, tune, candidate), level)
+        width = kappa * (spread + candidate.to(spread)).mean(0)
+        better = width < best
+        best, floor, chosen = (torch.where(better, width, best), torch.where(better, candidate, floor),
+                               torch.where(better, torch.full_like(chosen, f), chosen))
+    return floor, chosen
+
+
 def min_calibration_samples(level: float) -> int:
     """The fewest samples for which the conformal rank ``ceil((n + 1) level)`` is at most ``n``.
 
@@ -133,7 +175,8 @@ def min_calibration_samples(level: float) -> int:
 def calibrated_bounds(ensemble: EnsembleLike, system: ControlAffineSystem, calibration: TransitionDataset,
                       level: float = 0.99, *, joint: bool = False, floor: Tensor | None = None,
                       floor_fraction: float = 0.1, floor_seed: int = 0, training: TransitionDataset | None = None,
-                      description: str | None = None, training_description: str | None = None) -> UncertainModel:
+                      description: str | None = None, training_description: str | None = None,
+                      floor_rule: str = "fixed", tune_share: float = 0.5) -> UncertainModel:
     """Calibrated bounds of ``ensemble`` for ``system`` from held-out ``calibration`` samples.
 
     Args:
@@ -143,6 +186,8 @@ def calibrated_bounds(ensemble: EnsembleLike, system: ControlAffineSystem, calib
         level: ``1 - eps``, per component (or jointly with ``joint``).
         joint: calibrate each learned component at ``1 - eps / k`` so all hold at once at ``level``.
         floor: ``floor_j`` per component (default: :func:`spread_floor` with ``floor_fraction``, ``floor_seed``).
+        floor_rule: ``fixed`` (``floor_fraction`` x the median spread) or ``width`` (chosen by
+            :func:`width_floor` on a ``tune_share`` of ``calibration``; ``kappa`` from the rest).
         training: the ensemble's training data, if known: an overlap is refused.
         description: how the calibration set is described in the record (default: its source).
         training_description: what ``training`` is (or, without it, why the overlap was not checked).
@@ -163,12 +208,28 @@ def calibrated_bounds(ensemble: EnsembleLike, system: ControlAffineSystem, calib
     if not rows:
         raise ValueError(f"system {system.name}: every row is kinematic, nothing to calibrate")
     component_level = 1 - (1 - level) / len(rows) if joint else level
+    if floor_rule not in FLOOR_RULES:
+        raise ValueError(f"floor rule must be one of {FLOOR_RULES}, got {floor_rule!r}")
+    if floor_rule == "width" and floor is not None:
+        raise ValueError("floor_rule 'width' chooses the floor: do not pass one")
+    if not 0 < tune_share < 1:
+        raise ValueError(f"tune_share must lie in (0, 1), got {tune_share}")
+    tune_count = int(round(tune_share * len(calibration))) if floor_rule == "width" else 0
     need = min_calibration_samples(component_level)
-    if len(calibration) < need:
+    if len(calibration) - tune_count < need or (floor_rule == "width" and tune_count < need):
         raise ValueError(f"{len(calibration)} calibration samples are too few for level {component_level:g} "
-                         f"(the conformal rank ceil((n+1) level) must be <= n: at least {need} samples)")
-    floor = spread_floor(ensemble, system, floor_fraction, seed=floor_seed) if floor is None else \
-        torch.as_tensor(floor, dtype=torch.float32).reshape(system.state_dim)
+                         f"(the conformal rank ceil((n+1) level) must be <= n: at least {need} samples"
+                         + (", in both the tuning part and the rest" if tune_count else "") + ")")
+    fractions = None
+    if floor_rule == "width":
+        order = torch.randperm(len(calibration), generator=torch.Generator().manual_seed(floor_seed)).numpy()
+        tune, calibration = calibration.subset(order[:tune_count]), calibration.subset(order[tune_count:])
+        floor, chosen = width_floor(ensemble, system, tune, component_level, seed=floor_seed)
+        fractions = [float(chosen[j]) if j in rows else None for j in range(system.state_dim)]
+    elif floor is None:
+        floor = spread_floor(ensemble, system, floor_fraction, seed=floor_seed)
+        fractions = [float(floor_fraction) if j in rows else None for j in range(system.state_dim)]
+    floor = torch.as_tensor(floor, dtype=torch.float32).reshape(system.state_dim)
     if not torch.all(floor > 0):
         raise ValueError(f"floor must be positive in every component, got {floor.tolist()}")
     scores = calibration_scores(ensemble, calibration, floor)[:, rows]
@@ -188,7 +249,8 @@ def calibrated_bounds(ensemble: EnsembleLike, system: ControlAffineSystem, calib
         floor=[float(floor[j]) if j in rows else None for j in range(system.state_dim)],
         samples=len(calibration), rows=rows, names=names,
         description=description or f"{calibration.meta.get('source', '<memory>')} ({len(calibration)} samples)",
-        overlap_check=overlap, guarantee=guarantee_text(level, joint, len(rows), len(calibration)))
+        overlap_check=overlap, guarantee=guarantee_text(level, joint, len(rows), len(calibration)),
+        floor_rule=floor_rule, floor_fraction=fractions, tune_samples=tune_count)
     model = UncertainModel(fields, system.controls, system.domain, "calibrated",
                            {"calibration": record.to_dict()}, _input_dims(ensemble))
     return with_kinematic_rows(model, system)
@@ -203,4 +265,5 @@ def build_calibrated(system: ControlAffineSystem, cfg, ensemble) -> UncertainMod
     held = held_out_data(cfg.calibration_data, cfg.ensemble, cfg.training_data)
     return calibrated_bounds(ensemble, system, held.calibration, cfg.level, joint=cfg.joint,
                              floor_fraction=cfg.floor_fraction, floor_seed=cfg.seed, training=held.training,
+                             floor_rule=cfg.floor_rule,
                              description=held.description, training_description=held.training_description)

@@ -32,6 +32,8 @@ class BoundsConfig:
         joint: calibrated: cover all learned components at once at ``level`` (union bound) instead of
             each at ``level``.
         floor_fraction: calibrated: ``floor_j`` as a share of the median ensemble spread.
+        floor_rule: calibrated: ``fixed`` (``floor_fraction``) or ``width`` (the share chosen on half of
+            the calibration samples for the narrowest mean bound; ``kappa`` from the other half).
     """
 
     kind: str = "ours"
@@ -46,6 +48,7 @@ class BoundsConfig:
     training_data: str | None = None
     joint: bool = False
     floor_fraction: float = 0.1
+    floor_rule: str = "fixed"
 
     def __post_init__(self) -> None:
         check_kind_name(self.kind)  # by name only: the kinds' modules import torch, and --help builds this
@@ -54,6 +57,8 @@ class BoundsConfig:
                 raise ConfigError(f"model.{key} must lie strictly between 0 and 1, got {getattr(self, key)}")
         if self.floor_fraction < 0:
             raise ConfigError(f"model.floor_fraction must be >= 0, got {self.floor_fraction}")
+        if self.floor_rule not in ("fixed", "width"):  # calibrated.FLOOR_RULES (that module imports torch)
+            raise ConfigError(f"model.floor_rule must be 'fixed' or 'width', got {self.floor_rule!r}")
 
 
 __all__ = ["BoundsConfig"]
