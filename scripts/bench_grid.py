@@ -16,8 +16,9 @@ Both solve the same problem: truth dynamics, WENO5 + TVD-RK3, CFL 0.8, the tube 
 function with our conservative edge margin folded in (computed here and handed to hj as its target).
 Dissipation: ours is ``solve-grid``'s default (per-node Lax-Friedrichs, ``--dissipation`` picks another);
 hj's ``global_lax_friedrichs`` is per node too for affine dynamics (global over the gradient box only).
-The safe sets are compared with ours on a finer grid (per-node LF), interpolated onto the coarse nodes:
-the share of nodes whose sign differs. Peak memory is each process's maximum resident set (``wait4``).
+The safe sets are compared with ours on a finer grid (per-node LF), interpolated onto the coarse nodes
+(multilinear; a node both grids share takes the reference's own value, so ``V = 0`` on a conservative
+edge stays unsafe): the share of nodes whose sign differs. Peak memory is each process's maximum resident set (``wait4``).
 
 ``--reference-dir`` keeps the reference solves between runs; with ``--keep-hj`` it keeps hj's values,
 whole-process time and peak memory too (``<problem>_hj_<shape>.npz``, keyed by the problem, the target,
@@ -43,6 +44,8 @@ import time
 from pathlib import Path
 
 import numpy as np  # the hj worker runs without torch or robustreach: keep module imports light
+
+from grid_compare import disagreement
 
 CFL = 0.8
 # name -> (system, grid shape, horizon, finer reference shape)
@@ -143,17 +146,6 @@ def edge_target(system: str, shape: list[int]) -> tuple[np.ndarray, dict]:
             "hi": list(grid.hi), "periodic": list(grid.periodic), "u_lo": list(plant.controls.lo),
             "u_hi": list(plant.controls.hi)}
     return l, info
-
-
-def disagreement(values: np.ndarray, reference, shape: list[int]) -> float:
-    """Share of the coarse nodes where ``values`` and the finer ``reference`` (a GridValue) differ in sign."""
-    import torch
-
-    from robustreach.grid import Grid
-
-    grid = Grid.from_domain(reference.domain, shape)
-    ref = reference.value_np(grid.points(dtype=torch.float64).numpy()).reshape(grid.shape) > 0
-    return float(((values > 0) != ref).mean())
 
 
 def hj_cache_key(info: dict, horizon: float, target: np.ndarray, version: str) -> str:
