@@ -8,9 +8,10 @@ Reads the ensembles `pendulum_ablation.py --keep` saved. Draws, per seed, the st
     quintile: constant if the error is proportional to the spread), and with |u|;
   - a sweep of the floor fraction: kappa, held-out coverage and the mean half-width over uniform domain
     states at the largest |u| (the bound a solver sees); the ``width`` floor rule's choice and coverage;
-``--stage sets`` (grid solves, heavy): recovery against the ground truth of
-  - ours with alpha = gamma = 3 (reference), and ours with per-component multipliers chosen so that it
-    covers 1 - eps (the calibrated multipliers with no floor);
+  - the score with and without its ``sigma2 |u|`` term (coverage at large |u| too);
+``--stage sets`` (grid solves, heavy): recovery against the ground truth of (ours and calibrated at
+0.99 with the 0.1 floor are the ablation's rows, pendulum_ablation.py, and are not solved again)
+  - ours with per-component multipliers chosen so that it covers 1 - eps (calibrated with no floor);
   - calibrated at levels 1 - eps in --levels (both components), and at ours' own coverage (each
     component at the held-out coverage ours reaches): recovery as a function of coverage;
   - calibrated at 1 - eps with the floor chosen from data (``floor_rule="width"``).
@@ -95,6 +96,34 @@ def kappa_for(ensemble, data, floor: torch.Tensor, levels: torch.Tensor) -> torc
     return torch.stack([conformal_quantile(scores[:, j:j + 1], float(levels[j]))[0] for j in range(len(levels))])
 
 
+@torch.no_grad()
+def control_term(ensemble, system, cal, held, level: float) -> dict:
+    """Does the ``sigma2 |u|`` term of the score follow the error? Calibrated with and without it (floor
+    0.1): mean half-width at the largest |u|, held-out coverage overall and on samples with |u| in the
+    top fifth of its range (where a missing control term would show)."""
+    floor = spread_floor(ensemble, system, 0.1)
+    lo, hi = system.controls.tensors()
+    big = torch.as_tensor(held.controls).abs().sum(1) >= 0.8 * float(torch.maximum(lo.abs(), hi.abs()).sum())
+    out = {}
+    for name, use in (("with sigma2 |u|", True), ("without", False)):
+        def model_for(kappa, use=use):
+            def fields(x):
+                f1, f2, s1, s2 = _moments(ensemble, x)
+                k = kappa.to(s1)
+                return ModelFields(f1, f2, k * (s1 + floor.to(s1)), k[:, None] * s2 * float(use))
+            return UncertainModel(fields, system.controls, system.domain, name, {})
+        x, u = torch.as_tensor(cal.states), torch.as_tensor(cal.controls)
+        f1, f2, s1, s2 = _moments(ensemble, x)
+        err = (torch.as_tensor(cal.derivatives) - f1 - torch.einsum("bnm,bm->bn", f2, u)).abs()
+        denom = s1 + floor + (torch.einsum("bnm,bm->bn", s2, u.abs()) if use else 0)
+        model = model_for(conformal_quantile(err / denom, level))
+        out[name] = {"mean_width": mean_width(model, system),
+                     "heldout_coverage": coverage_report(model, held).per_component,
+                     "heldout_coverage_large_u": coverage_report(model, held.subset(big.nonzero()[:, 0].numpy())).per_component,
+                     "large_u_samples": int(big.sum())}
+    return out
+
+
 def stage_scores(ensemble, system, cfg, seed: int) -> dict:
     cal, held = draws(system, cfg, seed)
     level = torch.full((system.state_dim,), cfg.calibration_level)
@@ -109,7 +138,8 @@ def stage_scores(ensemble, system, cfg, seed: int) -> dict:
     ours = ensemble_bounds(ensemble, system.controls, system.domain, cfg.alpha, cfg.gamma)
     width = calibrated_bounds(ensemble, system, cal, cfg.calibration_level, floor_rule="width", floor_seed=seed)
     rec = width.info["calibration"]
-    return {"width_rule": {k: rec[k] for k in ("floor_fraction", "floor", "kappa", "samples", "tune_samples")} | {
+    return {"control_term": control_term(ensemble, system, cal, held, cfg.calibration_level),
+            "width_rule": {k: rec[k] for k in ("floor_fraction", "floor", "kappa", "samples", "tune_samples")} | {
                 "heldout_coverage": coverage_report(width, held).per_component, "mean_width": mean_width(width, system)},
             "structure_calibration": structure(ensemble, system, cal), "floor_sweep": sweep,
             "ours": {"heldout_coverage": coverage_report(ours, held).per_component,
@@ -123,7 +153,7 @@ def stage_sets(ensemble, system, cfg, seed: int, grid, truth_safe, levels: list[
     floor = spread_floor(ensemble, system, 0.1)
     tiny = spread_floor(ensemble, system, 0.0)
     n = system.state_dim
-    variants = {"ours (alpha = gamma = 3)": ours}
+    variants = {}  # ours and calibrated at 0.99 (floor 0.1) are the ablation's own rows: not solved again
     variants[f"ours x per-component kappa at {cfg.calibration_level:g} (no floor)"] = scaled_spread(
         ensemble, system, kappa_for(ensemble, cal, tiny, torch.full((n,), cfg.calibration_level)), tiny, "no floor")
     for lv in levels:
@@ -151,7 +181,7 @@ def main() -> None:
     ap.add_argument("--stage", choices=["scores", "sets"], required=True)
     ap.add_argument("--sizes", type=int, nargs="+", default=[300])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--levels", type=float, nargs="+", default=[0.8, 0.9, 0.95, 0.99])
+    ap.add_argument("--levels", type=float, nargs="+", default=[0.8, 0.9, 0.95])
     ap.add_argument("--grid", type=int, default=201)
     ap.add_argument("--ensembles", default="results/pendulum_ablation/ensembles")
     ap.add_argument("--out", default=None)
