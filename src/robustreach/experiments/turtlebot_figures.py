@@ -1,6 +1,7 @@
 """The TurtleBot study's three figures: which starts to show, their closed loops, and the drawing."""
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -51,8 +52,11 @@ def make_figures(values: dict[str, ValueFunction], vehicle: ControlAffineSystem,
     mesh = slice_states(xs, ys, cfg.slice_theta, cfg.slice_omega)
     planes = {k: v.reshape(len(xs), len(ys)) for k, v in values_on(values, mesh).items()}
     where = f"theta = {cfg.slice_theta}, omega = {cfg.slice_omega}"
+    # A set with no state on the slice draws no boundary: say so in its legend entry.
+    style = replace(STYLE, labels={**STYLE.labels, **{k: f"{STYLE.labels.get(k, k)}: empty on this slice"
+                                                     for k, p in planes.items() if k != "truth" and not (p > 0).any()}})
     fig = Figure(figsize=(8.5, 5.5), layout="constrained")
-    sets_panel(fig.add_subplot(), xs, ys, planes, vehicle, f"Safe sets projected at {where}")
+    sets_panel(fig.add_subplot(), xs, ys, planes, vehicle, f"Safe sets projected at {where}", style)
     save_figure(fig, out / "safe_sets.png", dpi=150, bbox_inches="tight")
 
     pts = mesh.numpy()
@@ -63,7 +67,7 @@ def make_figures(values: dict[str, ValueFunction], vehicle: ControlAffineSystem,
     fig = Figure(figsize=(8.5, 5.5), layout="constrained")
     ax = fig.add_subplot()
     sets_panel(ax, xs, ys, {k: planes[k] for k in ("ours", "mean") if k in planes}, vehicle,
-                f"True vehicle under the safety controllers ({where} at the start)")
+                f"True vehicle under the safety controllers ({where} at the start)", style)
     figure_runs: dict = {"mean_controller": [], "ours_controller": []}
     if mean_not_ours.size and ours_pts.size:
         # The states the mean-dynamics set barely admits (smallest positive mean value, i.e. nearest its
@@ -87,7 +91,7 @@ def make_figures(values: dict[str, ValueFunction], vehicle: ControlAffineSystem,
     fig = Figure(figsize=(8.5, 5.5), layout="constrained")
     ax = fig.add_subplot()
     sets_panel(ax, xs, ys, {k: planes[k] for k in ("ours", "dubins")}, vehicle,
-                "Nominal u = 0 filtered by the Dubins3D value and by ours")
+                "Nominal u = 0 filtered by the Dubins3D value and by ours", style)
     both = np.flatnonzero((flat["ours"] > ev.filter_threshold) & (flat["dubins"] > ev.filter_threshold) & arena_pts)
     filter_runs = {}
     if both.size:
