@@ -229,6 +229,9 @@ def test_a_state_that_leaves_through_an_artificial_edge_is_unsafe():
     inner = slice(1, -1)  # nodes on an edge are the one layer the conservative edge costs, even where flow enters
     assert safe[(x1 > 0) & (x1 < 1.75 - 0.06), inner].all() and not safe[x1 > 1.75 + 0.06].any()
     assert not safe[:, 0].any() and not safe[:, -1].any() and not safe[0].any() and sol.edges == "conservative"
+    # hj_reachability's ghosts (away from zero) are flat where V = 0 on the edge: the exit does not propagate.
+    away = solve_brt(model, never_fails, grid, SolverSettings(boundary="away"), 0.5, **QUIET).value.numpy() > 0
+    assert away[x1 > 1.75 + 0.06, inner].sum() > 10
     # Extrapolated edges never see the exit: every node stays "safe", and the solution says so.
     loose = solve_brt(model, never_fails, grid, SolverSettings(edges="extrapolate"), 0.5, **QUIET)
     assert (loose.value.numpy() > 0).all() and loose.edges == "extrapolate" and "edges" in loose.caveats[0]

@@ -47,7 +47,7 @@ def test_fused_step_matches_the_torch_step(upwind):
         return
     cases = [dict(), dict(dissipation="local", boundary="constant", integrator="tvd_rk2"),
              dict(dissipation="global", formulation="vi", edges="extrapolate", integrator="tvd_rk1"),
-             dict(dtype="float64")]
+             dict(dtype="float64", boundary="linear")]
     for extra in cases:
         base = SolverSettings(upwind=upwind, **extra)
         ref = solve_brt(model, failure_3d, grid, base.replace(compile=False), 0.3, **QUIET)

@@ -6,12 +6,22 @@ mirror symmetry the right (forward) derivative is the same function of the diffe
 ``i - offset_k - 1``. So one formula serves both sides and all axes at once: the solver stacks the
 stencils of every axis and side and evaluates the scheme a single time (few large ops in eager mode).
 
-Boundaries: periodic axes wrap. Other axes extend the grid with ghost nodes on the line through the
-two edge nodes (linear extrapolation); in difference form this repeats the edge difference. Linear
-extrapolation keeps the edge slope instead of forcing it to zero (constant extrapolation), which would
-invent a flat value beyond the domain and a spurious maximum or minimum at the edge; with
-Lax-Friedrichs dissipation it is stable (see tests). Extrapolation alone does not make leaving the grid
-unsafe: the solver folds the distance to the edges into ``l`` for that (:mod:`.edges`).
+Boundaries: periodic axes wrap. Other axes extend the grid with ghost nodes (``SolverSettings.boundary``):
+
+- ``linear`` (the default): the line through the two edge nodes (the edge difference repeated). It keeps
+  the edge slope instead of inventing a flat value beyond the domain; with the conservative edges of
+  :mod:`.edges` it continues the folded margin's drop past the edge, so failure at an outflow edge
+  propagates inward (tests: a state that must leave the grid is unsafe).
+- ``away``: hj_reachability's default ``extrapolate_away_from_zero``, ``ghost_m = V_edge + sign(V_edge)
+  |V_edge - V_next| m``: the extrapolation never changes the sign of V. Where ``V_edge = 0`` exactly (the
+  folded margin) its ghosts are flat. On an inflow edge that helps (no steep artificial gradient for
+  the Lax-Friedrichs dissipation to carry inward: the TurtleBot 4-D omega edges, where it is the whole
+  remaining difference from hj_reachability), but on an outflow edge the zero no longer propagates:
+  states that must leave the grid stay safe. Kept as an option to reproduce hj_reachability exactly.
+- ``constant``: flat (zero differences beyond the edge).
+
+In difference form every rule fills the ghost differences with one value per side. Extrapolation alone
+does not make leaving the grid unsafe: the solver folds the distance to the edges into ``l`` for that.
 
 The fused C kernel (:mod:`.fused_source`) evaluates these same formulas; keep the two in step.
 """
@@ -99,7 +109,7 @@ def padded_differences(v: Tensor, axis: int, dx: float, periodic: bool, ghost: i
     """First divided differences along ``axis`` with ``ghost`` ghost nodes each side.
 
     Entry ``m`` is the difference at half-node ``m - ghost + 1/2``; the result has ``N + 2 ghost - 1``
-    entries along ``axis``. ``boundary`` (non-periodic axes): ``linear`` or ``constant`` extrapolation.
+    entries along ``axis``. ``boundary`` (non-periodic axes): ``linear``, ``away`` or ``constant``.
     """
     n = v.shape[axis]
     if periodic:
@@ -107,10 +117,13 @@ def padded_differences(v: Tensor, axis: int, dx: float, periodic: bool, ghost: i
         return torch.cat([d.narrow(axis, n - ghost, ghost), d, d.narrow(axis, 0, ghost - 1)], dim=axis)
     d = torch.diff(v, dim=axis) / dx
     first, last = d.narrow(axis, 0, 1), d.narrow(axis, n - 2, 1)
-    if boundary == "constant":
+    if boundary == "away":  # |edge slope|, signed so the ghosts move away from zero
+        first = -torch.sign(v.narrow(axis, 0, 1)) * first.abs()
+        last = torch.sign(v.narrow(axis, n - 1, 1)) * last.abs()
+    elif boundary == "constant":
         first, last = torch.zeros_like(first), torch.zeros_like(last)
     elif boundary != "linear":
-        raise ValueError(f"unknown boundary extrapolation {boundary!r}; use 'linear' or 'constant'")
+        raise ValueError(f"unknown boundary extrapolation {boundary!r}; use 'linear', 'away' or 'constant'")
     sizes = list(v.shape)
     sizes[axis] = ghost
     return torch.cat([first.expand(sizes), d, last.expand(sizes)], dim=axis)

@@ -29,6 +29,7 @@ from torch import Tensor
 from .fused_source import source
 
 SCHEME_IDS = {"first_order": 0, "eno2": 1, "eno3": 2, "weno3": 3, "weno5": 4}
+BOUNDARY_IDS = {"linear": 0, "constant": 1, "away": 2}  # fused_source.map_diff
 # -ffp-contract=off: no fused multiply-adds, so the kernel rounds as torch does. GCC: -O2 with the dynamic
 # vectoriser cost model runs as fast as -O3 here and builds in a third of the time (0.5 s against 1.6 s).
 COMMON_FLAGS = ("-march=native", "-std=c11", "-ffp-contract=off", "-fPIC", "-shared")
@@ -151,7 +152,7 @@ class FusedStep:
         self.alpha = alpha.reshape(n, N).contiguous() if local else None
         self.failure = failure.contiguous()
         nz = lambda t: [int(bool(x)) for x in (t != 0).flatten(1).any(1).tolist()]  # noqa: E731
-        ints = [n, m, SCHEME_IDS[upwind], int(boundary == "constant"), int(tube), int(local), *shape,
+        ints = [n, m, SCHEME_IDS[upwind], BOUNDARY_IDS[boundary], int(tube), int(local), *shape,
                 *[int(p) for p in periodic], *nz(self.f1), *nz(self.D1), *nz(self.f2.reshape(n * m, N)),
                 *nz(self.D2.reshape(n * m, N))]
         self._ints = (ctypes.c_int64 * len(ints))(*ints)

@@ -18,7 +18,7 @@ HEADER = r"""
 #include <stdlib.h>
 #define MAXD 16
 #define TB 256
-/* I: ndim, m, scheme, constant_bc, tube, local_alpha, shape[n], periodic[n], f1_nz[n], d1_nz[n],
+/* I: ndim, m, scheme, bc (0 linear, 1 constant, 2 away), tube, local_alpha, shape[n], periodic[n], f1_nz[n], d1_nz[n],
       f2_nz[n*m], d2_nz[n*m].  D: b, h, inv_dx[n], u_lo[m], u_hi[m], alpha[n].
    P: w, v0, out, pm, pp, f1, f2, D1, D2, alpha_local, l (l non-NULL on the last stage only). */
 typedef struct { int64_t n, m, scheme, cbc, tube, local, N; int64_t shape[MAXD], stride[MAXD], per[MAXD];
@@ -42,13 +42,15 @@ static void read_layout(const int64_t* I, layout_t* L) {
 /* Ghost half-widths and the difference offsets of each scheme's left stencil (derivatives.SCHEMES). */
 static const int GHOST[5] = {1, 2, 3, 2, 3};   /* first_order, eno2, eno3, weno3, weno5 */
 
-/* Half-node j (difference phi[j+1] - phi[j]) of an axis of N nodes -> the nodes it differences and its
-   factor: periodic wraps; otherwise linear extrapolation repeats the edge difference, constant gives 0. */
-static void map_diff(int64_t j, int64_t N, int64_t periodic, int64_t cbc, int64_t* a, int64_t* b, int* keep) {
-    *keep = 1;
+/* Half-node j (difference phi[j+1] - phi[j]) of an axis of N nodes -> the nodes it differences, its
+   factor and its ghost side: periodic wraps; otherwise the edge difference is repeated (bc 0, linear, and
+   bc 2, away from zero, which then signs it: side -1 below the axis, +1 above), constant (bc 1) gives 0. */
+static void map_diff(int64_t j, int64_t N, int64_t periodic, int64_t bc, int64_t* a, int64_t* b, int* keep,
+                     int* side) {
+    *keep = 1; *side = 0;
     if (periodic) { *a = ((j % N) + N) % N; *b = (*a + 1) % N; return; }
-    if (j < 0) { j = 0; *keep = !cbc; }
-    else if (j > N - 2) { j = N - 2; *keep = !cbc; }
+    if (j < 0) { j = 0; *keep = bc != 1; *side = bc == 2 ? -1 : 0; }
+    else if (j > N - 2) { j = N - 2; *keep = bc != 1; *side = bc == 2 ? 1 : 0; }
     *a = j; *b = j + 1;
 }
 """
@@ -85,6 +87,13 @@ static inline REAL weno5_SFX(REAL v1, REAL v2, REAL v3, REAL v4, REAL v5) {
     return (a1 * p1 + a2 * p2 + a3 * p3) / (6 * (a1 + a2 + a3));
 }
 
+/* A ghost difference away from zero (derivatives.padded_differences, boundary "away"): |edge difference|
+   with the sign that moves the ghosts away from zero: -sign(V_0) below the axis, sign(V_{N-1}) above. */
+static inline REAL away_SFX(REAL d, REAL edge, int side) {
+    REAL mag = ABSR(d), s = edge > 0 ? (REAL)1 : edge < 0 ? (REAL)-1 : (REAL)0;
+    return side < 0 ? -s * mag : s * mag;
+}
+
 @STENCILS@
 /* len points p, p + step, ... all at coordinate c of axis i: mapped (edge) or plain (interior) stencil. */
 static void run_SFX(const layout_t* L, int64_t i, int64_t c, int interior, int64_t p, int64_t len, int64_t step,
@@ -92,13 +101,16 @@ static void run_SFX(const layout_t* L, int64_t i, int64_t c, int interior, int64
     int64_t g = GHOST[L->scheme], N = L->shape[i], s = L->stride[i];
     int64_t A[6] = {0, 0, 0, 0, 0, 0}, B[6] = {0, 0, 0, 0, 0, 0};
     REAL f[6] = {0, 0, 0, 0, 0, 0};
+    int M[6] = {0, 0, 0, 0, 0, 0}, signed_ghosts = 0;
     for (int64_t k = 0; k < 2 * g; k++) {
-        int64_t a = c - g + k, b = a + 1; int keep = 1;
-        if (!interior) map_diff(c - g + k, N, L->per[i], L->cbc, &a, &b, &keep);
-        A[k] = (a - c) * s; B[k] = (b - c) * s; f[k] = keep ? (REAL)inv_dx : (REAL)0;
+        int64_t a = c - g + k, b = a + 1; int keep = 1, side = 0;
+        if (!interior) map_diff(c - g + k, N, L->per[i], L->cbc, &a, &b, &keep, &side);
+        A[k] = (a - c) * s; B[k] = (b - c) * s; f[k] = keep ? (REAL)inv_dx : (REAL)0; M[k] = side;
+        signed_ghosts |= side != 0;
     }
-    if (step == 1) stencil1_SFX(L->scheme, w + p, len, 1, A, B, f, pm + p, pp + p);
-    else stencils_SFX(L->scheme, w + p, len, step, A, B, f, pm + p, pp + p);
+    if (signed_ghosts) stencila_SFX(L->scheme, w + p, len, step, A, B, f, M, pm + p, pp + p);
+    else if (step == 1) stencil1_SFX(L->scheme, w + p, len, 1, A, B, f, M, pm + p, pp + p);
+    else stencils_SFX(L->scheme, w + p, len, step, A, B, f, M, pm + p, pp + p);
 }
 
 int rr_derivs_SFX(const int64_t* I, const double* D, void* const* P, int64_t c0_begin, int64_t c0_end) {
@@ -206,14 +218,17 @@ int rr_update_SFX(const int64_t* I, const double* D, void* const* P, int64_t c0_
 STENCIL = r"""/* Left and right derivatives at the len points @IX@ of w: the difference at half-node i - g + k of
    point q is f[k] * (w[q + B[k]] - w[q + A[k]]); left uses k = o + g, right the mirror k = g - o - 1
    (derivatives._stencils). Interior points have A[k] = (k - g) s, B[k] = A[k] + s, f[k] = 1 / dx; edge
-   points get theirs from map_diff (wrap, repeated edge difference, or zero). Written twice, for step == 1
-   (contiguous: vectorises plainly) and any step (the edge nodes of the last axis). */
+   points get theirs from map_diff (wrap, repeated edge difference, or zero). Written three times: for
+   step == 1 (contiguous: vectorises plainly), any step (the edge nodes of the last axis), and any step
+   with ghost differences signed away from zero (M[k] = -1 / +1: the edge node is a[k] / b[k]). */
 static void @NAME@_SFX(int64_t scheme, const REAL* w, int64_t len, int64_t step, const int64_t* A,
-                        const int64_t* B, const REAL* f, REAL* restrict left, REAL* restrict right) {
+                        const int64_t* B, const REAL* f, const int* M, REAL* restrict left, REAL* restrict right) {
     const int64_t a0 = A[0], a1 = A[1], a2 = A[2], a3 = A[3], a4 = A[4], a5 = A[5];
     const int64_t b0 = B[0], b1 = B[1], b2 = B[2], b3 = B[3], b4 = B[4], b5 = B[5];
     const REAL f0 = f[0], f1 = f[1], f2 = f[2], f3 = f[3], f4 = f[4], f5 = f[5];
-    #define DIFF(k) (f##k * (w[@IX@ + b##k] - w[@IX@ + a##k]))
+    const int m0 = M[0], m1 = M[1], m2 = M[2], m3 = M[3], m4 = M[4], m5 = M[5];
+    #define PLAIN(k) (f##k * (w[@IX@ + b##k] - w[@IX@ + a##k]))
+    #define DIFF(k) @DIFF@
     switch (scheme) {
     case 0: for (int64_t t = 0; t < len; t++) { left[@IX@] = DIFF(0); right[@IX@] = DIFF(1); } break;
     case 1: for (int64_t t = 0; t < len; t++) {
@@ -230,7 +245,8 @@ static void @NAME@_SFX(int64_t scheme, const REAL* w, int64_t len, int64_t step,
                 left[@IX@] = weno5_SFX(d0, d1, d2, d3, d4); right[@IX@] = weno5_SFX(d5, d4, d3, d2, d1); } break;
     }
     #undef DIFF
-    (void)step;
+    #undef PLAIN
+    (void)step; (void)m0; (void)m1; (void)m2; (void)m3; (void)m4; (void)m5;
 }
 
 """
@@ -240,7 +256,10 @@ def source(dtype: str = "float32") -> str:
     """The C translation unit for one precision (``float32`` or ``float64``): the header, then the
     functions with ``REAL`` and their suffix filled in (``rr_derivs_f32`` ...)."""
     real, suffix, absr = {"float32": ("float", "_f32", "fabsf("), "float64": ("double", "_f64", "fabs(")}[dtype]
-    stencils = (STENCIL.replace("@NAME@", "stencil1").replace("@IX@", "t")
-                + STENCIL.replace("@NAME@", "stencils").replace("@IX@", "t * step"))
+    plain = "PLAIN(k)"
+    away = "(m##k ? away_SFX(PLAIN(k), w[@IX@ + (m##k < 0 ? a##k : b##k)], m##k) : PLAIN(k))"
+    stencils = "".join(STENCIL.replace("@DIFF@", diff).replace("@NAME@", name).replace("@IX@", ix)
+                       for name, ix, diff in (("stencil1", "t", plain), ("stencils", "t * step", plain),
+                                              ("stencila", "t * step", away)))
     body = BODY.replace("@STENCILS@", stencils)
     return HEADER + body.replace("ABSR(", absr).replace("REAL", real).replace("_SFX", suffix)

@@ -17,7 +17,7 @@ CompileFlag = Union[bool, Literal["auto", "fused"]]
 UPWIND_NAMES = ("first_order", "eno2", "eno3", "weno3", "weno5")
 INTEGRATOR_NAMES = ("tvd_rk1", "tvd_rk2", "tvd_rk3")
 DISSIPATION_NAMES = ("node", "local", "global")
-BOUNDARY_NAMES = ("linear", "constant")
+BOUNDARY_NAMES = ("linear", "away", "constant")
 EDGE_NAMES = ("conservative", "extrapolate")
 FORMULATION_NAMES = ("tube", "vi")
 DTYPE_NAMES = ("float32", "float64")
@@ -60,7 +60,9 @@ class SolverSettings:
         tolerance: convergence threshold on ``max |V_new - V_old| / dt`` (value units per second) when
             solving to convergence.
         max_horizon: time-to-go cap for convergence runs.
-        boundary: ghost-node extrapolation of V on non-periodic axes (``linear | constant``).
+        boundary: ghost-node extrapolation of V on non-periodic axes (:mod:`robustreach.grid.derivatives`):
+            ``linear`` (the default), ``away`` (hj_reachability's: away from zero; unsafe on outflow
+            edges, see there) or ``constant``.
         edges: ``conservative``: leaving the grid through a non-periodic edge counts as failure (see
             :mod:`robustreach.grid.edges`); ``extrapolate``: the edges only extrapolate V, a trajectory
             that leaves is not followed and the set may be optimistic there (the solution says so).
@@ -80,7 +82,7 @@ class SolverSettings:
     cfl: float = 0.8
     tolerance: float = 1e-3
     max_horizon: float = 100.0
-    boundary: Literal["linear", "constant"] = "linear"
+    boundary: Literal["linear", "away", "constant"] = "linear"
     edges: Literal["conservative", "extrapolate"] = "conservative"
     formulation: Literal["tube", "vi"] = "tube"
     dtype: Literal["float32", "float64"] = "float32"
