@@ -14,11 +14,22 @@ from robustreach.config import SystemConfig
 from robustreach.ensemble import load_ensemble
 from robustreach.evaluate.metrics import compare_sets
 from robustreach.experiments.common import values_on
-from robustreach.experiments.turtlebot import (TurtleBotDataConfig, TurtleBotEvalConfig, TurtleBotStudyConfig,
-                                               collect_trajectories, exit_summary, run_turtlebot_study,
-                                               sample_arena_states)
-from robustreach.experiments.turtlebot_calibrated import (CALIBRATION_SEED, EXACT_POSES, IN_DISTRIBUTION,
-                                                          OFF_DISTRIBUTION, record_held_out)
+from robustreach.experiments.turtlebot import (
+    TurtleBotDataConfig,
+    TurtleBotEvalConfig,
+    TurtleBotStudyConfig,
+    collect_trajectories,
+    exit_summary,
+    run_turtlebot_study,
+    sample_arena_states,
+)
+from robustreach.experiments.turtlebot_calibrated import (
+    CALIBRATION_SEED,
+    EXACT_POSES,
+    IN_DISTRIBUTION,
+    OFF_DISTRIBUTION,
+    record_held_out,
+)
 from robustreach.experiments.turtlebot_figures import vehicle_loop
 from robustreach.grid import Grid
 from robustreach.uncertainty.heldout import overlap_count
@@ -107,8 +118,8 @@ def test_calibrated_set_and_closed_loop_are_recomputed_from_the_saved_values(stu
     grid = Grid.from_domain(vehicle.domain, cfg.grid_shape)
     # Grid sets are their solver's node values (V > 0), on the same nodes as the truth's.
     safe = {k: v.value_grid > 0 for k, v in values.items()}
-    for k in safe:
-        assert metrics["coverage"][k] == pytest.approx(float(safe[k].mean()))
+    for k, mask in safe.items():
+        assert metrics["coverage"][k] == pytest.approx(float(mask.mean()))
     interior = np.zeros(grid.shape, dtype=bool)
     interior[1:-1, 1:-1, :, 1:-1] = True  # off the non-periodic edge planes (heading is periodic)
     for name, mask in (("versus_truth", np.ones(grid.shape, dtype=bool)), ("versus_truth_interior", interior)):

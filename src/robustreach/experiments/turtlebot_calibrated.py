@@ -72,5 +72,15 @@ def coverage_metrics(models: dict[str, UncertainModel], runs: HeldOutRuns) -> di
                                    EXACT_POSES: runs.exact})
 
 
-__all__ = ["HeldOutRuns", "record_held_out", "calibrated_model", "coverage_metrics", "IN_DISTRIBUTION",
-           "OFF_DISTRIBUTION", "EXACT_POSES", "CALIBRATION_SEED", "HELDOUT_SEED", "OFF_SEED"]
+__all__ = [
+    "CALIBRATION_SEED",
+    "EXACT_POSES",
+    "HELDOUT_SEED",
+    "IN_DISTRIBUTION",
+    "OFF_DISTRIBUTION",
+    "OFF_SEED",
+    "HeldOutRuns",
+    "calibrated_model",
+    "coverage_metrics",
+    "record_held_out",
+]
