@@ -63,7 +63,7 @@ def calibrated_model(ensemble, vehicle: ControlAffineSystem, runs: HeldOutRuns, 
     return calibrated_bounds(ensemble, vehicle, runs.calibration, cfg.calibration_level, training=training,
                              description=f"{runs.calibration.meta['trajectories']} recorded runs like the training "
                                          f"runs, seed {seed} ({len(runs.calibration)} samples)",
-                             training_description="the study's recorded training runs")
+                             training_description="study's recorded training runs, validation split included")
 
 
 def coverage_metrics(models: dict[str, UncertainModel], runs: HeldOutRuns) -> dict:
