@@ -36,6 +36,9 @@ study:
   grid_shape: [51, 51, 40, 17]
   dubins_grid_shape: [81, 81, 64]
   accuracy: very_high
+  calibrated: true          # issue 17: split-conformal multipliers on the ensemble's spread
+  calibration_level: 0.99   # 1 - epsilon per component
+  calibration_trajectories: 120  # held-out runs recorded like the training runs (another seed)
   neural: true
   value:
     network: siren
