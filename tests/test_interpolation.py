@@ -49,3 +49,17 @@ def test_central_gradient_is_exact_on_linear_functions():
     g = central_gradient(2 * X - 3 * Z + np.sin(Y), AXES)
     assert np.allclose(g[..., 0], 2) and np.allclose(g[..., 2], -3)
     assert np.allclose(g[..., 1], np.cos(Y), atol=0.1)  # periodic central difference of sin
+
+
+def test_a_state_on_a_node_reads_the_node_value_exactly():
+    # A grid's own node coordinates, upper bounds included, give the stored values bit for bit (a 1e-16
+    # blend with a neighbour would turn the exact 0 of a conservative edge into "safe").
+    axes = NodeAxes((-1.2, 0.0), (1.2, 2 * math.pi), (15, 32), (False, True))
+    interp = Interpolator(axes)
+    table = np.random.default_rng(3).normal(size=int(np.prod(axes.shape)))
+    table[14 * 32:] = 0.0  # the last node plane of axis 0 (the upper edge)
+    X, Y = np.meshgrid(*node_coordinates(axes), indexing="ij")
+    nodes = np.stack([X.ravel(), Y.ravel()], axis=1)
+    assert np.array_equal(interp.interpolate(table, nodes), table)
+    ones = np.concatenate([interp.interpolate(table, row[None]) for row in nodes])
+    assert np.array_equal(ones, table)

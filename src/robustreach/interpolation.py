@@ -10,6 +10,9 @@ from typing import Protocol, Sequence
 import numpy as np
 
 OUTSIDE_MODES = ("raise", "clip")
+# A query this close to a node (in cells) is read as the node itself: a state on a grid node gets the node's
+# stored value exactly, not a 1e-16 blend (V = 0 on a conservative edge must not read as safe).
+NODE_SNAP = 1e-9
 
 
 class RegularAxes(Protocol):
@@ -91,7 +94,7 @@ class Interpolator:
     def locate(self, x: np.ndarray, outside: str = "raise") -> tuple[np.ndarray, np.ndarray]:
         """Flat node indices ``(B, K)`` and weights ``(B, K)`` (``K = 2^n``) for states ``(B, n)``."""
         x = self.check(x, outside)
-        s = (x - self.lo) * self.inv_h
+        s = _snap(np.asarray((x - self.lo) * self.inv_h))
         i0 = np.floor(s)
         # Non-periodic: the last cell holds the upper bound. Periodic: wrap the cell index.
         i0 = np.where(self.bounded, np.clip(i0, 0, self.size - 2), i0)
@@ -115,6 +118,8 @@ class Interpolator:
                     self.check(np.asarray([x], dtype=np.float64), outside)  # raises with the message
                 xd = min(max(xd, lo), hi)
             s = (xd - lo) * inv_h
+            if abs(s - round(s)) < NODE_SNAP:
+                s = float(round(s))
             i0 = math.floor(s)
             if periodic:
                 frac, i0 = s - i0, i0 % size
@@ -148,6 +153,14 @@ class Interpolator:
         if rows.ndim == 2:
             return (rows * w).sum(axis=-1)
         return np.einsum("bk,bkc->bc", w, rows)
+
+
+def _snap(s: np.ndarray) -> np.ndarray:
+    """Cell coordinates within :data:`NODE_SNAP` of a node moved onto it, in place."""
+    r = np.rint(s)
+    near = np.abs(s - r) < NODE_SNAP
+    s[near] = r[near]
+    return s
 
 
 def central_gradient(values: np.ndarray, grid: RegularAxes) -> np.ndarray:
