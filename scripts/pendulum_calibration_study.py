@@ -10,7 +10,7 @@ Reads the ensembles `pendulum_ablation.py --keep` saved. Draws, per seed, the st
     states at the largest |u| (the bound a solver sees); the ``width`` floor rule's choice and coverage;
   - the score with and without its ``sigma2 |u|`` term (coverage at large |u| too);
 ``--stage sets`` (grid solves, heavy): recovery against the ground truth of (ours and calibrated at
-0.99 with the 0.1 floor are the ablation's rows, pendulum_ablation.py, and are not solved again)
+0.99 with the 0.1 floor, the ablation's rows, only with ``--reference``: for another grid than the ablation's)
   - ours with per-component multipliers chosen so that it covers 1 - eps (calibrated with no floor);
   - calibrated at levels 1 - eps in --levels (both components), and at ours' own coverage (each
     component at the held-out coverage ours reaches): recovery as a function of coverage;
@@ -146,14 +146,18 @@ def stage_scores(ensemble, system, cfg, seed: int) -> dict:
                      "mean_width": mean_width(ours, system)}}
 
 
-def stage_sets(ensemble, system, cfg, seed: int, grid, truth_safe, levels: list[float]) -> dict:
+def stage_sets(ensemble, system, cfg, seed: int, grid, truth_safe, levels: list[float], reference: bool) -> dict:
     cal, held = draws(system, cfg, seed)
     ours = ensemble_bounds(ensemble, system.controls, system.domain, cfg.alpha, cfg.gamma)
     ours_cov = coverage_report(ours, held).per_component
     floor = spread_floor(ensemble, system, 0.1)
     tiny = spread_floor(ensemble, system, 0.0)
     n = system.state_dim
-    variants = {}  # ours and calibrated at 0.99 (floor 0.1) are the ablation's own rows: not solved again
+    variants = {}
+    if reference:  # the ablation's own rows, solved again on this grid for a same-grid comparison
+        variants["ours (alpha = gamma = 3)"] = ours
+        variants[f"calibrated at {cfg.calibration_level:g}"] = calibrated_bounds(ensemble, system, cal,
+                                                                                 cfg.calibration_level)
     variants[f"ours x per-component kappa at {cfg.calibration_level:g} (no floor)"] = scaled_spread(
         ensemble, system, kappa_for(ensemble, cal, tiny, torch.full((n,), cfg.calibration_level)), tiny, "no floor")
     for lv in levels:
@@ -183,6 +187,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--levels", type=float, nargs="+", default=[0.8, 0.9, 0.95])
     ap.add_argument("--grid", type=int, default=201)
+    ap.add_argument("--reference", action="store_true", help="also solve ours and calibrated at 0.99 (floor 0.1)")
     ap.add_argument("--ensembles", default="results/pendulum_ablation/ensembles")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -204,7 +209,7 @@ def main() -> None:
             print(key, flush=True)
             ensemble = load_ensemble(path)
             result[key] = (stage_scores(ensemble, system, cfg, seed) if args.stage == "scores" else
-                           stage_sets(ensemble, system, cfg, seed, grid, truth_safe, args.levels))
+                           stage_sets(ensemble, system, cfg, seed, grid, truth_safe, args.levels, args.reference))
             write_json(out_path, result)
     print(f"wrote {out_path}")
 
