@@ -10,11 +10,16 @@ pytest.importorskip("gymnasium")
 pytest.importorskip("mujoco")
 
 from robustreach.checkpoints import load_value  # noqa: E402
+from robustreach.errors import ConfigError  # noqa: E402
 from robustreach.ensemble.config import EnsembleConfig  # noqa: E402
 from robustreach.experiments.gym_config import GymStudyConfig  # noqa: E402
+from robustreach.experiments.gym_episodes import BatchPolicy, run_episodes  # noqa: E402
 from robustreach.experiments.gym_study import FILTERS, run_gym_study  # noqa: E402
 from robustreach.filter.discrete import DiscreteSafetyFilter  # noqa: E402
+from robustreach.grid.discrete_value import DiscreteGridValue  # noqa: E402
 from robustreach.gym.config import GymCollectConfig  # noqa: E402
+from robustreach.neural.config import ValueTrainingConfig  # noqa: E402
+from robustreach.systems import make_system  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -44,6 +49,11 @@ def test_metrics_json_has_the_issue_layout(study):
             if rate is not None:
                 runs = on_disk["starts"][on_disk["unfiltered_starts_from"] if name == "unfiltered" else name]
                 assert rate * runs == pytest.approx(row["failures"][name])
+        # Model error and a spent guarantee are told apart on the sample-and-hold filters' own boxes only.
+        for key in ("uncertified_rate", "outside_box_rate"):
+            assert row[key]["unfiltered"] is None and row[key]["ours_continuous_filter"] is None
+            if on_disk["starts"]["ours_grid_filter"]:
+                assert 0.0 <= row[key]["ours_grid_filter"] <= 1.0
     assert set(on_disk["safe_share"]) >= {"ours_grid", "mean_grid", "ours_neural", "ours_continuous"}
     for name in ("robust_grid.npz", "mean_grid.npz", "calibrated_grid.npz", "continuous_grid.npz",
                  "robust_neural.ckpt", "sets.png"):
@@ -71,3 +81,52 @@ def test_the_neural_checkpoint_carries_the_certified_level(study):
     neural = load_value(out / "robust_neural.ckpt")
     assert neural.level == pytest.approx(on_disk["neural"]["level"])
     assert on_disk["neural"]["certificate"].startswith(f"sample-and-hold level {neural.level:.4g}")
+
+
+def test_reuse_loads_the_earlier_run_and_refuses_other_settings(study):
+    on_disk, _, out = study
+    cfg = GymStudyConfig(**{**_config_of(on_disk), "neural": False, "reuse": True})
+    again = run_gym_study(cfg, out, log=lambda *_: None)
+    assert again["reused"] == ["calibrated_grid.npz", "continuous_grid.npz", "ensemble.ckpt", "mean_grid.npz",
+                               "robust_grid.npz"]
+    # The loaded sets are the saved ones: the same shares and the same closed-loop starts.
+    for name in ("ours_grid", "mean_grid", "calibrated_grid", "ours_continuous"):
+        assert again["safe_share"][name] == pytest.approx(on_disk["safe_share"][name])
+    assert again["start_states"]["ours_grid_filter"] == on_disk["start_states"]["ours_grid_filter"]
+    with pytest.raises(ConfigError, match="holds"):
+        run_gym_study(replace(cfg, holds=cfg.holds + 1), out, log=lambda *_: None)
+
+
+def _config_of(metrics: dict) -> dict:
+    """The study's config from metrics.json, nested settings rebuilt as their dataclasses."""
+    cfg = dict(metrics["config"])
+    cfg["collection"] = GymCollectConfig(**cfg["collection"])
+    cfg["ensemble"] = EnsembleConfig(**cfg["ensemble"])
+    cfg["value"] = ValueTrainingConfig(**cfg["value"])
+    return cfg
+
+
+def test_closed_loop_checks_count_the_env_steps_outside_the_model_boxes(study):
+    """With velocities the model says never change (no uncertainty) every real step leaves its box; with
+    huge uncertainty none does."""
+    _, _, out = study
+    ours = load_value(out / "robust_grid.npz")
+    system = make_system(declaration=GymStudyConfig().declaration())
+    fail = lambda x: system.failure_np(np.asarray(x, np.float64))[0]  # noqa: E731
+    starts = np.array([[0.0, 0.02, 0.3, -0.5], [0.1, -0.03, -0.2, 0.4], [-0.2, 0.0, 0.5, 0.2]])
+    counted = {}
+    for name, scale in (("frozen", 0.0), ("wide", 1e3)):
+        fields = {k: a.copy() for k, a in ours.fields_grid_flat().items()}
+        fields["D1"][:, 2:], fields["D2"][:, 2:] = scale, scale
+        if name == "frozen":
+            fields["f1"][:, 2:], fields["f2"][:, 2:] = 0.0, 0.0
+        value = DiscreteGridValue(ours.value_grid, ours.grid, fields, ours.system, ours.controls, ours.domain,
+                                  dt=ours.dt, candidates=ours.candidates, substeps=ours.substeps,
+                                  edge_value=ours.edge_value)
+        checks: dict = {}
+        eps = run_episodes(GymStudyConfig().env, {}, 4, BatchPolicy("random", value, [[0, i] for i in range(3)]),
+                           fail, 6, starts, [0, 1, 2], DiscreteSafetyFilter(value, outside="safe"), checks=checks)
+        assert checks["steps"] == sum(e.steps for e in eps) > 0
+        assert 0 <= checks["uncertified"] <= checks["steps"]
+        counted[name] = checks["outside_box"] / checks["steps"]
+    assert counted == {"frozen": 1.0, "wide": 0.0}

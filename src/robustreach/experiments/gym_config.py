@@ -53,6 +53,9 @@ class GymStudyConfig:
             end), ``push_value`` (bang-bang against our value), ``zero``.
         seed: data, ensemble and episodes.
         trainer: how Lightning trains (default: one CPU device).
+        reuse: load the ensemble and the grid values of an earlier run in the same output folder made with
+            the same settings of everything they depend on (not the neural fit, episodes or policies), e.g.
+            to add the neural row afterwards; ``metrics.json`` lists what was loaded under ``reused``.
     """
 
     env: str = "InvertedPendulum-v5"
@@ -78,6 +81,7 @@ class GymStudyConfig:
     policies: list[str] = field(default_factory=lambda: ["random", "push"])
     seed: int = 0
     trainer: TrainerConfig | None = None
+    reuse: bool = False
 
     def declaration(self) -> dict:
         if self.system is not None:

@@ -15,9 +15,11 @@ from __future__ import annotations
 from typing import Any, Callable, Sequence
 
 import numpy as np
+import torch
 
 from ..errors import ConfigError
 from ..evaluate.closed_loop import Episode
+from ..grid.discrete_boxes import hold_boxes
 from ..gym import GymPlant
 from ..gym.env import EnvState, make_env
 
@@ -53,8 +55,18 @@ class BatchPolicy:
 
 def run_episodes(env_id: str, env_kwargs: dict, state_dim: int, policy: BatchPolicy,
                  failure: Callable[[np.ndarray], np.ndarray], steps: int, starts: np.ndarray,
-                 resets: Sequence[int], safety_filter: Any = None, batch: int = 256) -> list[Episode]:
-    """One :class:`Episode` per start, ``batch`` envs at a time; ``resets``: each episode's reset seed."""
+                 resets: Sequence[int], safety_filter: Any = None, batch: int = 256,
+                 checks: dict | None = None) -> list[Episode]:
+    """One :class:`Episode` per start, ``batch`` envs at a time; ``resets``: each episode's reset seed.
+
+    checks: with a sample-and-hold filter (one with a ``step``, :class:`~robustreach.filter.discrete.
+    DiscreteSafetyFilter`), filled with what separates model error from the filter's own limits:
+    ``steps`` (filtered steps), ``uncertified`` (steps where no candidate kept the model's worst-case next
+    box inside the set: the guarantee had run out) and ``outside_box`` (steps where the env's next state
+    left the model's box for the applied control: the plant outside the learned bounds).
+    """
+    if checks is not None:
+        checks.update(steps=0, uncertified=0, outside_box=0)
     episodes: list[Episode] = []
     envs: list[GymPlant] = []
     for a in range(0, len(starts), batch):
@@ -62,14 +74,15 @@ def run_episodes(env_id: str, env_kwargs: dict, state_dim: int, policy: BatchPol
         while len(envs) < len(rows):
             env = make_env(env_id, env_kwargs)
             envs.append(GymPlant(env, EnvState(env, "auto", state_dim)))
-        episodes.extend(_run_block(envs[:len(rows)], rows, policy, failure, steps, starts, resets, safety_filter))
+        episodes.extend(_run_block(envs[:len(rows)], rows, policy, failure, steps, starts, resets, safety_filter,
+                                   checks))
     for plant in envs:
         plant.env.close()
     return episodes
 
 
 def _run_block(plants: list[GymPlant], rows: np.ndarray, policy: BatchPolicy, failure: Callable, steps: int,
-               starts: np.ndarray, resets: Sequence[int], safety_filter: Any) -> list[Episode]:
+               starts: np.ndarray, resets: Sequence[int], safety_filter: Any, checks: dict | None) -> list[Episode]:
     B = len(rows)
     x = np.stack([p.reset(starts[i], seed=int(resets[i])) for p, i in zip(plants, rows)])
     record = [x[j].tolist() for j in range(B)]
@@ -91,6 +104,10 @@ def _run_block(plants: list[GymPlant], rows: np.ndarray, policy: BatchPolicy, fa
             outside[idx] += np.asarray(d.outside, bool)
             for j, v in zip(idx, np.atleast_1d(np.asarray(d.value, np.float64))):
                 values[j].append(float(v))
+        box = _boxes(safety_filter, x[idx], u) if checks is not None else None
+        if box is not None:
+            checks["steps"] += len(idx)
+            checks["uncertified"] += int((~np.asarray(d.certified, bool)).sum())
         for j, uj in zip(idx, u):
             xn, terminated, truncated = plants[j].step(uj)
             x[j] = xn
@@ -98,9 +115,24 @@ def _run_block(plants: list[GymPlant], rows: np.ndarray, policy: BatchPolicy, fa
                 alive[j], failed[j], done_at[j] = False, True, k + 1
             elif truncated:
                 alive[j], done_at[j] = False, k + 1
+        if box is not None:
+            nxt = x[idx]
+            checks["outside_box"] += int(((nxt < box[0]) | (nxt > box[1])).any(1).sum())
     dt = plants[0].dt
     return [Episode(record[j], int(done_at[j]), bool(failed[j]), float(done_at[j] * dt) if failed[j] else None,
                     int(interventions[j]), int(outside[j]), values[j]) for j in range(B)]
+
+
+def _boxes(safety_filter: Any, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The model's box of next states for ``u`` held from ``x`` (a sample-and-hold filter's own), or None."""
+    step = getattr(safety_filter, "step", None)
+    if step is None or not hasattr(step, "table"):
+        return None
+    box = hold_boxes(step.table, torch.as_tensor(x, dtype=torch.float64), torch.as_tensor(u, dtype=torch.float64),
+                     step.dt, step.substeps, local=step.local)
+    enclosed = np.ones(len(x), bool) if box.enclosed is None else box.enclosed.numpy()
+    # An unenclosed hold has no box (it counts as failure): it cannot be missed.
+    return np.where(enclosed[:, None], box.lo.numpy(), -np.inf), np.where(enclosed[:, None], box.hi.numpy(), np.inf)
 
 
 __all__ = ["POLICIES", "BatchPolicy", "run_episodes"]

@@ -6,7 +6,6 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..evaluate.closed_loop import make_policy
 from ..files import save_figure
 from ..grid import Grid
 from ..systems import ControlAffineSystem
@@ -61,14 +60,16 @@ def plot_episode_pair(plant: Any, safety_filter: Any, system: ControlAffineSyste
     """The first start inside ours, under ``policy``, unfiltered and filtered: each state over time."""
     from matplotlib.figure import Figure
 
+    from .gym_episodes import BatchPolicy
+
     x0 = starts["ours_grid_filter"][0]
     traces = {}
     for mode, filt in (("unfiltered", None), ("filtered", safety_filter)):
-        pol = make_policy(policy, safety_filter, np.random.default_rng([cfg.seed, 0]))
+        pol = BatchPolicy(policy, safety_filter.value_function, [[cfg.seed, 0]])  # the study's own policies
         x = plant.reset(x0, cfg.seed)
         xs, acted, failed = [x], [], False
         for _ in range(cfg.steps):
-            u = pol(x)
+            u = pol(np.zeros(1, int), x[None])[0]
             if filt is not None:
                 d = filt.decide(x, u)
                 u = np.asarray(d.control, np.float64)

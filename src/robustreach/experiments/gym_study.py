@@ -16,6 +16,7 @@ The env holds each action for ``dt`` (0.04 s for ``InvertedPendulum-v5``). Pipel
 """
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -23,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..checkpoints import load_value
 from ..errors import ConfigError
 from ..evaluate.closed_loop import inside_starts, summarise
 from ..files import write_json
@@ -41,7 +43,7 @@ from ..systems import make_system
 from ..uncertainty import BoundsConfig, build_uncertain_model
 from ..uncertainty.calibrated import calibrated_bounds
 from ..uncertainty.coverage import coverage_table
-from .common import device_arguments, solve_on_grid
+from .common import device_arguments, load_solve, solve_on_grid
 from .gym_config import GymStudyConfig
 from .gym_episodes import BatchPolicy, run_episodes
 from .gym_figures import plot_episode_pair, plot_set_slice
@@ -64,6 +66,7 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     started, times = time.perf_counter(), {}
+    reused = _check_reuse(cfg, out)
 
     def lap(name: str, since: float) -> float:
         times[name] = time.perf_counter() - since
@@ -81,9 +84,13 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     log(f"data: {len(data)} transitions of {cfg.env} (hold dt = {dt} s)")
     t = lap("data_s", t)
 
-    from ..ensemble.train import train_ensemble
-    ensemble, trainer = train_ensemble(data, cfg.ensemble, cfg.trainer, seed=cfg.seed)
-    trainer.save_checkpoint(out / "ensemble.ckpt")
+    if "ensemble.ckpt" in reused:
+        from ..ensemble import load_ensemble
+        ensemble = load_ensemble(out / "ensemble.ckpt")
+    else:
+        from ..ensemble.train import train_ensemble
+        ensemble, trainer = train_ensemble(data, cfg.ensemble, cfg.trainer, seed=cfg.seed)
+        trainer.save_checkpoint(out / "ensemble.ckpt")
     t = lap("ensemble_s", t)
     bounds = dict(ensemble=None, alpha=cfg.alpha, gamma=cfg.gamma)
     models = {"ours": build_uncertain_model(system, BoundsConfig(kind="ours", **bounds), ensemble),
@@ -97,13 +104,21 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     grid = Grid.from_domain(system.domain, cfg.grid_shape)
     values = {}
     for name, kind in (("ours_grid", "ours"), ("mean_grid", "mean"), ("calibrated_grid", "calibrated")):
-        values[name] = solve_held(models[kind], system, grid, cfg, dt)
-        values[name].save(out / ("robust_grid.npz" if name == "ours_grid" else f"{name}.npz"))
+        file = "robust_grid.npz" if name == "ours_grid" else f"{name}.npz"
+        if file in reused:
+            values[name] = load_value(out / file)
+        else:
+            values[name] = solve_held(models[kind], system, grid, cfg, dt)
+            values[name].save(out / file)
         t = lap(f"{name}_s", t)
         log(f"{name}: discrete-time, {cfg.holds} holds, safe share {(values[name].value_grid > 0).mean():.1%}")
-    cont = solve_on_grid(models["ours"], system.failure, grid, system.describe(), cfg.accuracy, cfg.continuous_horizon)
-    values["ours_continuous"] = cont.value
-    cont.value.save(out / "continuous_grid.npz")
+    if "continuous_grid.npz" in reused:
+        values["ours_continuous"] = load_solve(out / "continuous_grid.npz").value
+    else:
+        cont = solve_on_grid(models["ours"], system.failure, grid, system.describe(), cfg.accuracy,
+                             cfg.continuous_horizon)
+        values["ours_continuous"] = cont.value
+        cont.value.save(out / "continuous_grid.npz")
     t = lap("continuous_s", t)
 
     filters = {"mean_filter": DiscreteSafetyFilter(values["mean_grid"], outside="safe"),
@@ -111,7 +126,8 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
                "calibrated_grid_filter": DiscreteSafetyFilter(values["calibrated_grid"], outside="safe"),
                "ours_continuous_filter": SafetyFilter(values["ours_continuous"], outside="safe")}
     if cfg.neural:
-        neural, filters["ours_neural_filter"] = _neural(models["ours"], system, cfg, dt, cont.value, grid, metrics, log)
+        neural, filters["ours_neural_filter"] = _neural(models["ours"], system, cfg, dt, values["ours_continuous"], grid,
+                                                        metrics, log)
         neural.save(out / "robust_neural.ckpt")
         values["ours_neural"] = neural
         t = lap("neural_s", t)
@@ -128,7 +144,8 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     metrics["unfiltered_starts_from"] = unfiltered_from
     metrics["policies"] = {}
     for policy in cfg.policies:
-        row: dict = {"failure_rate": {}, "intervention_rate": {}, "mean_time_to_failure": {}, "outside_rate": {}}
+        row: dict = {"failure_rate": {}, "intervention_rate": {}, "mean_time_to_failure": {}, "outside_rate": {},
+                     "uncertified_rate": {}, "outside_box_rate": {}}
         runs = {"unfiltered": (None, starts[unfiltered_from] if unfiltered_from else []),
                 **{n: (f, starts[n]) for n, f in filters.items()}}
         for name, (filt, xs) in runs.items():
@@ -138,12 +155,15 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
                 continue
             ref = filt or filters["ours_grid_filter"]  # the push policy pushes against our value
             pol = BatchPolicy(policy, ref.value_function, [[cfg.seed, i] for i in range(len(xs))])
+            checks: dict = {}
             eps = run_episodes(cfg.env, collection.kwargs, system.state_dim, pol, fail, cfg.steps, xs,
-                               [cfg.seed * 100_003 + i for i in range(len(xs))], filt)
+                               [cfg.seed * 100_003 + i for i in range(len(xs))], filt, checks=checks)
             s = summarise(eps, dt)
             row["failure_rate"][name], row["mean_time_to_failure"][name] = s["failure_rate"], s["mean_time_to_failure"]
             row["intervention_rate"][name] = s["intervention_rate"] if filt is not None else None
             row["outside_rate"][name] = s["outside_rate"] if filt is not None else None
+            for key in ("uncertified", "outside_box"):  # sample-and-hold filters only (their model boxes)
+                row[f"{key}_rate"][name] = checks[key] / checks["steps"] if checks.get("steps") else None
             row.setdefault("failures", {})[name] = s["failures"]
         metrics["policies"][policy] = row
         log(f"{policy}: failure rates {row['failure_rate']}")
@@ -155,9 +175,35 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
                                                       out / "episode.png")
     lap("figures_s", t)
     metrics["wall_times_s"] = {**times, "total_s": time.perf_counter() - started}
+    metrics["reused"] = sorted(reused)  # loaded from an earlier run in out (their times above are load times)
     write_json(out / "metrics.json", metrics)
     log(f"wrote {out / 'metrics.json'} in {metrics['wall_times_s']['total_s']:.0f} s")
     return metrics
+
+
+_REUSABLE = ("ensemble.ckpt", "robust_grid.npz", "mean_grid.npz", "calibrated_grid.npz", "continuous_grid.npz")
+# What the reusable files depend on (the neural fit, the episodes and the policies do not change them).
+_REUSE_KEYS = ("env", "system", "collection", "calibration_samples", "ensemble", "alpha", "gamma", "calibration_level",
+               "grid_shape", "holds", "substeps", "controls_per_axis", "continuous_horizon", "accuracy", "seed",
+               "trainer")
+
+
+def _check_reuse(cfg: GymStudyConfig, out: Path) -> set[str]:
+    """Record the run's settings in ``out/study_config.json``; with ``cfg.reuse``, the files of an earlier run
+    there, made with the same settings of everything they depend on (:data:`_REUSE_KEYS`), that this run
+    loads instead of computing."""
+    settings = {k: v for k, v in _plain(asdict(cfg)).items() if k not in ("neural", "reuse")}
+    path = out / "study_config.json"
+    found: set[str] = set()
+    if cfg.reuse and path.exists():
+        before = json.loads(path.read_text())
+        differ = sorted(k for k in _REUSE_KEYS if before.get(k) != settings.get(k))
+        if differ:
+            raise ConfigError(f"study.reuse: {out} holds a run with other settings ({', '.join(differ)}); "
+                              "use another --out or drop --study.reuse")
+        found = {f for f in _REUSABLE if (out / f).exists()}
+    write_json(path, settings)
+    return found
 
 
 def _starts(safety_filter, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -207,7 +253,6 @@ def _neural(model, system, cfg: GymStudyConfig, dt: float, reference, grid: Grid
 
 
 def _plain(obj):
-    import json
     return json.loads(json.dumps(obj, default=str))
 
 
