@@ -2,6 +2,7 @@
 and the properties that hold by construction (recomputed from the saved checkpoints)."""
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -130,3 +131,23 @@ def test_closed_loop_checks_count_the_env_steps_outside_the_model_boxes(study):
         assert 0 <= checks["uncertified"] <= checks["steps"]
         counted[name] = checks["outside_box"] / checks["steps"]
     assert counted == {"frozen": 1.0, "wide": 0.0}
+
+
+SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints" / "inverted_pendulum_v5"
+
+
+def test_the_shipped_checkpoints_are_the_full_run_that_their_metrics_describe():
+    metrics = json.loads((SHIPPED / "study_metrics.json").read_text())
+    assert metrics["config"]["episodes"] >= 200 and metrics["env"] == "InvertedPendulum-v5"
+    system = make_system(declaration=GymStudyConfig().declaration())
+    ours = DiscreteSafetyFilter.from_checkpoint(SHIPPED / "robust_grid.npz", system=system)
+    mean = load_value(SHIPPED / "mean_grid.npz")
+    assert ours.dt == pytest.approx(metrics["dt"]) and ours.value_function.steps == metrics["config"]["holds"]
+    assert list(ours.value_function.grid.shape) == metrics["config"]["grid_shape"]
+    inside = ours.value_function.value_grid > 0
+    assert float(inside.mean()) == pytest.approx(metrics["safe_share"]["ours_grid"])
+    assert not (inside & ~(mean.value_grid > 0)).any()  # bounds only shrink the set
+    starts = np.asarray(metrics["start_states"]["ours_grid_filter"])
+    assert len(starts) == metrics["starts"]["ours_grid_filter"] and (np.asarray(ours.value(starts)) > 0).all()
+    for row in metrics["policies"].values():  # every rate is failures over the episodes that ran
+        assert row["failure_rate"]["ours_grid_filter"] * len(starts) == pytest.approx(row["failures"]["ours_grid_filter"])
