@@ -9,7 +9,8 @@ The 1-minute load average before and after each stage is printed: the CPU may be
     python scripts/bench_turtlebot.py --ensemble results/turtlebot/ensemble.ckpt
     python scripts/bench_turtlebot.py --quick --threads 2 --json bench.json
 
-Targets (issue 7): the neural set in under 20 minutes on 2 cores, IoU >= 0.95 with the grid.
+Targets (issue 13 item 5): the full neural stage in <= 4 minutes on 2 cores at IoU >= 0.99 with the grid,
+peak <= 2 GiB (issue 7's were 20 minutes and 0.95). ``--keep DIR`` reuses a grid stage solved before.
 """
 from __future__ import annotations
 
@@ -32,6 +33,10 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, help="neural training steps (default: the config's)")
     p.add_argument("--grid", help="4-D grid shape, e.g. 31,31,24,11 (default: the config's)")
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="neural ValueTrainingConfig overrides (JSON values), e.g. batch_points=4096")
+    p.add_argument("--keep", help="keep the work folder here; a grid stage already in it (same grid and "
+                                  "ensemble) is reused instead of solved again")
     p.add_argument("--json", help="also write the results here")
     p.add_argument("--stage", choices=["grid", "neural"], help=argparse.SUPPRESS)  # child processes
     p.add_argument("--work", help=argparse.SUPPRESS)
@@ -47,6 +52,9 @@ def study_config(args):
         cfg = replace(cfg, value=replace(cfg.value, steps=args.steps))
     if args.grid:
         cfg = replace(cfg, grid_shape=[int(v) for v in args.grid.split(",")])
+    if args.set:
+        overrides = {k: json.loads(v) for k, v in (a.split("=", 1) for a in args.set)}
+        cfg = replace(cfg, value=replace(cfg.value, **overrides))
     return cfg
 
 
@@ -73,7 +81,7 @@ def child(args) -> None:
     grid = Grid.from_domain(vehicle.domain, cfg.grid_shape)
     work = Path(args.work)
     base_rss, load0 = peak_rss_mib(), os.getloadavg()[0]
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     if args.stage == "grid":
         solve = solve_on_grid(model, vehicle.failure, grid, vehicle.describe(), cfg)
         wall = time.perf_counter() - start
@@ -89,8 +97,8 @@ def child(args) -> None:
         row = {"stage": "neural", "steps": neural.info.get("steps"), "batch_points": cfg.value.batch_points,
                "train_time_s": neural.info.get("train_time_s"),
                **{f"{k}_vs_grid": v for k, v in set_agreement(safe, ref).items()},
-               "history": neural.info.get("history")}
-    row.update({"wall_s": wall, "peak_rss_mib": peak_rss_mib(), "rss_before_mib": base_rss,
+               "history": neural.info.get("history"), "config": cfg.value.to_dict()}
+    row.update({"wall_s": wall, "cpu_s": time.process_time() - cpu, "peak_rss_mib": peak_rss_mib(), "rss_before_mib": base_rss,
                 "load_before": load0, "load_after": os.getloadavg()[0], "threads": args.threads})
     print("RESULT " + json.dumps(row), flush=True)
 
@@ -100,7 +108,9 @@ def main(argv=None) -> int:
     if args.stage:
         child(args)
         return 0
-    with tempfile.TemporaryDirectory() as work:
+    with tempfile.TemporaryDirectory() as tmp:
+        work = args.keep or tmp
+        Path(work).mkdir(parents=True, exist_ok=True)
         ensemble = args.ensemble
         if ensemble is None:
             from robustreach.experiments.turtlebot import collect_trajectories, train_ensemble
@@ -111,10 +121,18 @@ def main(argv=None) -> int:
             ensemble = str(Path(work) / "ensemble.ckpt")
             trainer.save_checkpoint(ensemble)
         rows = []
+        saved = Path(work) / "grid_row.json"
         for stage in ("grid", "neural"):
+            if stage == "grid" and saved.exists():
+                row = json.loads(saved.read_text())
+                if row.get("grid_shape") == list(study_config(args).grid_shape) and row.get("ensemble") == ensemble:
+                    rows.append(row)
+                    print("grid stage reused from", saved, flush=True)
+                    continue
             cmd = [sys.executable, __file__, "--stage", stage, "--work", work, "--ensemble", ensemble,
                    "--threads", str(args.threads)] + (["--quick"] if args.quick else []) + \
-                  (["--steps", str(args.steps)] if args.steps else []) + (["--grid", args.grid] if args.grid else [])
+                  (["--steps", str(args.steps)] if args.steps else []) + (["--grid", args.grid] if args.grid else []) + \
+                  (["--set", *args.set] if args.set else [])
             proc = subprocess.run(cmd, capture_output=True, text=True)
             lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
             if proc.returncode or not lines:
@@ -122,12 +140,17 @@ def main(argv=None) -> int:
                 raise SystemExit(f"stage {stage} failed (exit {proc.returncode})")
             row = json.loads(lines[-1][len("RESULT "):])
             rows.append(row)
+            if stage == "grid":
+                from robustreach.files import write_json
+                write_json(saved, {**row, "ensemble": ensemble})
             shown = {k: v for k, v in row.items() if k != "history"}
             print(json.dumps(shown), flush=True)
     grid_row, neural_row = rows
-    verdict = {"neural_wall_min": neural_row["wall_s"] / 60, "neural_under_20_min": neural_row["wall_s"] < 1200,
-               "iou": neural_row["iou_vs_grid"], "iou_at_least_0.95": neural_row["iou_vs_grid"] >= 0.95,
-               "grid_wall_s": grid_row["wall_s"]}
+    verdict = {"neural_wall_min": neural_row["wall_s"] / 60, "neural_cpu_min": neural_row["cpu_s"] / 60,
+               "neural_peak_gib": neural_row["peak_rss_mib"] / 1024,
+               "under_4_min": neural_row["wall_s"] <= 240, "iou": neural_row["iou_vs_grid"],
+               "iou_at_least_0.99": neural_row["iou_vs_grid"] >= 0.99,
+               "peak_at_most_2_gib": neural_row["peak_rss_mib"] <= 2048, "grid_wall_s": grid_row["wall_s"]}
     print(json.dumps(verdict))
     if args.json:
         Path(args.json).write_text(json.dumps({"grid": grid_row, "neural": neural_row, "verdict": verdict}, indent=2))

@@ -10,13 +10,13 @@ from robustreach.checkpoints import load_value
 from robustreach.filter import SafetyFilter
 from robustreach.grid import Grid, GridValue, SolverSettings, solve_brt
 from robustreach.neural import ValueTrainingConfig, fit_value, safe_set_metrics
-from robustreach.neural.fields import ProductFields
+from robustreach.neural.fields import ProductFields, tabulated_for_training
 from robustreach.neural.networks import NetworkConfig, ValueNetwork
 from robustreach.neural.synthetic import synthetic_robust_model
 from robustreach.neural.value import NeuralValue
 from robustreach.systems import DoubleIntegrator, InvertedPendulum
 from robustreach.systems.product import ProductSystem
-from robustreach.value.product import ProductValue, product_model
+from robustreach.value.product import ProductModel, ProductValue, product_model
 
 
 @pytest.fixture
@@ -86,3 +86,19 @@ def test_tiny_four_d_product_fit_is_scored_against_the_exact_reference(tmp_path,
     end = safe_set_metrics(value.value(uniform).numpy(), truth)
     # A tiny budget (scripts/bench_highdim.py measures real ones): the fit moves the set towards the exact one.
     assert end["iou"] >= start["iou"] + 0.2 and end["iou"] >= 0.4, (start, end)
+
+
+def test_training_on_the_stored_tables_keeps_one_table_per_copy(tmp_path, one_thread):
+    copies, models, system, model = _product()
+    tabulated = tabulated_for_training(model, 41)
+    assert isinstance(tabulated, ProductModel) and len(tabulated.factors) == 2
+    x = system.domain.sample(500, torch.Generator().manual_seed(2))
+    a, b = tabulated.fields(x), model.fields(x)
+    for key in ("f1", "f2", "D1", "D2"):  # interpolation error only
+        assert (getattr(a, key) - getattr(b, key)).abs().max() < 0.1
+    config = ValueTrainingConfig(steps=20, batch_points=256, pool_size=2_000, hidden=(16, 16), table_resolution=41,
+                                 fields_from_table=True)
+    value = fit_value(model, system, 0.7, config, trainer_kwargs={"default_root_dir": str(tmp_path)})
+    assert isinstance(value.field_store, ProductFields) and value.field_store.nodes == 41 * 41 + 41
+    xs = system.domain.sample(300, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(value.fields(xs).D2, tabulated.fields(xs).D2, rtol=0, atol=1e-5)

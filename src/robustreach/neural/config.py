@@ -41,7 +41,10 @@ class ValueTrainingConfig:
     candidates get unit times uniform in ``[candidate_time_min, 1]``.
     Validation: every ``validation_interval`` steps against the reference, if one is given, with a
     level-set picture every ``figure_interval`` validations (0 = only at the end).
-    Checkpoint: the model fields are tabulated at ``table_resolution`` nodes a dim.
+    Checkpoint: the model fields are tabulated at ``table_resolution`` nodes a dim; ``fields_from_table``
+    tabulates them first and trains on that table (the fields the checkpoint, its certification and the
+    filter use), so an ensemble model is evaluated on the table's nodes only, not on every pool state
+    (pendulum: 2.4 s for the 201^2 table and 0.1 s for a 200,000-state pool, against 10.6 s).
     Speed: ``compile`` wraps the loss (network, input gradient, Hamiltonian, residual) in ``torch.compile``
     (fuses the elementwise work; ~2-15 s to compile once a process); ``bf16_hidden`` runs the hidden
     128-wide matmuls in bfloat16 (fast on CPUs with AMX and on GPUs) while the input layer, the
@@ -78,6 +81,7 @@ class ValueTrainingConfig:
     figure_interval: int = 0
     table_resolution: int = 201
     compile: bool = False
+    fields_from_table: bool = False
     bf16_hidden: bool = False
     seed: int = 0
 

@@ -16,7 +16,7 @@ from torch import Tensor
 
 from ..systems.product import block_slices
 from ..uncertainty.model import ModelFields, UncertainModel
-from ..value.product import ProductModel, assemble_fields
+from ..value.product import ProductModel, assemble_fields, product_model
 from .table import StateTable
 
 NumpyFields = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -147,6 +147,14 @@ def tabulated_model(model: UncertainModel, resolution: int = 201, seed: int = 0)
     return model.with_fields(store.fields, model.name, {**(model.info or {}), "tabulated": resolution})
 
 
+def tabulated_for_training(model: UncertainModel, resolution: int, seed: int = 0) -> UncertainModel:
+    """``model`` read from the tables a checkpoint stores: one per copy for a product (still a product
+    model, so the checkpoint keeps per-copy tables), else :func:`tabulated_model`."""
+    if isinstance(model, ProductModel) and model.factors:
+        return product_model([tabulated_model(m, resolution, seed) for m in model.factors], model.name)
+    return tabulated_model(model, resolution, seed)
+
+
 def fields_from_dict(d: dict) -> FieldStore:
     """Rebuild what :meth:`to_dict` of either store wrote."""
     if d["kind"] == ProductFields.kind:
@@ -156,5 +164,5 @@ def fields_from_dict(d: dict) -> FieldStore:
     return TabulatedFields(StateTable.from_state_dict(d["table"]), int(d["state_dim"]), int(d["control_dim"]))
 
 
-__all__ = ["TabulatedFields", "ProductFields", "tabulate_fields", "tabulated_model", "fields_from_dict", "pack_fields",
+__all__ = ["TabulatedFields", "ProductFields", "tabulate_fields", "tabulated_model", "tabulated_for_training", "fields_from_dict", "pack_fields",
            "unpack_fields", "unpack_fields_np"]

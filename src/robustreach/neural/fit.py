@@ -10,6 +10,7 @@ from lightning.pytorch.callbacks import Timer
 from ..uncertainty.model import UncertainModel
 from .config import ValueTrainingConfig
 from .data import CollocationData
+from .fields import tabulated_for_training
 from .module import ValueModule
 from .value import NeuralValue, failure_function
 
@@ -62,6 +63,8 @@ def fit_value(model: UncertainModel, failure: Any, horizon: float, config: Value
     ``weights_only=True``. The result carries the validation history in ``info["history"]``.
     """
     config = config or ValueTrainingConfig()
+    if config.fields_from_table:
+        model = tabulated_for_training(model, config.table_resolution, config.seed)
     module = build_module(model, failure, horizon, config, reference)
     data = build_data(model, failure, config)
     kwargs = with_timer({**trainer_defaults(config, reference is not None), **(trainer_kwargs or {})})
