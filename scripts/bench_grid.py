@@ -16,9 +16,12 @@ Both solve the same problem: truth dynamics, WENO5 + TVD-RK3, CFL 0.8, the tube 
 function with our conservative edge margin folded in (computed here and handed to hj as its target).
 Dissipation: ours is ``solve-grid``'s default (per-node Lax-Friedrichs, ``--dissipation`` picks another);
 hj's ``global_lax_friedrichs`` is per node too for affine dynamics (global over the gradient box only).
+Ghost nodes: ours ``linear`` (the default; ``--boundary`` picks another), hj's default
+``extrapolate_away_from_zero`` (ours ``away``, which reproduces hj's values to float32 rounding).
 The safe sets are compared with ours on a finer grid (per-node LF), interpolated onto the coarse nodes
 (multilinear; a node both grids share takes the reference's own value, so ``V = 0`` on a conservative
-edge stays unsafe): the share of nodes whose sign differs. Peak memory is each process's maximum resident set (``wait4``).
+edge stays unsafe): the share of nodes whose sign differs. Peak memory is each process's maximum
+resident set (``wait4``).
 
 ``--reference-dir`` keeps the reference solves between runs; with ``--keep-hj`` it keeps hj's values,
 whole-process time and peak memory too (``<problem>_hj_<shape>.npz``, keyed by the problem, the target,
@@ -79,11 +82,12 @@ def run_process(cmd: list[str], threads: int, env: dict | None = None) -> tuple[
 
 
 def ours_cmd(system: str, shape: list[int], horizon: float, out: Path, threads: int,
-             dissipation: str = DISSIPATION) -> list[str]:
+             dissipation: str = DISSIPATION, boundary: str = "linear") -> list[str]:
     return [sys.executable, "-m", "robustreach", "--threads", str(max(threads, 1)), "solve-grid",
             f"--system.name={system}", "--model.kind=truth", f"--grid.shape={json.dumps(shape)}",
             f"--grid.horizon={horizon}", "--grid.accuracy=very_high", "--grid.progress=false",
-            f"--solver.cfl={CFL}", f"--solver.dissipation={dissipation}", f"--out={out}"]
+            f"--solver.cfl={CFL}", f"--solver.dissipation={dissipation}", f"--solver.boundary={boundary}",
+            f"--out={out}"]
 
 
 # ---- the hj_reachability worker (runs under --hj-python, no torch) ---------------------------------
@@ -196,7 +200,7 @@ def bench_problem(key: str, args: argparse.Namespace, tmp: Path) -> dict:
         run_env = {**env, "ROBUSTREACH_CACHE_DIR": str(caches / f"rr{r}"),
                    "TORCHINDUCTOR_CACHE_DIR": str(caches / f"inductor{r}")}
         for run in ("cold", "warm"):  # cold: this repeat's caches are empty; warm: the same command again
-            cmd = ours_cmd(system, shape, horizon, out, args.threads, args.dissipation)
+            cmd = ours_cmd(system, shape, horizon, out, args.threads, args.dissipation, args.boundary)
             wall, rss, text = run_process(cmd, args.threads, run_env)
             if wall < row.get(f"ours_{run}", math.inf):
                 row[f"ours_{run}"], row[f"ours_{run}_mb"] = wall, rss
@@ -327,6 +331,8 @@ def main() -> None:
                         help="keep hj's values, time and memory in --reference-dir and reuse them (hj is not rerun)")
     parser.add_argument("--dissipation", default=DISSIPATION, choices=("node", "local", "global"),
                         help="our solve's Lax-Friedrichs rule (solve-grid's default: node)")
+    parser.add_argument("--boundary", default="linear", choices=("linear", "away", "constant"),
+                        help="our ghost-node rule (solve-grid's default: linear; away is hj's)")
     parser.add_argument("--repeat", type=int, default=2,
                         help="interleaved repeats of each process (ours cold, ours warm, hj); the fastest is kept")
     parser.add_argument("--crossover", action="store_true", help="measure the costs behind solver.compile: auto")
