@@ -102,7 +102,13 @@ def scoring_sets(reference, random: int, band_count: int, band: float, seed: int
 
 
 def recipe(key, steps: int, **overrides):
-    """The neural solver's settings for a product (what the study found to matter; see bench_highdim.py)."""
+    """The neural solver's settings for a product (boundary sampling on half of each batch).
+
+    Measured with it (bench_highdim.py, one thread, 2026-12-15): 2-D IoU 0.987; 4-D 0.102 and 6-D 0.013,
+    both with safe sets far too large, which certification empties (uniform points instead: 4-D about
+    0.77 after 4,000 steps, 6-D an empty set). A value floor, pool thinning and frontier times did not move
+    the 6-D figure (0.019-0.029).
+    """
     from robustreach.neural import ValueTrainingConfig
 
     base = dict(steps=steps, batch_points=4096, pool_size=200_000, sampling="boundary",
