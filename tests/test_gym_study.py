@@ -75,6 +75,8 @@ def test_saved_discrete_values_recompute_the_reported_shares_starts_and_hold(stu
     if len(starts):
         filt = DiscreteSafetyFilter.from_checkpoint(out / "robust_grid.npz")
         assert (np.asarray(filt.value(starts)) > filt.level).all()
+        # ... and each has a held control that keeps the model's worst-case next box inside (certified).
+        assert (np.asarray(filt.decide(starts, filt.safe_control(starts)).certified)).all()
 
 
 def test_the_neural_checkpoint_carries_the_certified_level(study):

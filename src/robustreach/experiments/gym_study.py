@@ -139,6 +139,8 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     rng = np.random.default_rng(cfg.seed)
     starts = {name: _starts(f, cfg.episodes, rng) for name, f in filters.items()}
     metrics["starts"] = {name: len(s) for name, s in starts.items()}
+    metrics["start_rule"] = ("uniform in the box, kept where V > level and, for a sample-and-hold filter, some "
+                             "candidate keeps the worst-case next box above the level")
     metrics["start_states"] = {name: np.asarray(s).tolist() for name, s in starts.items()}
     unfiltered_from = next((n for n in ("ours_grid_filter", *filters) if len(starts[n])), None)
     metrics["unfiltered_starts_from"] = unfiltered_from
@@ -206,12 +208,30 @@ def _check_reuse(cfg: GymStudyConfig, out: Path) -> set[str]:
     return found
 
 
-def _starts(safety_filter, count: int, rng: np.random.Generator) -> np.ndarray:
-    """Uniform random states inside the filter's set, or none if the set is (nearly) empty."""
-    try:
-        return inside_starts(safety_filter, count, rng)
-    except ConfigError:
-        return np.zeros((0, safety_filter.value_function.state_dim))
+def _starts(safety_filter, count: int, rng: np.random.Generator, tries: int = 200) -> np.ndarray:
+    """Uniform random states inside the filter's set, or none if the set is (nearly) empty.
+
+    A sample-and-hold filter's set is the recursion evaluated at the state itself: ``V > level`` and some
+    candidate held for ``dt`` keeps the model's worst-case next box above the level. Between the nodes the
+    interpolated ``V`` alone can be positive where no held control is certified (a start there may fail
+    at once: measured on the cart-pole's push policy); a continuous-time filter's set is ``V > level``.
+    """
+    if not isinstance(safety_filter, DiscreteSafetyFilter):
+        try:
+            return inside_starts(safety_filter, count, rng)
+        except ConfigError:
+            return np.zeros((0, safety_filter.value_function.state_dim))
+    dom = safety_filter.value_function.domain
+    lo, hi = np.asarray(dom.lo), np.asarray(dom.hi)
+    found: list[np.ndarray] = []
+    for _ in range(tries):
+        x = rng.uniform(lo, hi, size=(max(64, 4 * count), dom.dim))
+        x = x[np.asarray(safety_filter.value(x)) > safety_filter.level]
+        if len(x):
+            found.extend(x[safety_filter.step.best(x)[1] > safety_filter.level])
+        if len(found) >= count:
+            return np.array(found[:count])
+    return np.zeros((0, dom.dim))
 
 
 def _neural(model, system, cfg: GymStudyConfig, dt: float, reference, grid: Grid, metrics: dict, log):
