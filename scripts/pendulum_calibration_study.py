@@ -180,6 +180,34 @@ def stage_sets(ensemble, system, cfg, seed: int, grid, truth_safe, levels: list[
     return out
 
 
+def plot_tradeoff(result: dict, path: Path) -> None:
+    """Recovered against held-out thetadot coverage, one line a seed: the calibrated levels, ours, the
+    calibrated bounds at ours' coverage and at 1 - eps with the width floor."""
+    from matplotlib.figure import Figure
+
+    from robustreach.files import save_figure
+
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
+    for i, (key, rows) in enumerate(result.items()):
+        color = f"C{i}"
+        levels = sorted((v["heldout_coverage"][-1], v["recovered"]) for k, v in rows.items()
+                        if k.startswith("calibrated at 0") and "width" not in k)
+        ax.plot([c * 100 for c, _ in levels], [r * 100 for _, r in levels], "o-", color=color,
+                label=f"calibrated at 1 - eps, {key}")
+        for name, marker in (("ours (alpha = gamma = 3)", "s"), ("calibrated at ours' held-out coverage", "x"),
+                             ("calibrated at 0.99, width floor", "^")):
+            if name in rows:
+                v = rows[name]
+                ax.plot(v["heldout_coverage"][-1] * 100, v["recovered"] * 100, marker, color=color, ms=8,
+                        mfc="none" if marker != "x" else None, label=name if i == 0 else None)
+    ax.set_xlabel("held-out coverage of thetadot errors [%]")
+    ax.set_ylabel("safe set recovered [%]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    save_figure(fig, path, dpi=150, bbox_inches="tight")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--stage", choices=["scores", "sets"], required=True)
@@ -190,6 +218,7 @@ def main() -> None:
     ap.add_argument("--reference", action="store_true", help="also solve ours and calibrated at 0.99 (floor 0.1)")
     ap.add_argument("--ensembles", default="results/pendulum_ablation/ensembles")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--plot", default=None, help="sets stage: also draw recovered against coverage (.png)")
     args = ap.parse_args()
     quiet_lightning()
     cfg = PendulumStudyConfig(neural=False, grid_shape=[args.grid, args.grid])
@@ -211,6 +240,8 @@ def main() -> None:
             result[key] = (stage_scores(ensemble, system, cfg, seed) if args.stage == "scores" else
                            stage_sets(ensemble, system, cfg, seed, grid, truth_safe, args.levels, args.reference))
             write_json(out_path, result)
+    if args.plot and args.stage == "sets":
+        plot_tradeoff(result, Path(args.plot))
     print(f"wrote {out_path}")
 
 
