@@ -14,7 +14,10 @@ from robustreach.systems import ControlAffineSystem, DoubleIntegrator, InvertedP
 from robustreach.systems.product import ProductSystem
 from robustreach.value.product import ProductValue, product_model
 
-SETTINGS = SolverSettings(upwind="weno5", integrator="tvd_rk3", compile=False)
+# Global Lax-Friedrichs in both the 2-D and the 4-D solves: the 4-D test below measures the product against the
+# 2-D solves' error of the same scheme (per-node dissipation sharpens the 2-D solves more than the 4-D kink
+# where the copies' values cross, so the yardstick would be a different scheme's).
+SETTINGS = SolverSettings(upwind="weno5", integrator="tvd_rk3", dissipation="global", compile=False)
 DECLARED = {"name": "cart", "states": [{"name": "x", "lo": -1.0, "hi": 1.0}, {"name": "v", "lo": -2.0, "hi": 2.0}],
             "controls": {"names": ["a"], "lo": [-1.0], "hi": [1.0]}, "keep_in": [{"state": "x", "abs_le": 0.8}]}
 
