@@ -3,7 +3,6 @@ scored against the exact reference ``min_i V_i``."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 import torch
 
 from robustreach.checkpoints import load_value
@@ -17,14 +16,6 @@ from robustreach.neural.value import NeuralValue
 from robustreach.systems import DoubleIntegrator, InvertedPendulum
 from robustreach.systems.product import ProductSystem
 from robustreach.value.product import ProductModel, ProductValue, product_model
-
-
-@pytest.fixture
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _product():

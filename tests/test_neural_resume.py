@@ -4,7 +4,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -58,23 +57,13 @@ def test_validation_runs_once_a_step_when_the_interval_divides_the_steps(problem
     assert [h["step"] for h in value.info["history"]] == [5, 10]
 
 
-class _Payload:
-    """Unpickling it writes ``marker``: what an attacker's checkpoint would do."""
-
-    def __init__(self, marker: Path) -> None:
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        return (exec, (f"open({self.marker!r}, 'w').write('ran')",))
-
-
 @pytest.fixture
-def crafted(tmp_path, monkeypatch):
+def crafted(tmp_path, monkeypatch, code_payload):
     """A resumable-looking value-fit checkpoint carrying a payload, with the unsafe override set."""
     monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
     marker, path = tmp_path / "marker", tmp_path / "evil.ckpt"
     torch.save({"state_dict": {"net.layers.linears.0.weight": torch.zeros(2, 2)}, "optimizer_states": [],
-                "loops": {}, "epoch": 0, "global_step": 0, "callbacks": {"x": _Payload(marker)}}, path)
+                "loops": {}, "epoch": 0, "global_step": 0, "callbacks": {"x": code_payload(marker)}}, path)
     torch.load(path)  # the payload is live: an unrestricted load runs it
     assert marker.read_text() == "ran"
     marker.unlink()

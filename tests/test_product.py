@@ -22,15 +22,6 @@ DECLARED = {"name": "cart", "states": [{"name": "x", "lo": -1.0, "hi": 1.0}, {"n
             "controls": {"names": ["a"], "lo": [-1.0], "hi": [1.0]}, "keep_in": [{"state": "x", "abs_le": 0.8}]}
 
 
-@pytest.fixture
-def one_thread():
-    """One torch thread: on a shared 2-core machine two threads can run several times slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _copies() -> tuple[DoubleIntegrator, DoubleIntegrator]:
     return DoubleIntegrator(max_accel=1.0, bound=1.0), DoubleIntegrator(max_accel=0.5, bound=0.8)
 
