@@ -2,7 +2,8 @@
 and the least-restrictive filter in closed loop. Study files compose these and only orchestrate."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -95,4 +96,10 @@ def closed_loop(plant: ControlAffineSystem, value: ValueFunction, starts: Tensor
     return rollout(plant, filt, starts, dt, duration, nominal=nominal, integrator=integrator, generator=gen)
 
 
-__all__ = ["GridSolve", "solve_on_grid", "load_solve", "device_arguments", "values_on", "starts_inside", "closed_loop"]
+__all__ = ["GridSolve", "solve_on_grid", "load_solve", "device_arguments", "values_on", "starts_inside", "closed_loop",
+           "plain_config"]
+
+
+def plain_config(cfg) -> dict:
+    """A study config dataclass as plain JSON values (paths and other objects as strings), for metrics.json."""
+    return json.loads(json.dumps(asdict(cfg), default=str))

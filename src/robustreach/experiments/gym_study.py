@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +43,7 @@ from ..systems import make_system
 from ..uncertainty import BoundsConfig, build_uncertain_model
 from ..uncertainty.calibrated import calibrated_bounds
 from ..uncertainty.coverage import coverage_table
-from .common import device_arguments, load_solve, solve_on_grid
+from .common import device_arguments, load_solve, plain_config, solve_on_grid
 from .gym_config import GymStudyConfig
 from .gym_episodes import BatchPolicy, run_episodes
 from .gym_figures import plot_episode_pair, plot_set_slice
@@ -96,7 +96,7 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     models = {"ours": build_uncertain_model(system, BoundsConfig(kind="ours", **bounds), ensemble),
               "mean": build_uncertain_model(system, BoundsConfig(kind="mean", **bounds), ensemble),
               "calibrated": calibrated_bounds(ensemble, system, calibration, cfg.calibration_level, training=data)}
-    metrics: dict = {"config": _plain(asdict(cfg)), "env": cfg.env, "dt": dt,
+    metrics: dict = {"config": plain_config(cfg), "env": cfg.env, "dt": dt,
                      "data": {"samples": len(data), "labels": data.meta["collection"]["labels"]},
                      "coverage": coverage_table(models, {"set_state resets over the box (as training)": heldout,
                                                          "env resets, long runs (off distribution)": off})}
@@ -194,7 +194,7 @@ def _check_reuse(cfg: GymStudyConfig, out: Path) -> set[str]:
     """Record the run's settings in ``out/study_config.json``; with ``cfg.reuse``, the files of an earlier run
     there, made with the same settings of everything they depend on (:data:`_REUSE_KEYS`), that this run
     loads instead of computing."""
-    settings = {k: v for k, v in _plain(asdict(cfg)).items() if k not in ("neural", "reuse")}
+    settings = {k: v for k, v in plain_config(cfg).items() if k not in ("neural", "reuse")}
     path = out / "study_config.json"
     found: set[str] = set()
     if cfg.reuse and path.exists():
@@ -272,8 +272,6 @@ def _neural(model, system, cfg: GymStudyConfig, dt: float, reference, grid: Grid
     return neural, filt
 
 
-def _plain(obj):
-    return json.loads(json.dumps(obj, default=str))
 
 
 __all__ = ["run_gym_study", "GymStudyConfig", "FILTERS", "solve_held"]

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +23,7 @@ from ..systems import ControlAffineSystem
 from ..uncertainty import BoundsConfig, build_uncertain_model, coverage_report
 from ..uncertainty.coverage import coverage_table
 from ..uncertainty.model import UncertainModel
-from .common import device_arguments, solve_on_grid, starts_inside
+from .common import device_arguments, plain_config, solve_on_grid, starts_inside
 
 METHODS = ("ours", "mean", "conformal", "partial", "calibrated")
 LABELS = {"truth": "ground truth", "ours": "ours", "mean": "B1 mean dynamics", "conformal": "B2 conformal",
@@ -187,7 +187,7 @@ def run_pendulum_study(cfg: PendulumStudyConfig, out: str | Path, log=print) -> 
     log(f"ground truth: {truth_safe.mean():.1%} of the grid is safe")
 
     ensemble, data = train_ensemble(system, cfg, cfg.train_samples, cfg.seed)
-    metrics: dict = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "methods": {}}
+    metrics: dict = {"config": plain_config(cfg), "methods": {}}
     solved_values: dict[str, GridValue] = {}
     heldout = heldout_rollouts(system, cfg, cfg.seed)
     # Off the training distribution: long rollouts from near upright (coverage is promised only on the

@@ -23,7 +23,6 @@ from __future__ import annotations
 import copy
 import json
 import time
-from dataclasses import asdict
 from pathlib import Path
 from typing import Callable
 
@@ -42,7 +41,7 @@ from ..uncertainty import BoundsConfig, build_uncertain_model, system_model
 from ..uncertainty.model import UncertainModel
 from ..value import LiftedValue, ValueFunction
 from . import common
-from .common import GridSolve, load_solve, values_on
+from .common import GridSolve, load_solve, plain_config, values_on
 from .turtlebot_calibrated import calibrated_model, coverage_metrics, record_held_out
 from .turtlebot_config import TurtleBotDataConfig, TurtleBotEvalConfig, TurtleBotStudyConfig
 from .turtlebot_figures import make_figures, pick_spread, vehicle_loop
@@ -188,7 +187,7 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print, r
     values: dict[str, ValueFunction] = {"mean": solves["mean"].value, "ours_grid": solves["ours_grid"].value,
                                         "dubins": LiftedValue(solves["dubins"].value, vehicle.domain)}
     values.update({k: solves[k].value for k in ("truth", "calibrated") if k in solves})
-    metrics: dict = {"config": json.loads(json.dumps(asdict(cfg), default=str)),
+    metrics: dict = {"config": plain_config(cfg),
                      "data": {"samples": len(data), "trajectories": data.meta["trajectories"],
                               "omega_quantiles_1_50_99": omega_q},
                      "convergence": {k: s.check for k, s in solves.items()}}
