@@ -47,10 +47,11 @@ def keep_in_q(x: torch.Tensor) -> torch.Tensor:
     return 1.0 - x[:, 0].abs()
 
 
-def solve_pendulum(steps: int | None = 25, **kw) -> tuple[DiscreteGridValue, UncertainModel]:
+def solve_pendulum(steps: int | None = 25, save_every: int | None = None,
+                   **kw) -> tuple[DiscreteGridValue, UncertainModel]:
     model = pendulum_like()
     grid = Grid.from_domain(model.domain, (41, 41))
     settings = DiscreteSettings(dt=0.1, substeps=4, controls_per_axis=5, **kw)
-    sol = solve_discrete(model, keep_in_q, grid, settings, steps=steps, **CPU)
+    sol = solve_discrete(model, keep_in_q, grid, settings, steps=steps, save_every=save_every, **CPU)
     system = {"name": "pendulum_like_test"}
     return DiscreteGridValue.from_solution(sol, grid, system, model.controls, model.domain), model

@@ -116,3 +116,26 @@ def test_certify_sample_and_hold_finds_a_level_the_rollouts_respect():
     slow = certify_sample_and_hold(value, model, 10 * value.dt, 300, steps=5, levels=[0.0], require="failure",
                                    failure=keep_in_q, policy=lambda x: torch.zeros(x.shape[0], 1))
     assert not slow.certified and slow.refuted[0] > 0
+
+
+def test_reserves_certify_a_hold_on_a_shorter_horizon_where_the_final_value_certifies_none(tmp_path):
+    value, _ = solve_pendulum(steps=20, save_every=5)
+    value = load_value(value.save(tmp_path / "snapshots.npz"))  # the snapshots travel with the checkpoint
+    reserves = value.reserve_steps()
+    assert [t for t, _ in reserves] == pytest.approx([1.5, 1.0, 0.5])  # shorter than K dt = 2 s, longest first
+    plain, filt = DiscreteSafetyFilter(value, reserves=False), DiscreteSafetyFilter(value)
+    x = np.random.default_rng(5).uniform([-1, -3], [1, 3], (3000, 2))
+    u = np.random.default_rng(6).uniform(-2, 2, (3000, 1))
+    a, b = plain.decide(x, u), filt.decide(x, u)
+    # Where V_K certifies a candidate, the reserves change nothing.
+    assert np.array_equal(a.certified, b.certified) and np.array_equal(a.control[a.certified], b.control[b.certified])
+    assert (b.horizon[b.certified] == pytest.approx(2.0)) and (a.horizon[~a.certified] == 0).all()
+    rescued = ~b.certified & (b.horizon > 0)
+    assert rescued.sum() > 0, "the sets shrink with the horizon here, so some state needs a reserve"
+    for t, step in reserves:
+        rows = rescued & (b.horizon == t)
+        # The applied control's worst-case next box stays in that snapshot's set, and no longer one certifies.
+        assert (step.worst_next(x[rows], b.control[rows]) > 0).all()
+        for longer, other in reserves:
+            if longer > t and rows.any():
+                assert (other.best(x[rows])[1] <= 0).all()

@@ -62,11 +62,12 @@ def run_episodes(env_id: str, env_kwargs: dict, state_dim: int, policy: BatchPol
     checks: with a sample-and-hold filter (one with a ``step``, :class:`~robustreach.filter.discrete.
     DiscreteSafetyFilter`), filled with what separates model error from the filter's own limits:
     ``steps`` (filtered steps), ``uncertified`` (steps where no candidate kept the model's worst-case next
-    box inside the set: the guarantee had run out) and ``outside_box`` (steps where the env's next state
+    box inside the set: the guarantee had run out), ``reserve`` (of those, steps certified on a shorter
+    horizon's snapshot, the filter's reserves) and ``outside_box`` (steps where the env's next state
     left the model's box for the applied control: the plant outside the learned bounds).
     """
     if checks is not None:
-        checks.update(steps=0, uncertified=0, outside_box=0)
+        checks.update(steps=0, uncertified=0, reserve=0, outside_box=0)
     episodes: list[Episode] = []
     envs: list[GymPlant] = []
     for a in range(0, len(starts), batch):
@@ -108,6 +109,8 @@ def _run_block(plants: list[GymPlant], rows: np.ndarray, policy: BatchPolicy, fa
         if box is not None:
             checks["steps"] += len(idx)
             checks["uncertified"] += int((~np.asarray(d.certified, bool)).sum())
+            horizon = np.asarray(getattr(d, "horizon", np.zeros(len(idx))), np.float64)
+            checks["reserve"] += int(((horizon > 0) & ~np.asarray(d.certified, bool)).sum())
         for j, uj in zip(idx, u):
             xn, terminated, truncated = plants[j].step(uj)
             x[j] = xn

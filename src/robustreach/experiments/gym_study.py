@@ -54,7 +54,8 @@ FILTERS = ("mean_filter", "ours_grid_filter", "ours_neural_filter", "ours_contin
 def solve_held(model, system, grid: Grid, cfg: GymStudyConfig, dt: float) -> DiscreteGridValue:
     """The discrete-time (sample-and-hold) robust value of ``model`` over ``cfg.holds`` holds of ``dt``."""
     settings = DiscreteSettings(dt=dt, substeps=cfg.substeps, controls_per_axis=cfg.controls_per_axis)
-    sol = solve_discrete(model, system.failure, grid, settings, cfg.holds, device="cpu")
+    sol = solve_discrete(model, system.failure, grid, settings, cfg.holds, save_every=cfg.reserve_every or None,
+                         device="cpu")
     return DiscreteGridValue.from_solution(sol, grid, system.describe(), system.controls, system.domain,
                                            {"model": model.name, "holds": cfg.holds})
 
@@ -147,7 +148,7 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     metrics["policies"] = {}
     for policy in cfg.policies:
         row: dict = {"failure_rate": {}, "intervention_rate": {}, "mean_time_to_failure": {}, "outside_rate": {},
-                     "uncertified_rate": {}, "outside_box_rate": {}}
+                     "uncertified_rate": {}, "reserve_rate": {}, "outside_box_rate": {}}
         runs = {"unfiltered": (None, starts[unfiltered_from] if unfiltered_from else []),
                 **{n: (f, starts[n]) for n, f in filters.items()}}
         for name, (filt, xs) in runs.items():
@@ -164,7 +165,7 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
             row["failure_rate"][name], row["mean_time_to_failure"][name] = s["failure_rate"], s["mean_time_to_failure"]
             row["intervention_rate"][name] = s["intervention_rate"] if filt is not None else None
             row["outside_rate"][name] = s["outside_rate"] if filt is not None else None
-            for key in ("uncertified", "outside_box"):  # sample-and-hold filters only (their model boxes)
+            for key in ("uncertified", "reserve", "outside_box"):  # sample-and-hold filters only (their model boxes)
                 row[f"{key}_rate"][name] = checks[key] / checks["steps"] if checks.get("steps") else None
             row.setdefault("failures", {})[name] = s["failures"]
         metrics["policies"][policy] = row
@@ -186,8 +187,8 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
 _REUSABLE = ("ensemble.ckpt", "robust_grid.npz", "mean_grid.npz", "calibrated_grid.npz", "continuous_grid.npz")
 # What the reusable files depend on (the neural fit, the episodes and the policies do not change them).
 _REUSE_KEYS = ("env", "system", "collection", "calibration_samples", "ensemble", "alpha", "gamma", "calibration_level",
-               "grid_shape", "holds", "substeps", "controls_per_axis", "continuous_horizon", "accuracy", "seed",
-               "trainer")
+               "grid_shape", "holds", "substeps", "controls_per_axis", "reserve_every", "continuous_horizon", "accuracy",
+               "seed", "trainer")
 
 
 def _check_reuse(cfg: GymStudyConfig, out: Path) -> set[str]:

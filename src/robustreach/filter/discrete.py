@@ -9,7 +9,12 @@ and the lowest value ``W`` over that box (``W`` at most the interpolated ``V`` a
 
 - ``W(x, u_nominal) > level``: the nominal control is applied (every next state is inside ``{V > level}``);
 - otherwise the candidate control with the highest ``W`` is applied (``intervened``); ``certified``
-  says whether even that one keeps every next state inside.
+  says whether even that one keeps every next state inside;
+- reserves: where no candidate is certified on ``V_K`` and the value stores earlier snapshots ``V_k``
+  (solved with ``save_every``), the candidate with the highest worst-case next value on the longest
+  shorter horizon that certifies one is applied instead (``horizon`` says which: ``K dt`` when certified on
+  ``V_K``, ``k dt`` on a reserve, 0 when none). A finite horizon's set is not invariant; the reserves
+  keep a certified hold, for fewer holds, where the ``V_K`` check alone would only give its best effort.
 
 ``level = value.level + threshold``. Inputs are checked by :class:`~robustreach.filter.inputs.InputChecker`
 exactly as in :class:`~robustreach.filter.SafetyFilter`: bad states always raise; ``outside="safe"``
@@ -47,6 +52,9 @@ class DiscreteDecision(NamedTuple):
     control: applied; intervened: the nominal control was not applied; value: ``V(x)``; next_value: the
     worst-case next value of the applied control; certified: ``next_value > level`` (every next state of
     the model stays in the set); invalid_nominal, outside: as in :class:`~robustreach.filter.FilterDecision`.
+    horizon: the time-to-go of the value whose set the applied control's worst-case next box stays in
+    (``V_K``'s horizon, inf for a converged value, when certified; a reserve's when only that certifies;
+    0 when none; module docstring).
     """
 
     control: Any
@@ -56,6 +64,7 @@ class DiscreteDecision(NamedTuple):
     certified: Any
     invalid_nominal: Any
     outside: Any
+    horizon: Any
 
 
 class DiscreteSafetyFilter:
@@ -64,18 +73,21 @@ class DiscreteSafetyFilter:
     value: a :class:`DiscreteGridValue` (its own ``dt``, candidates and box settings), or a
     :class:`GridValue` plus ``dt`` (then ``candidates`` default to each control's bounds and 0, and
     ``substeps``/``interpolation``/``edges`` to 4/``separable``/``conservative``). threshold: added to
-    ``value.level``. outside, on_invalid: ``"raise"`` or ``"safe"`` (module docstring).
+    ``value.level``. outside, on_invalid: ``"raise"`` or ``"safe"`` (module docstring). reserves: fall back
+    to the value's stored shorter-horizon snapshots where ``V_K`` certifies no candidate (module docstring).
     """
 
     def __init__(self, value: GridValue, threshold: float = 0.0, outside: Literal["raise", "safe"] = "raise",
                  on_invalid: Literal["raise", "safe"] = "raise", dt: float | None = None,
                  candidates: Any = None, substeps: int | None = None, interpolation: str | None = None,
-                 edges: str | None = None) -> None:
+                 edges: str | None = None, reserves: bool = True) -> None:
+        self.reserves: list = []
         if isinstance(value, DiscreteGridValue):
             if any(a is not None for a in (dt, candidates, substeps, interpolation, edges)):
                 raise ValueError("a DiscreteGridValue carries its own dt, candidates and box settings; "
                                  "its guarantee holds for those only")
             self.step = value.held_step()
+            self.reserves = value.reserve_steps() if reserves else []
         elif isinstance(value, GridValue):
             if dt is None:
                 raise ValueError("a continuous-time GridValue needs dt= (the hold) for a one-step look-ahead")
@@ -135,7 +147,8 @@ class DiscreteSafetyFilter:
         d, kind = self._decide(x, u_nominal)
         return DiscreteDecision(kind.out(d.control), kind.out(d.intervened, boolean=True), kind.out(d.value),
                                 kind.out(d.next_value), kind.out(d.certified, boolean=True),
-                                kind.out(d.invalid_nominal, boolean=True), kind.out(d.outside, boolean=True))
+                                kind.out(d.invalid_nominal, boolean=True), kind.out(d.outside, boolean=True),
+                                kind.out(d.horizon))
 
     def _decide(self, x: Any, u_nominal: Any) -> tuple[DiscreteDecision, InputKind]:
         xs, kind, beyond = self.inputs.states(x)
@@ -153,7 +166,17 @@ class DiscreteSafetyFilter:
             rows = np.flatnonzero(~passes)
             u_best, best = self.step.best(xs[rows])
             u[rows], nxt[rows] = u_best, best
-        return DiscreteDecision(u, ~passes, v, nxt, nxt > self.level, invalid, beyond), kind
+        certified = nxt > self.level
+        main = self.value_function.horizon
+        horizon = np.where(certified, np.inf if main is None else float(main), 0.0)
+        for t, step in self.reserves:  # longest first; only rows that nothing has certified yet
+            rows = np.flatnonzero(horizon == 0.0)
+            if not len(rows):
+                break
+            u_r, best_r = step.best(xs[rows])
+            ok = best_r > self.level
+            u[rows[ok]], horizon[rows[ok]] = u_r[ok], t
+        return DiscreteDecision(u, ~passes, v, nxt, certified, invalid, beyond, horizon), kind
 
     def __repr__(self) -> str:
         name = self.value_function.system.get("name")

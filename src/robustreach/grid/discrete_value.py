@@ -68,6 +68,16 @@ class HeldStep:
         low = torch.where(charged, self.edge_value - box.excess, low)
         return low.numpy()
 
+    def on(self, value_grid: np.ndarray) -> "HeldStep":
+        """The same look-ahead (boxes, bounds, candidates) on another value over the same grid: an earlier
+        snapshot ``V_k`` of the recursion (a reserve of :class:`DiscreteGridValue`)."""
+        if tuple(np.shape(value_grid)) != tuple(self.grid.shape):
+            raise ValueError(f"value has shape {np.shape(value_grid)}; the grid has {tuple(self.grid.shape)}")
+        other = object.__new__(HeldStep)
+        other.__dict__.update(self.__dict__)
+        other.v_flat = torch.from_numpy(np.ascontiguousarray(value_grid, dtype=np.float64).reshape(-1))
+        return other
+
     def candidate_values(self, x: np.ndarray) -> np.ndarray:
         """``(B, C)``: :meth:`worst_next` of every candidate control at every state."""
         B, C = x.shape[0], self.candidates.shape[0]
@@ -143,6 +153,20 @@ class DiscreteGridValue(GridValue):
             self._held = HeldStep(self, self.dt, self.candidates, self.substeps, self.interpolation, self.edges,
                                   self.edge_value)
         return self._held
+
+    def reserve_steps(self) -> list[tuple[float, HeldStep]]:
+        """``(horizon, look-ahead)`` on each stored snapshot ``V_k`` with ``0 < k dt < horizon``, longest first.
+
+        ``{V_k > level}`` grows as ``k`` falls (the recursion is monotone), and from a node there some
+        candidate keeps the next box in ``{V_(k-1) > level}``: a filter that can no longer certify a hold on
+        ``V_K`` can still certify one on a shorter horizon (:class:`~robustreach.filter.discrete.
+        DiscreteSafetyFilter`'s reserves), which only guarantees fewer holds.
+        """
+        if self.times is None or self.horizon is None:
+            return []
+        main = self.held_step()
+        keep = [i for i, t in enumerate(self.times) if 0 < t < self.horizon - 1e-9]
+        return [(float(self.times[i]), main.on(self.values_grid[i])) for i in sorted(keep, key=lambda i: -self.times[i])]
 
     def stored_arrays(self) -> dict[str, np.ndarray]:
         return {**super().stored_arrays(), "candidates": self.candidates, "dt": np.array(self.dt),
