@@ -5,7 +5,8 @@ The 6-D product of three copies of exactly the shipped robust pendulum problem
 ``[theta1, thetadot1, theta2, thetadot2, theta3, thetadot3]``, one torque per copy. The neural value is fitted
 with the high-dimensional recipe (``highdim_problems.recipe``), certified by worst-case rollouts under the
 learned model (its level is the certified one), scored against the exact reference ``min_i V_i`` of the
-shipped 201 x 201 grid, and written with one field table per copy (``SafetyFilter.from_checkpoint`` loads it).
+shipped 201 x 201 grid, and written with one field table per copy (``SafetyFilter.from_checkpoint`` loads it). A certified set that
+is empty on the scored samples is not written (exit status 2) unless ``--keep-empty``.
 
     nice python scripts/make_highdim_checkpoints.py [--steps 6000] [--out checkpoints/highdim]
 """
@@ -27,6 +28,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=6000)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--certify-samples", type=int, default=20_000)
+    parser.add_argument("--keep-empty", action="store_true", help="write the checkpoint even if its certified set is empty")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="ValueTrainingConfig overrides (JSON)")
     args = parser.parse_args()
 
@@ -52,10 +54,15 @@ def main() -> None:
     after = score(value, sets, cert.delta)
     value.info.update(certificate=cert.to_dict(), scores={"before": before, "after": after}, fit_wall_s=fit_s,
                       reference="min_i V_i of checkpoints/pendulum/robust_grid.npz (exact for the product)")
+    report = {"fit_wall_s": fit_s, "certificate": cert.to_dict(), "before": before, "after": after,
+              "filter_latency_us": filter_latency_us(value)}
+    if after["random"]["safe_count"] == 0 and not args.keep_empty:
+        # An empty certified set is no checkpoint to ship: say so and leave the shipped directory alone.
+        print(json.dumps({**report, "checkpoint": None, "why": "the certified set is empty on the scored samples"},
+                         indent=1))
+        sys.exit(2)
     path = value.save(args.out / "pendulum_x3_neural.ckpt")
-    print(json.dumps({"checkpoint": str(path), "size_mb": path.stat().st_size / 1e6, "fit_wall_s": fit_s,
-                      "certificate": cert.to_dict(), "before": before, "after": after,
-                      "filter_latency_us": filter_latency_us(value)}, indent=1))
+    print(json.dumps({**report, "checkpoint": str(path), "size_mb": path.stat().st_size / 1e6}, indent=1))
 
 
 if __name__ == "__main__":
