@@ -104,17 +104,19 @@ def scoring_sets(reference, random: int, band_count: int, band: float, seed: int
 def recipe(key, steps: int, **overrides):
     """The neural solver's settings for a product (boundary sampling on half of each batch).
 
-    Above 2-D: Adam at 5e-4 (not the 2-D pendulum's 1e-3) and a value floor of 0.3 (the exact value of
+    Above 2-D: Adam at 3e-4 (not the 2-D pendulum's 1e-3) and a value floor of 0.3 (the exact value of
     ``max(l, -0.3)``: same zero level set, flat deep in the BRT). At 1e-3 the 4-D and 6-D fits diverge
     during the time curriculum (training loss 0.42 -> 0.57) into a safe set far too large (4-D, 2,000
     steps: IoU 0.18, 82% false-safe; 3e-4: 0.86, 0.4%); gradient clipping at 1.0 does not prevent it. The
     rate was chosen on the held-out VI residual (no reference): 6-D, 3,000 steps with the floor, 1e-3
-    clipped 0.111, 3e-4 0.093, 5e-4 0.083. The grid's conservative edges were not the cause: the copies'
-    zero level sets do not depend on them (tests/test_neural_product.py).
+    clipped 0.111, 3e-4 0.093, 5e-4 0.083; but 5e-4 over 12,000 steps diverged the same way (6-D IoU
+    0.026, 97% false-safe), while 3e-4 held over 8,000 steps (no floor: IoU 0.51, 1.5%). The grid's
+    conservative edges were not the cause: the copies' zero level sets do not depend on them
+    (tests/test_neural_product.py).
     """
     from robustreach.neural import ValueTrainingConfig
 
-    high = dict(lr=5e-4, value_floor=0.3) if len(PROBLEMS.get(key, ())) > 1 else {}  # products of 2-D copies
+    high = {"lr": 3e-4, "value_floor": 0.3} if len(PROBLEMS.get(key, ())) > 1 else {}  # products of 2-D copies
     base = dict(steps=steps, batch_points=4096, pool_size=200_000, sampling="boundary",
                 residual_fraction=0.5, residual_candidates=32768, residual_keep=0.25, residual_refresh_every=50,
                 validation_interval=steps, table_resolution=201, compile=True, **high)
