@@ -123,7 +123,7 @@ def test_reserves_certify_a_hold_on_a_shorter_horizon_where_the_final_value_cert
     value = load_value(value.save(tmp_path / "snapshots.npz"))  # the snapshots travel with the checkpoint
     reserves = value.reserve_steps()
     assert [t for t, _ in reserves] == pytest.approx([1.5, 1.0, 0.5])  # shorter than K dt = 2 s, longest first
-    plain, filt = DiscreteSafetyFilter(value, reserves=False), DiscreteSafetyFilter(value)
+    plain, filt = DiscreteSafetyFilter(value), DiscreteSafetyFilter(value, reserves=True)
     x = np.random.default_rng(5).uniform([-1, -3], [1, 3], (3000, 2))
     u = np.random.default_rng(6).uniform(-2, 2, (3000, 1))
     a, b = plain.decide(x, u), filt.decide(x, u)

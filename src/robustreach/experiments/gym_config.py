@@ -45,8 +45,9 @@ class GymStudyConfig:
         grid_shape: every grid solve's nodes.
         holds: discrete-time horizon in env steps (``holds * dt`` seconds).
         substeps, controls_per_axis: the discrete solver's box integration and held-control candidates.
-        reserve_every: store the discrete values' snapshots every this many holds (0: none), the filters'
-            reserves where the full horizon certifies no held control (:class:`DiscreteSafetyFilter`).
+        reserve_every: store the discrete values' snapshots every this many holds (0: none) and give the
+            filters reserves where the full horizon certifies no held control (:class:`DiscreteSafetyFilter`;
+            measured: no fewer failures, larger checkpoints, so off by default).
         continuous_horizon, accuracy: the continuous-time grid solve shown for comparison.
         neural: also solve ours with the neural solver (certified for the hold); value: its training.
         certify_samples: starts of the neural value's sample-and-hold certification and of its margin.
@@ -73,7 +74,7 @@ class GymStudyConfig:
     holds: int = 75
     substeps: int = 4
     controls_per_axis: int = 9
-    reserve_every: int = 15
+    reserve_every: int = 0
     continuous_horizon: float = 1.0
     accuracy: str = "high"
     neural: bool = True

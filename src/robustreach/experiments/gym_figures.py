@@ -13,14 +13,16 @@ from ..value import ValueFunction
 
 COLORS = {"ours_grid": "tab:blue", "ours_neural": "tab:purple", "ours_continuous": "tab:cyan",
           "mean_grid": "tab:orange", "calibrated_grid": "tab:green"}
-LABELS = {"ours_grid": "ours, discrete time (grid)", "ours_neural": "ours, neural (certified for the hold)",
+LABELS = {"ours_grid": "ours, discrete time (grid)", "ours_neural": "ours, neural (level certified for the hold)",
           "ours_continuous": "ours, continuous time (grid)", "mean_grid": "mean dynamics, discrete time",
           "calibrated_grid": "calibrated, discrete time"}
 
 
 def plot_set_slice(values: dict[str, ValueFunction], grid: Grid, system: ControlAffineSystem, path: Path,
-                   dims: tuple[int, int] = (0, 1)) -> Path:
-    """Each set's boundary ``{V = level}`` on the plane of ``dims`` with the other states at 0."""
+                   dims: tuple[int, int] = (0, 1), labels: dict[str, str] | None = None) -> Path:
+    """Each set's boundary ``{V = level}`` on the plane of ``dims`` with the other states at 0
+    (``labels`` override the legend's :data:`LABELS`)."""
+    labels = {**LABELS, **(labels or {})}
     import warnings
 
     from matplotlib.figure import Figure
@@ -45,7 +47,7 @@ def plot_set_slice(values: dict[str, ValueFunction], grid: Grid, system: Control
         with warnings.catch_warnings():  # a set that misses the slice has no boundary
             warnings.simplefilter("ignore")
             ax.contour(A, B, plane, levels=[0.0], colors=[COLORS.get(key, "k")], linewidths=1.8)
-        handles.append(Line2D([], [], color=COLORS.get(key, "k"), lw=1.8, label=LABELS.get(key, key)))
+        handles.append(Line2D([], [], color=COLORS.get(key, "k"), lw=1.8, label=labels.get(key, key)))
     names = system.domain.names
     others = ", ".join(f"{n} = 0" for i, n in enumerate(names) if i not in dims)
     ax.set_xlabel(names[dims[0]])

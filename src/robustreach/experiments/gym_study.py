@@ -122,9 +122,10 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
         cont.value.save(out / "continuous_grid.npz")
     t = lap("continuous_s", t)
 
-    filters = {"mean_filter": DiscreteSafetyFilter(values["mean_grid"], outside="safe"),
-               "ours_grid_filter": DiscreteSafetyFilter(values["ours_grid"], outside="safe"),
-               "calibrated_grid_filter": DiscreteSafetyFilter(values["calibrated_grid"], outside="safe"),
+    held = {"outside": "safe", "reserves": cfg.reserve_every > 0}
+    filters = {"mean_filter": DiscreteSafetyFilter(values["mean_grid"], **held),
+               "ours_grid_filter": DiscreteSafetyFilter(values["ours_grid"], **held),
+               "calibrated_grid_filter": DiscreteSafetyFilter(values["calibrated_grid"], **held),
                "ours_continuous_filter": SafetyFilter(values["ours_continuous"], outside="safe")}
     if cfg.neural:
         neural, filters["ours_neural_filter"] = _neural(models["ours"], system, cfg, dt, values["ours_continuous"], grid,
@@ -172,7 +173,9 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
         log(f"{policy}: failure rates {row['failure_rate']}")
     t = lap("closed_loop_s", t)
 
-    plot_set_slice(values, grid, system, out / "sets.png")
+    uncertified = cfg.neural and not metrics["neural"]["certified"]
+    plot_set_slice(values, grid, system, out / "sets.png",
+                   labels={"ours_neural": "ours, neural (level raised, NOT certified)"} if uncertified else None)
     if len(starts["ours_grid_filter"]):
         metrics["figure_episode"] = plot_episode_pair(plant, filters["ours_grid_filter"], system, fail, cfg, starts,
                                                       out / "episode.png")

@@ -10,11 +10,13 @@ and the lowest value ``W`` over that box (``W`` at most the interpolated ``V`` a
 - ``W(x, u_nominal) > level``: the nominal control is applied (every next state is inside ``{V > level}``);
 - otherwise the candidate control with the highest ``W`` is applied (``intervened``); ``certified``
   says whether even that one keeps every next state inside;
-- reserves: where no candidate is certified on ``V_K`` and the value stores earlier snapshots ``V_k``
-  (solved with ``save_every``), the candidate with the highest worst-case next value on the longest
-  shorter horizon that certifies one is applied instead (``horizon`` says which: ``K dt`` when certified on
-  ``V_K``, ``k dt`` on a reserve, 0 when none). A finite horizon's set is not invariant; the reserves
-  keep a certified hold, for fewer holds, where the ``V_K`` check alone would only give its best effort.
+- reserves (opt-in, ``reserves=True``): where no candidate is certified on ``V_K`` and the value stores
+  earlier snapshots ``V_k`` (solved with ``save_every``), the candidate with the highest worst-case next
+  value on the longest shorter horizon that certifies one is applied instead (``horizon`` says which:
+  ``K dt`` when certified on ``V_K``, ``k dt`` on a reserve, 0 when none). A finite horizon's set is not
+  invariant; the reserves keep a certified hold, for fewer holds, where the ``V_K`` check alone gives
+  only its best effort. Measured on the cart-pole study (same 200 starts and seeds a row): no change for
+  ours or mean dynamics, 107 against 103 failing calibrated episodes; hence off by default.
 
 ``level = value.level + threshold``. Inputs are checked by :class:`~robustreach.filter.inputs.InputChecker`
 exactly as in :class:`~robustreach.filter.SafetyFilter`: bad states always raise; ``outside="safe"``
@@ -80,7 +82,7 @@ class DiscreteSafetyFilter:
     def __init__(self, value: GridValue, threshold: float = 0.0, outside: Literal["raise", "safe"] = "raise",
                  on_invalid: Literal["raise", "safe"] = "raise", dt: float | None = None,
                  candidates: Any = None, substeps: int | None = None, interpolation: str | None = None,
-                 edges: str | None = None, reserves: bool = True) -> None:
+                 edges: str | None = None, reserves: bool = False) -> None:
         self.reserves: list = []
         if isinstance(value, DiscreteGridValue):
             if any(a is not None for a in (dt, candidates, substeps, interpolation, edges)):
