@@ -112,6 +112,15 @@ def certify_sample_and_hold(value: ValueFunction, model: UncertainModel | None, 
     act = policy or _default_policy(value)
     fields_at = (lambda z: model.fields(z.float())) if model is not None else (lambda z: value.fields(z.float()))
     v0 = value.value(x0.float()).double()
+    if isinstance(levels, int):
+        above = v0[v0 > value.level]
+        qs = torch.quantile(above, torch.linspace(0, 1, levels + 1, dtype=torch.float64)[:-1]) if above.numel() else above
+        cand = sorted({float(value.level), *qs.tolist()})
+    else:
+        cand = sorted(float(v) for v in levels)
+    # Only starts above the lowest tested level count for any level: roll out those alone (at a set of a
+    # few % of the box, the other starts were over 90% of the work).
+    x0, v0 = x0[v0 > cand[0]], v0[v0 > cand[0]]
 
     kinds = [a for a in adversaries for _ in range(corner_rollouts if a == "corners" else 1)]
     R = len(kinds)
@@ -125,7 +134,7 @@ def certify_sample_and_hold(value: ValueFunction, model: UncertainModel | None, 
     worst = torch.full((x.shape[0],), float("inf"), dtype=torch.float64)  # min V (set) or min l (failure)
     left = torch.zeros(x.shape[0], dtype=torch.bool)
     h = dt / substeps
-    for _ in range(steps):
+    for _ in range(steps if x.shape[0] else 0):  # no start above the lowest level: nothing to roll out
         u = act(clamp(x).float()).double().reshape(x.shape[0], -1)
         for _ in range(substeps):
             p = value.gradient(clamp(x).float()).double()
@@ -150,12 +159,6 @@ def certify_sample_and_hold(value: ValueFunction, model: UncertainModel | None, 
             worst = torch.minimum(worst, value.value(clamp(x).float()).double())
     worst = torch.where(left, torch.full_like(worst, -float("inf")), worst).reshape(R, -1).amin(0)
 
-    if isinstance(levels, int):
-        above = v0[v0 > value.level]
-        qs = torch.quantile(above, torch.linspace(0, 1, levels + 1, dtype=torch.float64)[:-1]) if above.numel() else above
-        cand = sorted({float(value.level), *qs.tolist()})
-    else:
-        cand = sorted(float(v) for v in levels)
     counts, refuted = [], []
     for lam in cand:
         inside = v0 > lam
