@@ -112,7 +112,9 @@ def recipe(key, steps: int, **overrides):
     clipped 0.111, 3e-4 0.093, 5e-4 0.083; but 5e-4 over 12,000 steps diverged the same way (6-D IoU
     0.026, 97% false-safe), while 3e-4 held over 8,000 steps (no floor: IoU 0.51, 1.5%). The grid's
     conservative edges were not the cause: the copies' zero level sets do not depend on them
-    (tests/test_neural_product.py).
+    (tests/test_neural_product.py). bench_highdim.py with this recipe, one thread, load 2-3: 4-D 4,000
+    steps IoU 0.880, false-safe 0.20%, certified 0.781; 6-D 12,000 steps IoU 0.611, 4.6%, certified
+    0.271; 10-D 8,000 steps diverged at 3e-4 too (2.3% of the box safe against 0.0085%: IoU 0.003).
     """
     from robustreach.neural import ValueTrainingConfig
 
