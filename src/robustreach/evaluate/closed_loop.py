@@ -90,14 +90,17 @@ def make_policy(spec: str, safety_filter: Any, rng: np.random.Generator) -> Poli
     raise ConfigError(f"unknown policy {spec!r}; choose {', '.join(POLICIES)} or package.module:callable")
 
 
-def inside_starts(safety_filter: Any, count: int, rng: np.random.Generator, tries: int = 200) -> np.ndarray:
-    """``count`` uniform random states of the domain inside the filter's safe set ``{V > level}``."""
+def inside_starts(safety_filter: Any, count: int, rng: np.random.Generator, tries: int = 200,
+                  accept: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+    """``count`` uniform random states of the domain inside the filter's safe set ``{V > level}`` (and, with
+    ``accept``, where it returns True for them: a further condition on states already inside)."""
     dom = safety_filter.value_function.domain
     lo, hi = np.asarray(dom.lo), np.asarray(dom.hi)
     found: list[np.ndarray] = []
     for _ in range(tries):
         x = rng.uniform(lo, hi, size=(max(64, 4 * count), dom.dim))
-        found.extend(x[np.asarray(safety_filter.value(x)) > safety_filter.level])
+        x = x[np.asarray(safety_filter.value(x)) > safety_filter.level]
+        found.extend(x[accept(x)] if accept is not None and len(x) else x)
         if len(found) >= count:
             return np.array(found[:count])
     raise ConfigError(f"found only {len(found)} of {count} start states inside the safe set; it is (nearly) empty")

@@ -108,9 +108,9 @@ def _run_block(plants: list[GymPlant], rows: np.ndarray, policy: BatchPolicy, fa
         box = _boxes(safety_filter, x[idx], u) if checks is not None else None
         if box is not None:
             checks["steps"] += len(idx)
-            checks["uncertified"] += int((~np.asarray(d.certified, bool)).sum())
-            horizon = np.asarray(getattr(d, "horizon", np.zeros(len(idx))), np.float64)
-            checks["reserve"] += int(((horizon > 0) & ~np.asarray(d.certified, bool)).sum())
+            uncertified = ~np.asarray(d.certified, bool)
+            checks["uncertified"] += int(uncertified.sum())
+            checks["reserve"] += int((uncertified & (np.asarray(d.horizon, np.float64) > 0)).sum())
         for j, uj in zip(idx, u):
             xn, terminated, truncated = plants[j].step(uj)
             x[j] = xn

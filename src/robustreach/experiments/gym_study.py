@@ -212,7 +212,7 @@ def _check_reuse(cfg: GymStudyConfig, out: Path) -> set[str]:
     return found
 
 
-def _starts(safety_filter, count: int, rng: np.random.Generator, tries: int = 200) -> np.ndarray:
+def _starts(safety_filter, count: int, rng: np.random.Generator) -> np.ndarray:
     """Uniform random states inside the filter's set, or none if the set is (nearly) empty.
 
     A sample-and-hold filter's set is the recursion evaluated at the state itself: ``V > level`` and some
@@ -220,22 +220,13 @@ def _starts(safety_filter, count: int, rng: np.random.Generator, tries: int = 20
     interpolated ``V`` alone can be positive where no held control is certified (a start there may fail
     at once: measured on the cart-pole's push policy); a continuous-time filter's set is ``V > level``.
     """
-    if not isinstance(safety_filter, DiscreteSafetyFilter):
-        try:
-            return inside_starts(safety_filter, count, rng)
-        except ConfigError:
-            return np.zeros((0, safety_filter.value_function.state_dim))
-    dom = safety_filter.value_function.domain
-    lo, hi = np.asarray(dom.lo), np.asarray(dom.hi)
-    found: list[np.ndarray] = []
-    for _ in range(tries):
-        x = rng.uniform(lo, hi, size=(max(64, 4 * count), dom.dim))
-        x = x[np.asarray(safety_filter.value(x)) > safety_filter.level]
-        if len(x):
-            found.extend(x[safety_filter.step.best(x)[1] > safety_filter.level])
-        if len(found) >= count:
-            return np.array(found[:count])
-    return np.zeros((0, dom.dim))
+    accept = None
+    if isinstance(safety_filter, DiscreteSafetyFilter):
+        accept = lambda x: safety_filter.step.best(x)[1] > safety_filter.level  # noqa: E731
+    try:
+        return inside_starts(safety_filter, count, rng, accept=accept)
+    except ConfigError:
+        return np.zeros((0, safety_filter.value_function.state_dim))
 
 
 def _neural(model, system, cfg: GymStudyConfig, dt: float, reference, grid: Grid, metrics: dict, log):
@@ -274,8 +265,6 @@ def _neural(model, system, cfg: GymStudyConfig, dt: float, reference, grid: Grid
                          "train_time_s": neural.info.get("train_time_s")}
     log(f"neural: {cert.describe()}; largest measured one-hold drop {drop:.4f}")
     return neural, filt
-
-
 
 
 __all__ = ["run_gym_study", "GymStudyConfig", "FILTERS", "solve_held"]

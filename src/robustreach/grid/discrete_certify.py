@@ -120,7 +120,8 @@ def certify_sample_and_hold(value: ValueFunction, model: UncertainModel | None, 
         cand = sorted(float(v) for v in levels)
     # Only starts above the lowest tested level count for any level: roll out those alone (at a set of a
     # few % of the box, the other starts were over 90% of the work).
-    x0, v0 = x0[v0 > cand[0]], v0[v0 > cand[0]]
+    counted = v0 > cand[0]
+    x0, v0 = x0[counted], v0[counted]
 
     kinds = [a for a in adversaries for _ in range(corner_rollouts if a == "corners" else 1)]
     R = len(kinds)

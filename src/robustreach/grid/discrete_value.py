@@ -10,6 +10,7 @@ The stored fields are exactly the tabulated model the boxes were computed from.
 """
 from __future__ import annotations
 
+import copy
 import math
 from typing import Any
 
@@ -73,8 +74,7 @@ class HeldStep:
         snapshot ``V_k`` of the recursion (a reserve of :class:`DiscreteGridValue`)."""
         if tuple(np.shape(value_grid)) != tuple(self.grid.shape):
             raise ValueError(f"value has shape {np.shape(value_grid)}; the grid has {tuple(self.grid.shape)}")
-        other = object.__new__(HeldStep)
-        other.__dict__.update(self.__dict__)
+        other = copy.copy(self)
         other.v_flat = torch.from_numpy(np.ascontiguousarray(value_grid, dtype=np.float64).reshape(-1))
         return other
 
