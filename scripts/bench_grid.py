@@ -139,7 +139,7 @@ def edge_target(system: str, shape: list[int]) -> tuple[np.ndarray, dict]:
     import torch
 
     from robustreach.grid import Grid
-    from robustreach.grid.edges import fold_edges
+    from robustreach.systems.edges import fold_edges
     from robustreach.systems import make_system
 
     plant = make_system(system)

@@ -214,7 +214,7 @@ def fuzz_filter(t: Tally, args: argparse.Namespace, rng: random.Random) -> None:
                             "mode": ["x", None, 3], "margin": [0, -1.0, "a", float("nan")],
                             "on_invalid": ["x", None], "outside": ["x", 1]}.items():
             for v in values:
-                t.judge(f"filter constructor", f"SafetyFilter({arg}={v!r})", attempt(lambda: SafetyFilter(vf, **{arg: v}), 20),
+                t.judge("filter constructor", f"SafetyFilter({arg}={v!r})", attempt(lambda: SafetyFilter(vf, **{arg: v}), 20),
                         lambda r: f"accepted {arg}={v!r}", "src/robustreach/filter/safety_filter.py",
                         lambda e: clear(e) and arg.split("_")[0] in str(e))
 

@@ -11,7 +11,6 @@ once under the finite-horizon controller u*(x, t) from grad V(x, T - t). Prints 
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import torch

@@ -6,8 +6,6 @@ The checkpoints (M = 300, alpha = gamma = 3, 0.7 s, 201 x 201 grid) are regenera
 """
 from pathlib import Path
 
-import numpy as np
-import pytest
 import torch
 
 from robustreach import SafetyFilter

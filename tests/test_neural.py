@@ -262,9 +262,12 @@ def test_learnt_robust_pendulum_matches_the_grid_and_certifies(tmp_path):
     assert [h["step"] for h in history] == [300, 600, 900]
     assert history[-1]["iou"] >= 0.9, history
 
-    # The trained value's exact boundary condition, via the public API.
+    # The trained value's exact boundary condition, via the public API: the failure function it solved,
+    # the system's with the conservative edge margin, which only binds near the speed edges.
     x = system.domain.sample(2048, generator=torch.Generator().manual_seed(6))
-    assert (value.value(x, tau=0.0) - system.failure(x)).abs().max() <= 1e-6
+    assert (value.value(x, tau=0.0) - value.failure(x)).abs().max() <= 1e-6
+    inner = (x[:, 1].abs() < 0.9 * system.domain.hi[1])
+    assert torch.equal(value.failure(x)[inner], system.failure(x)[inner])
 
     # Certification undoes an optimistic level: starting from {V > -0.1}, it raises the level until
     # the sampled safe states survive worst-case rollouts, so almost no grid-unsafe state stays in.

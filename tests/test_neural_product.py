@@ -95,18 +95,13 @@ def test_training_on_the_stored_tables_keeps_one_table_per_copy(tmp_path, one_th
     torch.testing.assert_close(value.fields(xs).D2, tabulated.fields(xs).D2, rtol=0, atol=1e-5)
 
 
-def test_the_neural_failure_has_no_edge_margin_and_the_references_set_does_not_depend_on_it(one_thread):
-    """The network fits the VI of the system's own ``l = min_i l_i``; the exact reference's copies are grid
-    solves whose default folds the distance to the non-periodic edges into ``l``. On the benchmark's kind of
-    copies no safe trajectory reaches a velocity edge within the horizon, so both edge rules give the same
-    zero level set off the edge nodes themselves (the documented one-layer price of conservative edges):
-    the two sides solve the same set problem, and the edge rule is not why the 4-D and 6-D fits failed."""
+def test_the_copies_zero_level_sets_do_not_depend_on_the_edge_rule(one_thread):
+    """Both the network and the exact reference's copies (grid solves) fold the distance to the
+    non-periodic edges into ``l`` by default (tests/test_neural_edges.py). On the benchmark's kind of copies
+    no safe trajectory reaches a velocity edge within the horizon, so both edge rules give the same zero
+    level set off the edge nodes themselves (the documented one-layer price of conservative edges): the
+    edge rule is not why the 4-D and 6-D fits failed."""
     copies, models, system, model = _product()
-    torch.manual_seed(0)
-    value = NeuralValue.from_model(ValueNetwork(NetworkConfig("siren", (16, 16)), system.domain, 0.7), model, system,
-                                   table_resolution=11)
-    x = system.domain.sample(2_000, torch.Generator().manual_seed(4))
-    assert torch.equal(value.failure(x), system.failure(x))  # the edges are not in the network's l
     for sys_i, m in zip(copies, models):
         grid = Grid.from_domain(sys_i.domain, 61)
         v = {}

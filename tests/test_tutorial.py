@@ -10,7 +10,6 @@ from pathlib import Path
 from typing import Callable, Union
 
 import numpy as np
-import pytest
 
 from robustreach.cli import main
 

@@ -1,5 +1,4 @@
 """Uncertainty bounds: conformal coverage, the partial-game transform, the coverage report."""
-import numpy as np
 import torch
 
 from robustreach.data import RolloutConfig, collect_rollouts

@@ -64,7 +64,7 @@ class SolverSettings:
             ``linear`` (the default), ``away`` (hj_reachability's: away from zero; unsafe on outflow
             edges, see there) or ``constant``.
         edges: ``conservative``: leaving the grid through a non-periodic edge counts as failure (see
-            :mod:`robustreach.grid.edges`); ``extrapolate``: the edges only extrapolate V, a trajectory
+            :mod:`robustreach.systems.edges`); ``extrapolate``: the edges only extrapolate V, a trajectory
             that leaves is not followed and the set may be optimistic there (the solution says so).
         formulation: ``tube``: ``dV/dtau = min(0, Hhat)``, V never rises with the horizon; ``vi``: the
             step ``V <- min(V + h Hhat, l)`` (the same set in exact arithmetic, not monotone numerically;

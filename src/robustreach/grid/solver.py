@@ -11,7 +11,7 @@ active. The older step ``V <- min(V + h Hhat, l)`` (``formulation="vi"``) is kep
 monotone numerically (issue 12). ``solution.max_increase`` reports the largest rise of V between two
 steps at any node, whichever form ran.
 
-Non-periodic grid edges are conservative by default (:mod:`.edges`): leaving the grid counts as failure.
+Non-periodic grid edges are conservative by default (:mod:`robustreach.systems.edges`): leaving the grid counts as failure.
 
 The uncertain model is evaluated on the grid once; every step is then pure array arithmetic, run by the
 fused C kernel, ``torch.compile`` or eager torch (:mod:`.steppers`).
@@ -27,10 +27,10 @@ import torch
 from torch import Tensor
 
 from ..hamiltonian import hamiltonian_value
+from ..systems.edges import fold_edges
 from ..uncertainty.model import ModelFields, UncertainModel
 from .derivatives import upwind_gradients
 from .dissipation import cfl_time_step, lax_friedrichs
-from .edges import fold_edges
 from .grid import Grid
 from .settings import SolverSettings
 from .steppers import make_stepper

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+from ..systems.edges import EDGE_RULES
 from .networks import NetworkConfig
 
 SAMPLING = ("uniform", "residual", "level", "boundary", "safe")
@@ -41,6 +42,11 @@ class ValueTrainingConfig:
     candidates get unit times uniform in ``[candidate_time_min, 1]``.
     Validation: every ``validation_interval`` steps against the reference, if one is given, with a
     level-set picture every ``figure_interval`` validations (0 = only at the end).
+    Edges: ``edges`` ``conservative`` (default) folds the distance to the domain's non-periodic edges into
+    the failure function (:mod:`robustreach.systems.edges`), as the grid solver does, so a state whose
+    trajectory leaves the box within the horizon is unsafe and the two solvers solve the same problem;
+    ``extrapolate`` leaves the box's edges out (the network's values near them are then unchecked, and the
+    value's ``info["caveats"]`` says so).
     Checkpoint: the model fields are tabulated at ``table_resolution`` nodes a dim; ``fields_from_table``
     tabulates them first and trains on that table (the fields the checkpoint, its certification and the
     filter use), so an ensemble model is evaluated on the table's nodes only, not on every pool state
@@ -79,6 +85,7 @@ class ValueTrainingConfig:
     safe_band: float = 0.05
     validation_interval: int = 500
     figure_interval: int = 0
+    edges: str = "conservative"
     table_resolution: int = 201
     compile: bool = False
     fields_from_table: bool = False
@@ -91,6 +98,8 @@ class ValueTrainingConfig:
             raise ValueError(f"sampling must be one of {', '.join(SAMPLING)}, got {self.sampling!r}")
         if not (0.0 <= self.residual_fraction <= 1.0 and 0.0 <= self.proposal_fraction <= 1.0):
             raise ValueError("residual_fraction and proposal_fraction must lie in [0, 1]")
+        if self.edges not in EDGE_RULES:
+            raise ValueError(f"edges must be one of {', '.join(EDGE_RULES)}, got {self.edges!r}")
         if self.loss not in ("l1", "l2"):
             raise ValueError(f"loss must be 'l1' or 'l2', got {self.loss!r}")
         if self.value_floor < 0:

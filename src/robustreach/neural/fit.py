@@ -1,18 +1,20 @@
 """``fit_value``: train a value network on an uncertain model with a Lightning Trainer, return a NeuralValue."""
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import lightning as L
 import torch
 from lightning.pytorch.callbacks import Timer
+from torch import Tensor
 
+from ..systems.edges import EdgeFoldedFailure
 from ..uncertainty.model import UncertainModel
 from .config import ValueTrainingConfig
 from .data import CollocationData
 from .fields import tabulated_for_training
 from .module import ValueModule
-from .value import NeuralValue, failure_function
+from .value import NeuralValue, failure_function, failure_owner
 
 
 def trainer_defaults(config: ValueTrainingConfig, with_reference: bool) -> dict:
@@ -25,6 +27,22 @@ def trainer_defaults(config: ValueTrainingConfig, with_reference: bool) -> dict:
     else:
         kwargs.update(limit_val_batches=0)
     return kwargs
+
+
+EXTRAPOLATE_CAVEAT = ("edges=extrapolate: leaving the domain through a non-periodic edge is not counted as "
+                      "failure; the safe set may be optimistic near the edges")
+
+
+def solved_failure(failure: Any, model: UncertainModel, config: ValueTrainingConfig) -> Callable[[Tensor], Tensor]:
+    """The failure function the network fits: ``failure`` (a system or a callable) with the domain's
+    conservative edge margin folded in (``config.edges == "conservative"``), its scale ``max l`` over a
+    seeded sample of the domain."""
+    fn = failure_function(failure)
+    if config.edges != "conservative":
+        return fn
+    owner = failure_owner(failure)
+    return EdgeFoldedFailure.of_domain(fn, model.domain, seed=config.seed,
+                                       failure_np=owner.failure_np if owner is not None else None)
 
 
 def build_module(model: UncertainModel, failure: Any, horizon: float, config: ValueTrainingConfig,
@@ -65,8 +83,9 @@ def fit_value(model: UncertainModel, failure: Any, horizon: float, config: Value
     config = config or ValueTrainingConfig()
     if config.fields_from_table:
         model = tabulated_for_training(model, config.table_resolution, config.seed)
-    module = build_module(model, failure, horizon, config, reference)
-    data = build_data(model, failure, config)
+    solved = solved_failure(failure, model, config)  # the failure function with the edges, if folded in
+    module = build_module(model, solved, horizon, config, reference)
+    data = build_data(model, solved, config)
     kwargs = with_timer({**trainer_defaults(config, reference is not None), **(trainer_kwargs or {})})
     trainer = L.Trainer(**kwargs)
     fit_kwargs = {"ckpt_path": ckpt_path, "weights_only": True} if ckpt_path else {}
@@ -75,5 +94,8 @@ def fit_value(model: UncertainModel, failure: Any, horizon: float, config: Value
         trainer.validate(module, datamodule=data, verbose=False)  # the last step is always validated
     net = module.net.to("cpu")
     info = {"training": config.to_dict(), "history": module.history, "train_time_s": module.train_time,
-            "steps": int(trainer.global_step)}
-    return NeuralValue.from_model(net, model, failure, system, config.table_resolution, config.seed, info)
+            "steps": int(trainer.global_step), "edges": config.edges}
+    if config.edges == "extrapolate":
+        info["caveats"] = [EXTRAPOLATE_CAVEAT]
+    edges = solved.describe() if isinstance(solved, EdgeFoldedFailure) else None
+    return NeuralValue.from_model(net, model, failure, system, config.table_resolution, config.seed, info, edges)

@@ -252,9 +252,12 @@ class ValueNetwork(nn.Module):
 
 
 def failure_with_gradient(failure: Callable[[Tensor], Tensor], x: Tensor) -> tuple[Tensor, Tensor]:
-    """``l(x)`` and ``grad l(x)`` by autograd (the failure function has no parameters; no graph is kept)."""
+    """``l(x)`` and ``grad l(x)`` by autograd (the failure function has no parameters; no graph is kept).
+    A failure function that does not depend on the state (no graph) has a zero gradient."""
     with torch.enable_grad():
         xg = x.detach().requires_grad_(True)
         l = failure(xg)
+        if not l.requires_grad:
+            return l.detach(), torch.zeros_like(xg)
         (g,) = torch.autograd.grad(l.sum(), xg)
     return l.detach(), g.detach()

@@ -6,7 +6,9 @@ and weights, the system description, controls, domain, horizon, certified level,
 model's fields as tables (:mod:`robustreach.neural.fields`: multilinear interpolation on a grid over the
 dims the fields depend on, 201 nodes a dim by default; one 2-D table per copy for a product system), so a
 filter needs nothing else. The failure function is stored as the system that defines it (rebuilt with
-:func:`robustreach.systems.rebuild_system` and checked at save time) or, failing that, as a table too.
+:func:`robustreach.systems.rebuild_system` and checked at save time) or, failing that, as a table too,
+with the conservative edge margin the network was fitted with (:mod:`robustreach.systems.edges`: its
+scale and band), so the stored ``l`` is the one the network's ``V <= l`` holds for.
 
 :meth:`NeuralValue.query_np`, the filter's hot path, runs in numpy (float64): the network through
 :class:`~robustreach.neural.numpy_forward.NumpyValueNetwork` and the failure through the system's
@@ -24,6 +26,7 @@ from torch import Tensor
 
 from ..files import torch_save
 from ..systems.base import ControlAffineSystem, ControlBox, StateDomain
+from ..systems.edges import EDGE_BAND, EdgeFoldedFailure
 from ..uncertainty.model import ModelFields, UncertainModel
 from ..value import PointQuery, ValueFunction
 from .networks import NetworkConfig, ValueNetwork, failure_with_gradient, floored
@@ -61,28 +64,46 @@ def _rebuild_system_failure(desc: dict) -> Callable[[Tensor], Tensor]:
     return rebuild_system(desc).failure
 
 
-def _failure_spec(failure: Any, domain: StateDomain, generator: torch.Generator, resolution: int) -> dict:
-    """How the checkpoint stores ``l``: as the registered system (if it rebuilds identically) or as a table."""
+def _failure_spec(failure: Any, domain: StateDomain, generator: torch.Generator, resolution: int,
+                  edges: dict | None = None) -> dict:
+    """How the checkpoint stores ``l``: as the registered system (if it rebuilds identically) or as a table,
+    plus the conservative edge margin folded into it (``edges``: :meth:`EdgeFoldedFailure.describe`)."""
     fn = failure_function(failure)
     owner = failure_owner(failure)
+    extra = {"edges": dict(edges)} if edges else {}
     if owner is not None:
         desc = owner.describe()
         try:
             rebuilt = _rebuild_system_failure(desc)
             x = domain.sample(2048, generator=generator)
             if torch.allclose(rebuilt(x), fn(x), atol=1e-6, rtol=0):
-                return {"kind": "system", "system": desc}
+                return {"kind": "system", "system": desc, **extra}
         except (ValueError, TypeError, KeyError):
             pass
     table = StateTable.tabulate(lambda x: fn(x).unsqueeze(-1), domain, generator, resolution)
-    return {"kind": "table", "table": table.state_dict()}
+    return {"kind": "table", "table": table.state_dict(), **extra}
 
 
-def _failure_from_spec(spec: dict) -> Callable[[Tensor], Tensor]:
+NumpyFailure = Callable[[np.ndarray], "tuple[np.ndarray, np.ndarray]"]
+
+
+def _failure_from_spec(spec: dict, domain: StateDomain) -> tuple[Callable[[Tensor], Tensor], NumpyFailure | None]:
+    """The stored failure function and its graph-free numpy twin (``None`` for a tabulated one)."""
+    base_np: NumpyFailure | None = None
     if spec["kind"] == "system":
-        return _rebuild_system_failure(spec["system"])
-    table = StateTable.from_state_dict(spec["table"])
-    return lambda x: table(x).squeeze(-1)
+        from ..systems import rebuild_system  # registered, declared, imported or product systems
+
+        owner = rebuild_system(spec["system"])
+        base: Callable[[Tensor], Tensor] = owner.failure
+        base_np = owner.failure_np
+    else:
+        table = StateTable.from_state_dict(spec["table"])
+        base = lambda x: table(x).squeeze(-1)  # noqa: E731
+    edges = spec.get("edges")
+    if not edges:  # a value fitted with edges="extrapolate" (or saved before edges were folded in)
+        return base, base_np
+    folded = EdgeFoldedFailure(base, domain, edges["scale"], base_np, edges.get("band", EDGE_BAND))
+    return folded, (folded.failure_np if base_np is not None else None)
 
 
 class NeuralValue(ValueFunction):
@@ -106,10 +127,8 @@ class NeuralValue(ValueFunction):
         for p in self.net.parameters():
             p.requires_grad_(False)
         self.failure_spec = failure_spec
-        self.failure = _failure_from_spec(failure_spec)
-        owner = failure_owner(self.failure)  # a rebuilt system has a graph-free l and grad l; a table has not
-        self._failure_np: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = \
-            owner.failure_np if owner is not None else None
+        # A rebuilt system has a graph-free l and grad l; a table has not.
+        self.failure, self._failure_np = _failure_from_spec(failure_spec, domain)
         self._np_cache: tuple[ValueNetwork, Any, list[Tensor], list[int], NumpyValueNetwork | None] | None = None
         self.field_store = field_store  # TabulatedFields, or ProductFields (one table per copy)
         self.controls, self.domain, self.system = controls, domain, dict(system)
@@ -123,11 +142,13 @@ class NeuralValue(ValueFunction):
     # ---- construction ----------------------------------------------------------------------------
     @classmethod
     def from_model(cls, net: ValueNetwork, model: UncertainModel, failure: Any, system: dict | None = None,
-                   table_resolution: int = 201, seed: int = 0, info: dict | None = None) -> "NeuralValue":
-        """Package a trained network with the uncertain model's fields (tabulated) and the failure function."""
+                   table_resolution: int = 201, seed: int = 0, info: dict | None = None,
+                   edges: dict | None = None) -> "NeuralValue":
+        """Package a trained network with the uncertain model's fields (tabulated) and the failure function
+        (``failure`` without edges; ``edges``: the margin the network was fitted with, if any)."""
         gen = torch.Generator().manual_seed(seed)
         store = tabulate_fields(model, gen, table_resolution)
-        spec = _failure_spec(failure, model.domain, gen, table_resolution)
+        spec = _failure_spec(failure, model.domain, gen, table_resolution, edges)
         owner = failure_owner(failure)
         if system is None:
             system = owner.describe() if owner is not None else dict((model.info or {}).get("system", {}))

@@ -1,0 +1,137 @@
+"""Conservative domain edges: leaving the state box through a non-periodic edge counts as failure.
+
+A solver works on a box; its non-periodic edges are artificial (a pendulum's speed range, a cart's
+velocity range, a vehicle's yaw-rate range). A grid's upwind stencils extrapolate V past them and a
+neural value is never trained beyond them, so a trajectory that leaves the box is never followed, and
+both can report states safe whose trajectories leave it (issue 12: grid nodes near a velocity edge became
+safe as the horizon grew). Every solver therefore folds the distance to those edges into the failure
+function, the grid (:mod:`robustreach.grid.solver`) and the neural solver (:mod:`robustreach.neural.fit`)
+alike, so both solve the same problem:
+
+    ``l_edge(x) = min(l(x), scale * min_i d_i(x) / (EDGE_BAND * width_i))``
+
+with ``d_i`` the signed distance to the nearer end of non-periodic axis ``i`` (negative outside the box)
+and ``scale = max l``. ``l_edge <= 0`` on the edges and ``< 0`` beyond them, so any trajectory that
+reaches an edge within the horizon has ``V <= 0``: it is unsafe, whatever the extrapolation does. Why this
+and not a pessimistic boundary condition (ghost values far below zero):
+
+- It changes the problem, not the scheme: the same upwinding, the same CFL step and the same code on
+  every grid backend (torch eager, compiled, the fused C kernel) and the same residual for the network,
+  and the set it defines is exact: in exact arithmetic ``{V > 0}`` is the set of states that avoid both
+  ``{l <= 0}`` and the edges, for any band.
+- Near the edges ``l_edge`` is linear, so linear ghost extrapolation continues it consistently
+  (negative outside); a pessimistic ghost value would put a jump into the stencil that Lax-Friedrichs
+  dissipation spreads inward by several cells even where the flow points into the box.
+- The ramp only binds within ``EDGE_BAND`` of an edge (5% of the axis), where it lowers ``l`` to at most
+  ``scale``; where ``l`` is already below the ramp (inside a failure set that reaches the edge, as a
+  vehicle's arena margin) nothing changes.
+
+The price is one node layer on a grid: states exactly on a non-periodic edge are unsafe even where the
+flow points inward. ``edges="extrapolate"`` (grid ``SolverSettings``, neural ``ValueTrainingConfig``)
+turns this off; such a result is flagged.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+
+EDGE_BAND = 0.05  # the ramp from 0 at an edge to max l, as a fraction of the axis' width
+EDGE_RULES = ("conservative", "extrapolate")
+
+
+class Box(Protocol):
+    """Anything with a box's bounds and periodic flags: a :class:`~robustreach.systems.StateDomain` or a grid."""
+
+    lo: Any
+    hi: Any
+    periodic: Any
+
+
+def _bounded_axes(box: Box) -> list[tuple[int, float, float]]:
+    return [(i, float(box.lo[i]), float(box.hi[i])) for i, p in enumerate(box.periodic) if not p]
+
+
+def edge_margin(points: Tensor, box: Box, scale: float, band: float = EDGE_BAND) -> Tensor | None:
+    """``scale * min_i d_i / (band * width_i)`` over the non-periodic axes at ``points`` ``(N, n)``
+    (negative outside the box); None when every axis is periodic (no artificial edge)."""
+    margin = None
+    for i, lo, hi in _bounded_axes(box):
+        x = points[:, i]
+        d = torch.minimum(x - lo, hi - x) / (band * (hi - lo))
+        margin = d if margin is None else torch.minimum(margin, d)
+    return None if margin is None else scale * margin
+
+
+def fold_edges(failure: Tensor, points: Tensor, box: Box) -> Tensor:
+    """``min(l, edge margin)`` on the nodes, ``scale = max l`` (``failure`` flat ``(N,)`` or grid-shaped)."""
+    flat = failure.reshape(-1)
+    scale = max(float(flat.max()), 1e-6)  # l <= 0 everywhere: every node fails anyway
+    margin = edge_margin(points, box, scale)
+    if margin is None:
+        return failure
+    return torch.minimum(flat, margin.to(flat.dtype)).reshape(failure.shape)
+
+
+class EdgeFoldedFailure:
+    """The failure function ``l_edge`` of a box: ``min(l(x), edge margin(x))`` with a fixed ``scale``.
+
+    A callable like any failure function (torch in, torch out, differentiable), with a graph-free numpy
+    twin :meth:`failure_np` (the filter's hot path) when the wrapped failure has one.
+    """
+
+    def __init__(self, failure: Callable[[Tensor], Tensor], box: Box, scale: float,
+                 failure_np: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
+                 band: float = EDGE_BAND) -> None:
+        if not (scale > 0 and 0 < band <= 0.5):
+            raise ValueError(f"the edge margin needs scale > 0 and band in (0, 0.5], got {scale}, {band}")
+        self.base, self.box, self.scale, self.band, self._base_np = failure, box, float(scale), float(band), failure_np
+        self.axes = _bounded_axes(box)
+
+    @classmethod
+    def of_domain(cls, failure: Callable[[Tensor], Tensor], domain: Any, samples: int = 65536, seed: int = 0,
+                  failure_np: Callable | None = None) -> "EdgeFoldedFailure":
+        """Scale ``max l`` over ``samples`` uniform states of ``domain`` (seeded: the same for every rank)."""
+        x = domain.sample(samples, generator=torch.Generator().manual_seed(seed))
+        with torch.no_grad():
+            scale = max(float(failure(x).max()), 1e-6)
+        return cls(failure, domain, scale, failure_np)
+
+    def __call__(self, x: Tensor) -> Tensor:
+        l = self.base(x)
+        margin = edge_margin(x, self.box, self.scale, self.band)
+        return l if margin is None else torch.minimum(l, margin.to(l.dtype))
+
+    @property
+    def has_numpy(self) -> bool:
+        return self._base_np is not None
+
+    def failure_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``l_edge(x)`` ``(B,)`` and its gradient ``(B, n)`` for a float64 batch, by the closed form."""
+        if self._base_np is None:
+            raise RuntimeError("the wrapped failure function has no numpy twin")
+        l, grad = self._base_np(x)
+        if not self.axes:
+            return l, grad
+        cols = []  # per bounded axis: the margin and its slope (+ near lo, - near hi)
+        for i, lo, hi in self.axes:
+            k = self.scale / (self.band * (hi - lo))
+            low = x[:, i] - lo <= hi - x[:, i]
+            cols.append((k * np.where(low, x[:, i] - lo, hi - x[:, i]), np.where(low, k, -k), i))
+        margins = np.stack([c[0] for c in cols], axis=1)
+        nearest = np.argmin(margins, axis=1)
+        margin = margins[np.arange(len(x)), nearest]
+        grad_m = np.zeros_like(grad)
+        for j, (_, slope, i) in enumerate(cols):
+            grad_m[:, i] = np.where(nearest == j, slope, 0.0)
+        use_margin = margin < l
+        return np.where(use_margin, margin, l), np.where(use_margin[:, None], grad_m, grad)
+
+    def describe(self) -> dict:
+        """What a checkpoint stores to rebuild it around the same base failure: the rule, band and scale."""
+        return {"rule": "conservative", "band": self.band, "scale": self.scale}
+
+
+__all__ = ["EDGE_BAND", "EDGE_RULES", "edge_margin", "fold_edges", "EdgeFoldedFailure"]

@@ -1,0 +1,85 @@
+"""Conservative domain edges in the neural solver: the network solves the problem the grid solves, where
+leaving the box through a non-periodic edge is failure (robustreach.systems.edges)."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from robustreach.checkpoints import load_value
+from robustreach.neural import ValueTrainingConfig, fit_value
+from robustreach.systems import ControlBox, DoubleIntegrator, StateDomain
+from robustreach.systems.edges import EdgeFoldedFailure, edge_margin
+from robustreach.uncertainty.model import ModelFields, UncertainModel, system_model
+
+
+def _drift_problem():
+    """``x1' = 1 + u``, ``|u| <= 0.5``, on ``[0, 2] x [-1, 1]`` with nothing to fail inside (``l = 1``):
+    within 0.5 s a state leaves through the right edge whatever the control iff ``x1 > 1.75``."""
+    domain = StateDomain((0.0, -1.0), (2.0, 1.0), (False, False))
+
+    def fields(x: torch.Tensor) -> ModelFields:
+        f1 = torch.zeros_like(x)
+        f1[:, 0] = 1.0
+        f2 = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
+        f2[:, 0, 0] = 1.0
+        return ModelFields(f1, f2, torch.zeros_like(f1), torch.zeros_like(f2))
+
+    model = UncertainModel(fields, ControlBox((-0.5,), (0.5,)), domain, "drift")
+    never_fails = lambda x: torch.ones(x.shape[0], dtype=x.dtype)  # noqa: E731
+    return model, never_fails
+
+
+def test_a_state_that_leaves_through_an_artificial_edge_is_unsafe_for_the_neural_solver(one_thread, tmp_path):
+    model, never_fails = _drift_problem()
+    small = dict(hidden=(32, 32), batch_points=1024, pool_size=8_000, table_resolution=21, curriculum_fraction=0.5)
+    value = fit_value(model, never_fails, 0.5, ValueTrainingConfig(steps=500, **small),
+                      trainer_kwargs={"default_root_dir": str(tmp_path)})
+    x1 = torch.linspace(0.0, 2.0, 201)
+    x = torch.stack([x1, torch.zeros_like(x1)], 1)
+    safe = (value.value(x) > 0).numpy()
+    clear, leaves = (x1 > 0.1) & (x1 < 1.6), x1 > 1.85  # the exact boundary is 1.75
+    assert safe[clear.numpy()].all() and not safe[leaves.numpy()].any(), safe
+    assert value.info["edges"] == "conservative" and "caveats" not in value.info
+    # The checkpoint keeps the folded failure function, and its numpy twin is the same function.
+    value.save(tmp_path / "v.ckpt")
+    loaded = load_value(tmp_path / "v.ckpt")
+    xs = model.domain.sample(500, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(loaded.value(xs), value.value(xs))
+    # Left out, nothing can fail, and the value says so.
+    loose = fit_value(model, never_fails, 0.5, ValueTrainingConfig(steps=5, edges="extrapolate", **small),
+                      trainer_kwargs={"default_root_dir": str(tmp_path)})
+    assert (loose.value(x) > 0).all() and "edges" in loose.info["caveats"][0]
+
+
+def test_the_folded_failure_is_min_of_l_and_the_edge_ramp_and_its_numpy_twin_agrees(one_thread):
+    system = DoubleIntegrator(max_accel=1.0, bound=1.0, extent=2.0)
+    folded = EdgeFoldedFailure.of_domain(system.failure, system.domain, failure_np=system.failure_np)
+    x = system.domain.sample(4000, torch.Generator().manual_seed(0)).double()
+    x[:10, 1] = 2.0 + 0.1 * torch.arange(10)  # on and beyond the velocity edge
+    margin = edge_margin(x, system.domain, folded.scale)
+    torch.testing.assert_close(folded(x), torch.minimum(system.failure(x), margin))
+    assert (folded(x[:10]) <= 0).all() and (folded(x[1:10]) < 0).all()
+    # Only within the 5% band of an edge does the ramp bind.
+    inner = ((x.abs() < 2.0 * 0.9).all(1))
+    assert torch.equal(folded(x)[inner], system.failure(x)[inner])
+    l_np, g_np = folded.failure_np(x.numpy())
+    xg = x.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(folded(xg).sum(), xg)
+    np.testing.assert_allclose(l_np, folded(x).numpy(), atol=1e-12)
+    np.testing.assert_allclose(g_np, g.numpy(), atol=1e-9)
+
+
+def test_the_neural_and_grid_solvers_fold_the_same_edges(one_thread, tmp_path):
+    """The network's failure function has the grid solver's zero level set on the grid's nodes."""
+    from robustreach.grid import Grid
+    from robustreach.systems.edges import fold_edges
+
+    system = DoubleIntegrator(max_accel=1.0, bound=1.0, extent=2.0)
+    value = fit_value(system_model(system), system, 0.5, ValueTrainingConfig(steps=2, hidden=(8,), batch_points=64,
+                                                                              pool_size=500, table_resolution=11),
+                      trainer_kwargs={"default_root_dir": str(tmp_path)})
+    grid = Grid.from_domain(system.domain, 41)
+    pts = grid.points(dtype=torch.float64)
+    on_grid = fold_edges(system.failure(pts), pts, grid)
+    assert torch.equal(value.failure(pts.float()) > 0, on_grid.float() > 0)
+    assert (value.value(pts.float()) <= value.failure(pts.float())).all()
