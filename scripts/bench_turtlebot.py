@@ -92,11 +92,16 @@ def child(args) -> None:
         reference = GridSolve(None, nodes, {})
         neural = fit_neural(model, vehicle, cfg, reference, grid)
         wall = time.perf_counter() - start
+        neural.save(work / "neural.ckpt")  # for a look at where the two sets differ (not timed)
         safe = neural.value(grid.points()).numpy() > 0
         ref = nodes.reshape(-1) > 0
+        index = np.indices(grid.shape).reshape(len(grid.shape), -1)  # off the non-periodic edge planes
+        interior = np.all([(index[d] > 0) & (index[d] < n - 1) for d, n in enumerate(grid.shape)
+                           if not grid.periodic[d]], axis=0)
         row = {"stage": "neural", "steps": neural.info.get("steps"), "batch_points": cfg.value.batch_points,
                "train_time_s": neural.info.get("train_time_s"),
                **{f"{k}_vs_grid": v for k, v in set_agreement(safe, ref).items()},
+               **{f"{k}_vs_grid_interior": v for k, v in set_agreement(safe[interior], ref[interior]).items()},
                "history": neural.info.get("history"), "config": cfg.value.to_dict()}
     row.update({"wall_s": wall, "cpu_s": time.process_time() - cpu, "peak_rss_mib": peak_rss_mib(), "rss_before_mib": base_rss,
                 "load_before": load0, "load_after": os.getloadavg()[0], "threads": args.threads})

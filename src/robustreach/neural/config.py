@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from ..systems.edges import EDGE_RULES
+from ..systems.edges import EDGE_BAND, EDGE_RULES
 from .networks import NetworkConfig
 
 SAMPLING = ("uniform", "residual", "level", "boundary", "safe")
@@ -86,6 +86,7 @@ class ValueTrainingConfig:
     validation_interval: int = 500
     figure_interval: int = 0
     edges: str = "conservative"
+    edge_band: float = EDGE_BAND
     table_resolution: int = 201
     compile: bool = False
     fields_from_table: bool = False
@@ -100,6 +101,8 @@ class ValueTrainingConfig:
             raise ValueError("residual_fraction and proposal_fraction must lie in [0, 1]")
         if self.edges not in EDGE_RULES:
             raise ValueError(f"edges must be one of {', '.join(EDGE_RULES)}, got {self.edges!r}")
+        if not 0.0 < self.edge_band <= 0.5:
+            raise ValueError(f"edge_band must lie in (0, 0.5], got {self.edge_band}")
         if self.loss not in ("l1", "l2"):
             raise ValueError(f"loss must be 'l1' or 'l2', got {self.loss!r}")
         if self.value_floor < 0:

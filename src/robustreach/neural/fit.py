@@ -41,7 +41,7 @@ def solved_failure(failure: Any, model: UncertainModel, config: ValueTrainingCon
     if config.edges != "conservative":
         return fn
     owner = failure_owner(failure)
-    return EdgeFoldedFailure.of_domain(fn, model.domain, seed=config.seed,
+    return EdgeFoldedFailure.of_domain(fn, model.domain, seed=config.seed, band=config.edge_band,
                                        failure_np=owner.failure_np if owner is not None else None)
 
 

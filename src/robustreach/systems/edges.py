@@ -92,12 +92,12 @@ class EdgeFoldedFailure:
 
     @classmethod
     def of_domain(cls, failure: Callable[[Tensor], Tensor], domain: Any, samples: int = 65536, seed: int = 0,
-                  failure_np: Callable | None = None) -> "EdgeFoldedFailure":
+                  failure_np: Callable | None = None, band: float = EDGE_BAND) -> "EdgeFoldedFailure":
         """Scale ``max l`` over ``samples`` uniform states of ``domain`` (seeded: the same for every rank)."""
         x = domain.sample(samples, generator=torch.Generator().manual_seed(seed))
         with torch.no_grad():
             scale = max(float(failure(x).max()), 1e-6)
-        return cls(failure, domain, scale, failure_np)
+        return cls(failure, domain, scale, failure_np, band)
 
     def __call__(self, x: Tensor) -> Tensor:
         l = self.base(x)
