@@ -69,6 +69,25 @@ def test_the_folded_failure_is_min_of_l_and_the_edge_ramp_and_its_numpy_twin_agr
     np.testing.assert_allclose(g_np, g.numpy(), atol=1e-9)
 
 
+def test_the_smoothed_fold_is_below_the_hard_one_within_k_log_2_with_the_same_sign_off_the_kink(one_thread):
+    """``edge_smooth``: a soft minimum, never above ``min(l, margin)`` (so never less safe), within
+    ``k log 2`` of it, and equal to it where the two sides are far apart; its numpy twin is exact."""
+    system = DoubleIntegrator(max_accel=1.0, bound=1.0, extent=2.0)
+    hard = EdgeFoldedFailure.of_domain(system.failure, system.domain, failure_np=system.failure_np)
+    soft = EdgeFoldedFailure.of_domain(system.failure, system.domain, failure_np=system.failure_np, smooth=0.05)
+    x = system.domain.sample(4000, torch.Generator().manual_seed(2)).double()
+    k = 0.05 * soft.scale
+    gap = hard(x) - soft(x)
+    assert (gap >= -1e-12).all() and (gap <= k * np.log(2) + 1e-12).all()  # up to round-off
+    far = (system.failure(x) - soft.margin(x)).abs() > 20 * k
+    torch.testing.assert_close(soft(x)[far], hard(x)[far], rtol=0, atol=1e-8)
+    l_np, g_np = soft.failure_np(x.numpy())
+    xg = x.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(soft(xg).sum(), xg)
+    np.testing.assert_allclose(l_np, soft(x).numpy(), atol=1e-12)
+    np.testing.assert_allclose(g_np, g.numpy(), atol=1e-9)
+
+
 def test_the_neural_and_grid_solvers_fold_the_same_edges(one_thread, tmp_path):
     """The network's failure function has the grid solver's zero level set on the grid's nodes."""
     from robustreach.grid import Grid

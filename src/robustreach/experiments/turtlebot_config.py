@@ -43,10 +43,12 @@ def _default_ensemble() -> EnsembleConfig:
 def _default_value() -> ValueTrainingConfig:
     # The slow curriculum matters: with the time-to-go range opened over the first 20% of the steps the
     # network settled on V ~ l (IoU 0.69 with the grid); over 80% it reached IoU 0.95 in 3000 steps.
+    # compile and fields_from_table change no figure (scripts/bench_turtlebot.py, quick ensemble: IoU 0.8613
+    # with and without) and take the 8,000-step fit from 5.8 to 4.2 min on 2 cores.
     return ValueTrainingConfig(network="siren", hidden=(128, 128, 128), first_omega=10.0, hidden_omega=30.0,
                                steps=8000, batch_points=8192, lr=1e-3, lr_final_ratio=0.05, lr_decay_fraction=0.5,
                                curriculum_fraction=0.8, pool_size=200_000, validation_interval=1000,
-                               table_resolution=121)
+                               table_resolution=121, compile=True, fields_from_table=True)
 
 
 @dataclass

@@ -87,6 +87,7 @@ class ValueTrainingConfig:
     figure_interval: int = 0
     edges: str = "conservative"
     edge_band: float = EDGE_BAND
+    edge_smooth: float = 0.0
     table_resolution: int = 201
     compile: bool = False
     fields_from_table: bool = False
@@ -103,6 +104,8 @@ class ValueTrainingConfig:
             raise ValueError(f"edges must be one of {', '.join(EDGE_RULES)}, got {self.edges!r}")
         if not 0.0 < self.edge_band <= 0.5:
             raise ValueError(f"edge_band must lie in (0, 0.5], got {self.edge_band}")
+        if self.edge_smooth < 0:
+            raise ValueError(f"edge_smooth must be >= 0, got {self.edge_smooth}")
         if self.loss not in ("l1", "l2"):
             raise ValueError(f"loss must be 'l1' or 'l2', got {self.loss!r}")
         if self.value_floor < 0:

@@ -42,6 +42,7 @@ def solved_failure(failure: Any, model: UncertainModel, config: ValueTrainingCon
         return fn
     owner = failure_owner(failure)
     return EdgeFoldedFailure.of_domain(fn, model.domain, seed=config.seed, band=config.edge_band,
+                                       smooth=config.edge_smooth,
                                        failure_np=owner.failure_np if owner is not None else None)
 
 

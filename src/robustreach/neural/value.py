@@ -102,7 +102,8 @@ def _failure_from_spec(spec: dict, domain: StateDomain) -> tuple[Callable[[Tenso
     edges = spec.get("edges")
     if not edges:  # a value fitted with edges="extrapolate" (or saved before edges were folded in)
         return base, base_np
-    folded = EdgeFoldedFailure(base, domain, edges["scale"], base_np, edges.get("band", EDGE_BAND))
+    folded = EdgeFoldedFailure(base, domain, edges["scale"], base_np, edges.get("band", EDGE_BAND),
+                               edges.get("smooth", 0.0))
     return folded, (folded.failure_np if base_np is not None else None)
 
 

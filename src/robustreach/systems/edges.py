@@ -84,54 +84,71 @@ class EdgeFoldedFailure:
 
     def __init__(self, failure: Callable[[Tensor], Tensor], box: Box, scale: float,
                  failure_np: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
-                 band: float = EDGE_BAND) -> None:
-        if not (scale > 0 and 0 < band <= 0.5):
-            raise ValueError(f"the edge margin needs scale > 0 and band in (0, 0.5], got {scale}, {band}")
+                 band: float = EDGE_BAND, smooth: float = 0.0) -> None:
+        if not (scale > 0 and 0 < band <= 0.5 and smooth >= 0):
+            raise ValueError(f"the edge margin needs scale > 0, band in (0, 0.5] and smooth >= 0, got {scale}, "
+                             f"{band}, {smooth}")
         self.base, self.box, self.scale, self.band, self._base_np = failure, box, float(scale), float(band), failure_np
+        self.smooth = float(smooth)
         self.axes = _bounded_axes(box)
 
     @classmethod
     def of_domain(cls, failure: Callable[[Tensor], Tensor], domain: Any, samples: int = 65536, seed: int = 0,
-                  failure_np: Callable | None = None, band: float = EDGE_BAND) -> "EdgeFoldedFailure":
+                  failure_np: Callable | None = None, band: float = EDGE_BAND,
+                  smooth: float = 0.0) -> "EdgeFoldedFailure":
         """Scale ``max l`` over ``samples`` uniform states of ``domain`` (seeded: the same for every rank)."""
         x = domain.sample(samples, generator=torch.Generator().manual_seed(seed))
         with torch.no_grad():
             scale = max(float(failure(x).max()), 1e-6)
-        return cls(failure, domain, scale, failure_np, band)
+        return cls(failure, domain, scale, failure_np, band, smooth)
+
+    def margin(self, x: Tensor) -> Tensor:
+        """The edge margin alone at ``x`` ``(B, n)``; ``+inf`` where every axis is periodic."""
+        m = edge_margin(x, self.box, self.scale, self.band)
+        return torch.full(x.shape[:1], float("inf"), dtype=x.dtype, device=x.device) if m is None else m.to(x.dtype)
 
     def __call__(self, x: Tensor) -> Tensor:
-        l = self.base(x)
-        margin = edge_margin(x, self.box, self.scale, self.band)
-        return l if margin is None else torch.minimum(l, margin.to(l.dtype))
+        l, m = self.base(x), self.margin(x)
+        if self.smooth == 0:
+            return torch.minimum(l, m)
+        k = self.smooth * self.scale  # -k log(e^(-l/k) + e^(-m/k)) <= min(l, m), within k log 2 of it
+        return -k * torch.logaddexp(-l / k, -m.to(l.dtype) / k)
 
     @property
     def has_numpy(self) -> bool:
         return self._base_np is not None
+
+    def margin_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The edge margin ``(B,)`` and its gradient ``(B, n)`` for a float64 batch (closed form)."""
+        margin, grad = np.full(len(x), np.inf), np.zeros_like(x)
+        for i, lo, hi in self.axes:
+            k = self.scale / (self.band * (hi - lo))
+            low = x[:, i] - lo <= hi - x[:, i]
+            m = k * np.where(low, x[:, i] - lo, hi - x[:, i])
+            closer = m < margin
+            margin = np.where(closer, m, margin)
+            grad[closer] = 0.0
+            grad[closer, i] = np.where(low, k, -k)[closer]
+        return margin, grad
 
     def failure_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``l_edge(x)`` ``(B,)`` and its gradient ``(B, n)`` for a float64 batch, by the closed form."""
         if self._base_np is None:
             raise RuntimeError("the wrapped failure function has no numpy twin")
         l, grad = self._base_np(x)
-        if not self.axes:
-            return l, grad
-        cols = []  # per bounded axis: the margin and its slope (+ near lo, - near hi)
-        for i, lo, hi in self.axes:
-            k = self.scale / (self.band * (hi - lo))
-            low = x[:, i] - lo <= hi - x[:, i]
-            cols.append((k * np.where(low, x[:, i] - lo, hi - x[:, i]), np.where(low, k, -k), i))
-        margins = np.stack([c[0] for c in cols], axis=1)
-        nearest = np.argmin(margins, axis=1)
-        margin = margins[np.arange(len(x)), nearest]
-        grad_m = np.zeros_like(grad)
-        for j, (_, slope, i) in enumerate(cols):
-            grad_m[:, i] = np.where(nearest == j, slope, 0.0)
-        use_margin = margin < l
-        return np.where(use_margin, margin, l), np.where(use_margin[:, None], grad_m, grad)
+        margin, grad_m = self.margin_np(x)
+        if self.smooth == 0:
+            use_margin = margin < l
+            return np.where(use_margin, margin, l), np.where(use_margin[:, None], grad_m, grad)
+        k = self.smooth * self.scale
+        soft = -k * np.logaddexp(-l / k, -margin / k)
+        w = np.exp(np.minimum(0.0, (soft - margin) / k))  # the margin's share of the gradient, e^((soft - m) / k)
+        w = np.where(np.isfinite(margin), w, 0.0)
+        return soft, (1 - w)[:, None] * grad + w[:, None] * grad_m
 
     def describe(self) -> dict:
         """What a checkpoint stores to rebuild it around the same base failure: the rule, band and scale."""
-        return {"rule": "conservative", "band": self.band, "scale": self.scale}
+        return {"rule": "conservative", "band": self.band, "scale": self.scale, "smooth": self.smooth}
 
 
 __all__ = ["EDGE_BAND", "EDGE_RULES", "edge_margin", "fold_edges", "EdgeFoldedFailure"]
