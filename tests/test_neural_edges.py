@@ -3,6 +3,7 @@ leaving the box through a non-periodic edge is failure (robustreach.systems.edge
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from robustreach.checkpoints import load_value
@@ -102,3 +103,35 @@ def test_the_neural_and_grid_solvers_fold_the_same_edges(one_thread, tmp_path):
     on_grid = fold_edges(system.failure(pts), pts, grid)
     assert torch.equal(value.failure(pts.float()) > 0, on_grid.float() > 0)
     assert (value.value(pts.float()) <= value.failure(pts.float())).all()
+
+
+def test_numpy_and_torch_queries_agree_on_a_value_with_edges_and_old_specs_load_without(one_thread, tmp_path):
+    """The filter's numpy fast path and the torch path give the same ``min(V, l_edge)`` and gradient; a
+    checkpoint spec without an ``edges`` entry (fitted before, or with ``extrapolate``) loads the plain l."""
+    from robustreach.neural.value import NeuralValue
+
+    system = DoubleIntegrator(max_accel=1.0, bound=1.0, extent=2.0)
+    value = fit_value(system_model(system), system, 0.5, ValueTrainingConfig(steps=30, hidden=(16, 16), batch_points=256,
+                                                                              pool_size=2_000, table_resolution=11),
+                      trainer_kwargs={"default_root_dir": str(tmp_path)})
+    assert value.failure_spec["edges"]["rule"] == "conservative"
+    xs = system.domain.sample(64, torch.Generator().manual_seed(5)).double().numpy()
+    xs[:8, 1] = np.linspace(1.9, 2.0, 8)  # inside the velocity edge's ramp
+    a, b = value.query_np_numpy(xs), value.query_np_torch(xs)
+    np.testing.assert_allclose(a.value, b.value, atol=2e-5)
+    np.testing.assert_allclose(a.gradient, b.gradient, atol=2e-3)
+    assert (a.value[:8] <= value.failure(torch.as_tensor(xs[:8], dtype=torch.float32)).numpy() + 1e-6).all()
+    spec = {k: v for k, v in value.failure_spec.items() if k != "edges"}
+    plain = NeuralValue(value.net, spec, value.field_store, value.controls, value.domain, value.system)
+    x = torch.as_tensor(xs, dtype=torch.float32)
+    assert torch.equal(plain.failure(x), system.failure(x))
+
+
+def test_a_varying_failure_function_without_a_graph_is_an_error():
+    from robustreach.neural.networks import failure_with_gradient
+
+    x = torch.rand(10, 2)
+    with pytest.raises(ValueError, match="no autograd graph"):
+        failure_with_gradient(lambda z: torch.as_tensor(z.detach().numpy()[:, 0]), x)
+    l, g = failure_with_gradient(lambda z: torch.ones(z.shape[0]), x)
+    assert torch.equal(g, torch.zeros_like(x))

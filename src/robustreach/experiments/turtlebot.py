@@ -221,13 +221,13 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print, r
         values["ours"] = values["ours_grid"]
 
     # Sets on the 4-D grid nodes: coverage and the neural-vs-grid agreement. Grid sets take their solver's
-    # node values: interpolating at a node can turn the exact 0 of a conservative edge into +1e-16.
+    # node values: interpolating at a node can turn the (near-)0 of a conservative edge into +1e-16.
     nodes = grid.points()
     exact = {id(s.value): s.nodes.reshape(-1).astype(np.float64) for k, s in solves.items() if k != "dubins"}
     on_nodes = {k: exact[id(values[k])] - float(values[k].level) if id(values[k]) in exact else v
                 for k, v in values_on(values, nodes).items()}
     # Off the grid's non-periodic edge planes: the arena walls (failure for every set) and |omega| = 1.2,
-    # where conservative edges make every grid set unsafe while the neural solver has no edge.
+    # where conservative edges make every grid set unsafe (and the neural one, which folds the same edges).
     index = np.indices(grid.shape).reshape(len(grid.shape), -1)
     interior = np.all([(index[d] > 0) & (index[d] < n - 1) for d, n in enumerate(grid.shape)
                        if not grid.periodic[d]], axis=0)

@@ -6,7 +6,7 @@ the value's robust safety controller ``u*(x)`` against the worst-case uncertaint
 bounds, ``d1 = -D1 sign(p)``, ``d2 = -D2 sign(p u*)`` at the value's gradient ``p`` (the saddle strategies
 of :meth:`ModelFields.game`; rollouts by :func:`robustreach.neural.rollouts.controller_rollout` on
 :mod:`robustreach.simulation`); optionally also on a true plant. A state fails if ``l(x(t)) < 0`` at some
-step.
+step, with ``l`` the value's own failure function (conservative edges folded in: leaving the box fails).
 
 Two stages keep the bound honest: a tuning sample (half uniform over ``{V > delta}``, half from the
 thin shell just above ``delta``, where failures concentrate) raises ``delta`` to the largest value among its

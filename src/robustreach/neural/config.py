@@ -46,7 +46,9 @@ class ValueTrainingConfig:
     the failure function (:mod:`robustreach.systems.edges`), as the grid solver does, so a state whose
     trajectory leaves the box within the horizon is unsafe and the two solvers solve the same problem;
     ``extrapolate`` leaves the box's edges out (the network's values near them are then unchecked, and the
-    value's ``info["caveats"]`` says so).
+    value's ``info["caveats"]`` says so). ``edge_band``: the ramp's width as a share of each axis (the set
+    does not depend on it); ``edge_smooth`` (``k / max l``, 0 = none): a soft minimum of ``l`` and the
+    ramp, never above the hard one (a same-or-smaller set; measured worse on the TurtleBot, so off).
     Checkpoint: the model fields are tabulated at ``table_resolution`` nodes a dim; ``fields_from_table``
     tabulates them first and trains on that table (the fields the checkpoint, its certification and the
     filter use), so an ensemble model is evaluated on the table's nodes only, not on every pool state

@@ -38,7 +38,7 @@ def solved_failure(failure: Any, model: UncertainModel, config: ValueTrainingCon
     conservative edge margin folded in (``config.edges == "conservative"``), its scale ``max l`` over a
     seeded sample of the domain."""
     fn = failure_function(failure)
-    if config.edges != "conservative":
+    if config.edges != "conservative" or isinstance(fn, EdgeFoldedFailure):
         return fn
     owner = failure_owner(failure)
     return EdgeFoldedFailure.of_domain(fn, model.domain, seed=config.seed, band=config.edge_band,
@@ -48,14 +48,16 @@ def solved_failure(failure: Any, model: UncertainModel, config: ValueTrainingCon
 
 def build_module(model: UncertainModel, failure: Any, horizon: float, config: ValueTrainingConfig,
                  reference: Any = None) -> ValueModule:
-    """The module with a seeded initialisation (identical on every rank)."""
+    """The module with a seeded initialisation (identical on every rank), on the failure function with the
+    config's edges (:func:`solved_failure`)."""
     torch.manual_seed(config.seed)
-    return ValueModule(model, failure_function(failure), horizon, config, reference)
+    return ValueModule(model, solved_failure(failure, model, config), horizon, config, reference)
 
 
 def build_data(model: UncertainModel, failure: Any, config: ValueTrainingConfig) -> CollocationData:
-    """The collocation data module (each rank seeds its own points in ``setup``)."""
-    return CollocationData(model, failure_function(failure), config)
+    """The collocation data module (each rank seeds its own points in ``setup``), on the failure function
+    with the config's edges (:func:`solved_failure`)."""
+    return CollocationData(model, solved_failure(failure, model, config), config)
 
 
 def with_timer(kwargs: dict) -> dict:

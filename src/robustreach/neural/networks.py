@@ -253,11 +253,15 @@ class ValueNetwork(nn.Module):
 
 def failure_with_gradient(failure: Callable[[Tensor], Tensor], x: Tensor) -> tuple[Tensor, Tensor]:
     """``l(x)`` and ``grad l(x)`` by autograd (the failure function has no parameters; no graph is kept).
-    A failure function that does not depend on the state (no graph) has a zero gradient."""
+    A constant failure function (no graph) has a zero gradient; a varying one without a graph (computed
+    through numpy or ``detach``) is an error, not a silent zero gradient."""
     with torch.enable_grad():
         xg = x.detach().requires_grad_(True)
         l = failure(xg)
         if not l.requires_grad:
+            if l.numel() and bool((l != l.reshape(-1)[0]).any()):
+                raise ValueError("the failure function varies with the state but has no autograd graph "
+                                 "(computed through numpy or detach?); write it with torch operations")
             return l.detach(), torch.zeros_like(xg)
         (g,) = torch.autograd.grad(l.sum(), xg)
     return l.detach(), g.detach()

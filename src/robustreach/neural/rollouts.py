@@ -22,7 +22,8 @@ from .value import NeuralValue
 
 def _unbounded(domain: StateDomain) -> StateDomain:
     """The domain with its non-periodic bounds removed: a rollout that leaves the box goes on (the
-    tabulated fields extend constantly), and leaving is reported apart from failing."""
+    tabulated fields extend constantly), and leaving is reported as ``left_domain``. With conservative
+    edges (the default) the value's ``failure`` is negative outside the box, so leaving is also a failure."""
     lo = tuple(a if p else -math.inf for a, p in zip(domain.lo, domain.periodic))
     hi = tuple(b if p else math.inf for b, p in zip(domain.hi, domain.periodic))
     return StateDomain(lo, hi, domain.periodic, domain.names)

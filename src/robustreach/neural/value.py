@@ -8,7 +8,7 @@ dims the fields depend on, 201 nodes a dim by default; one 2-D table per copy fo
 filter needs nothing else. The failure function is stored as the system that defines it (rebuilt with
 :func:`robustreach.systems.rebuild_system` and checked at save time) or, failing that, as a table too,
 with the conservative edge margin the network was fitted with (:mod:`robustreach.systems.edges`: its
-scale and band), so the stored ``l`` is the one the network's ``V <= l`` holds for.
+scale, band and smoothing), so the stored ``l`` is the one the network's ``V <= l`` holds for.
 
 :meth:`NeuralValue.query_np`, the filter's hot path, runs in numpy (float64): the network through
 :class:`~robustreach.neural.numpy_forward.NumpyValueNetwork` and the failure through the system's

@@ -22,16 +22,20 @@ and not a pessimistic boundary condition (ghost values far below zero):
 - Near the edges ``l_edge`` is linear, so linear ghost extrapolation continues it consistently
   (negative outside); a pessimistic ghost value would put a jump into the stencil that Lax-Friedrichs
   dissipation spreads inward by several cells even where the flow points into the box.
-- The ramp only binds within ``EDGE_BAND`` of an edge (5% of the axis), where it lowers ``l`` to at most
+- The ramp only binds within ``band`` of an edge (default ``EDGE_BAND``, 5% of the axis), where it lowers ``l`` to at most
   ``scale``; where ``l`` is already below the ramp (inside a failure set that reaches the edge, as a
   vehicle's arena margin) nothing changes.
 
 The price is one node layer on a grid: states exactly on a non-periodic edge are unsafe even where the
-flow points inward. ``edges="extrapolate"`` (grid ``SolverSettings``, neural ``ValueTrainingConfig``)
+flow points inward. The neural solver's ``edge_smooth > 0`` replaces the minimum by a soft one, never
+above it: its set is then the same or smaller near the edges, no longer exactly the grid's. The two
+solvers' rollouts differ in one place: a neural value's ``failure`` is the folded ``l`` (leaving the box
+is failure), a grid value's rollouts rebuild the system's own ``l`` and report leaving as ``left_domain``. ``edges="extrapolate"`` (grid ``SolverSettings``, neural ``ValueTrainingConfig``)
 turns this off; such a result is flagged.
 """
 from __future__ import annotations
 
+import math
 from typing import Any, Callable, Protocol
 
 import numpy as np
@@ -85,7 +89,7 @@ class EdgeFoldedFailure:
     def __init__(self, failure: Callable[[Tensor], Tensor], box: Box, scale: float,
                  failure_np: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
                  band: float = EDGE_BAND, smooth: float = 0.0) -> None:
-        if not (scale > 0 and 0 < band <= 0.5 and smooth >= 0):
+        if not (math.isfinite(scale) and scale > 0 and 0 < band <= 0.5 and smooth >= 0):
             raise ValueError(f"the edge margin needs scale > 0, band in (0, 0.5] and smooth >= 0, got {scale}, "
                              f"{band}, {smooth}")
         self.base, self.box, self.scale, self.band, self._base_np = failure, box, float(scale), float(band), failure_np
@@ -137,9 +141,9 @@ class EdgeFoldedFailure:
             raise RuntimeError("the wrapped failure function has no numpy twin")
         l, grad = self._base_np(x)
         margin, grad_m = self.margin_np(x)
-        if self.smooth == 0:
-            use_margin = margin < l
-            return np.where(use_margin, margin, l), np.where(use_margin[:, None], grad_m, grad)
+        if self.smooth == 0:  # a tie shares the gradient equally, as autograd's minimum does
+            w = np.where(margin < l, 1.0, np.where(margin == l, 0.5, 0.0))[:, None]
+            return np.minimum(margin, l), (1 - w) * grad + w * grad_m
         k = self.smooth * self.scale
         soft = -k * np.logaddexp(-l / k, -margin / k)
         w = np.exp(np.minimum(0.0, (soft - margin) / k))  # the margin's share of the gradient, e^((soft - m) / k)
