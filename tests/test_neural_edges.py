@@ -135,3 +135,18 @@ def test_a_varying_failure_function_without_a_graph_is_an_error():
         failure_with_gradient(lambda z: torch.as_tensor(z.detach().numpy()[:, 0]), x)
     l, g = failure_with_gradient(lambda z: torch.ones(z.shape[0]), x)
     assert torch.equal(g, torch.zeros_like(x))
+
+
+def test_level_sampling_spends_no_adaptive_points_where_the_edge_ramp_binds(one_thread):
+    """The zero level set on the ramp is the box's edge itself, known exactly; the level scorer ranks those
+    candidates last (at 4-D the edges would otherwise draw a large share of the adaptive points)."""
+    from robustreach.neural.fit import build_module
+    from robustreach.neural.sampling import PointSet
+
+    system = DoubleIntegrator(max_accel=1.0, bound=1.0, extent=2.0)
+    model = system_model(system)
+    module = build_module(model, system, 0.5, ValueTrainingConfig(hidden=(8,), sampling="level", table_resolution=11))
+    x = torch.tensor([[0.0, 0.0], [0.5, 1.99], [0.2, -1.97], [0.9, 0.1]])
+    points = PointSet.evaluate(model, module.failure, x)
+    score = module.score(points.batch(torch.arange(4), torch.full((4,), 0.25)))
+    assert torch.isinf(score[1:3]).all() and (score[1:3] < 0).all() and torch.isfinite(score[[0, 3]]).all()

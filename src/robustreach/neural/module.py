@@ -22,6 +22,7 @@ import torch
 from lightning.pytorch.callbacks import Timer
 from torch import Tensor
 
+from ..systems.edges import EdgeFoldedFailure
 from ..uncertainty.model import UncertainModel
 from .config import ValueTrainingConfig
 from .networks import ValueNetwork
@@ -106,7 +107,13 @@ class ValueModule(L.LightningModule):
         if self.config.sampling == "safe":
             # A random subset of the network's own safe set (plus a band), before any other candidate.
             return (v > -self.config.safe_band).float() + 0.5 * torch.rand(v.shape)
-        return -v.abs()
+        score = -v.abs()
+        if isinstance(self.failure, EdgeFoldedFailure):
+            # Where the edge ramp binds, V's zero level set is the box's edge, known exactly: not worth
+            # adaptive points (at 4-D the edges would otherwise take a large share of them).
+            on_ramp = (self.failure.margin(batch.x) < self.failure.base(batch.x)).cpu()
+            score = torch.where(on_ramp, torch.full_like(score, -float("inf")), score)
+        return score
 
     # ---- training --------------------------------------------------------------------------------
     def residual_loss(self, batch: PointBatch, u_lo: Tensor, u_hi: Tensor) -> Tensor:
