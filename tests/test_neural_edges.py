@@ -150,3 +150,20 @@ def test_level_sampling_spends_no_adaptive_points_where_the_edge_ramp_binds(one_
     points = PointSet.evaluate(model, module.failure, x)
     score = module.score(points.batch(torch.arange(4), torch.full((4,), 0.25)))
     assert torch.isinf(score[1:3]).all() and (score[1:3] < 0).all() and torch.isfinite(score[[0, 3]]).all()
+
+
+def test_fit_value_command_warns_about_extrapolated_edges(one_thread, tmp_path):
+    from robustreach.commands.fit_value import fit_value_command
+    from robustreach.config import LoggerConfig, SystemConfig, TrainerConfig
+    from robustreach.uncertainty.config import BoundsConfig
+
+    args = dict(system=SystemConfig(), model=BoundsConfig(kind="truth"), trainer=TrainerConfig(default_root_dir=str(tmp_path)),
+                logger=LoggerConfig(kind="none"), horizon=0.7, reference=None, resume=None, certify=0, resolved_config={})
+    small = dict(steps=2, hidden=(8,), batch_points=64, pool_size=500, table_resolution=11)
+    with pytest.warns(UserWarning, match="edges=extrapolate"):
+        fit_value_command(value=ValueTrainingConfig(edges="extrapolate", **small), out=str(tmp_path / "a.ckpt"), **args)
+    import warnings
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="fit-value")
+        fit_value_command(value=ValueTrainingConfig(**small), out=str(tmp_path / "b.ckpt"), **args)
+    assert load_value(tmp_path / "b.ckpt").info["edges"] == "conservative"

@@ -1,6 +1,7 @@
 """``robustreach fit-value``: the DeepReach-style neural value function."""
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 from ..config import LoggerConfig, SystemConfig, TrainerConfig, trainer_kwargs
@@ -55,6 +56,8 @@ def fit_value_command(system: SystemConfig, model: BoundsConfig, value, trainer:
         neural.level = result.delta
         print(result)
     neural.info["config"] = resolved_config
+    for note in neural.info.get("caveats", []):
+        warnings.warn(f"fit-value: {note} (recorded in the checkpoint's info)")
     path = neural.save(out)
     history = neural.info.get("history") or []
     print(f"wrote {path}" + (f"; last validation: {history[-1]}" if history else ""))
