@@ -16,6 +16,8 @@ from robustreach.systems import ControlBox, DoubleIntegrator, InvertedPendulum, 
 from robustreach.uncertainty.model import ModelFields, UncertainModel, system_model
 from robustreach.checkpoints import load_value
 
+from edge_problems import drift_problem
+
 QUIET = dict(progress=False, device="cpu")
 
 
@@ -211,18 +213,8 @@ def test_safe_set_never_grows_with_the_horizon_in_4d_where_velocity_edges_matter
 def test_a_state_that_leaves_through_an_artificial_edge_is_unsafe():
     """``x1' = 1 + u``, ``|u| <= 0.5``, on ``[0, 2] x [-1, 1]`` with nothing to fail inside (``l = 1``):
     within 0.5 s a state leaves through the right edge whatever the control iff ``x1 > 1.75``."""
-    domain = StateDomain((0.0, -1.0), (2.0, 1.0), (False, False))
-
-    def fields(x: torch.Tensor) -> ModelFields:
-        f1 = torch.zeros_like(x)
-        f1[:, 0] = 1.0
-        f2 = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
-        f2[:, 0, 0] = 1.0
-        return ModelFields(f1, f2, torch.zeros_like(f1), torch.zeros_like(f2))
-
-    model = UncertainModel(fields, ControlBox((-0.5,), (0.5,)), domain, "drift")
-    grid = Grid.from_domain(domain, (81, 9))
-    never_fails = lambda x: torch.ones(x.shape[0], dtype=x.dtype)  # noqa: E731
+    model, never_fails = drift_problem()
+    grid = Grid.from_domain(model.domain, (81, 9))
     sol = solve_brt(model, never_fails, grid, SolverSettings(), 0.5, **QUIET)
     x1 = grid.axes_np()[0]
     safe = sol.value.numpy() > 0

@@ -8,30 +8,15 @@ import torch
 
 from robustreach.checkpoints import load_value
 from robustreach.neural import ValueTrainingConfig, fit_value
-from robustreach.systems import ControlBox, DoubleIntegrator, StateDomain
+from robustreach.systems import DoubleIntegrator
 from robustreach.systems.edges import EdgeFoldedFailure, edge_margin
-from robustreach.uncertainty.model import ModelFields, UncertainModel, system_model
+from robustreach.uncertainty.model import system_model
 
-
-def _drift_problem():
-    """``x1' = 1 + u``, ``|u| <= 0.5``, on ``[0, 2] x [-1, 1]`` with nothing to fail inside (``l = 1``):
-    within 0.5 s a state leaves through the right edge whatever the control iff ``x1 > 1.75``."""
-    domain = StateDomain((0.0, -1.0), (2.0, 1.0), (False, False))
-
-    def fields(x: torch.Tensor) -> ModelFields:
-        f1 = torch.zeros_like(x)
-        f1[:, 0] = 1.0
-        f2 = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
-        f2[:, 0, 0] = 1.0
-        return ModelFields(f1, f2, torch.zeros_like(f1), torch.zeros_like(f2))
-
-    model = UncertainModel(fields, ControlBox((-0.5,), (0.5,)), domain, "drift")
-    never_fails = lambda x: torch.ones(x.shape[0], dtype=x.dtype)  # noqa: E731
-    return model, never_fails
+from edge_problems import drift_problem
 
 
 def test_a_state_that_leaves_through_an_artificial_edge_is_unsafe_for_the_neural_solver(one_thread, tmp_path):
-    model, never_fails = _drift_problem()
+    model, never_fails = drift_problem()
     small = dict(hidden=(32, 32), batch_points=1024, pool_size=8_000, table_resolution=21, curriculum_fraction=0.5)
     value = fit_value(model, never_fails, 0.5, ValueTrainingConfig(steps=500, **small),
                       trainer_kwargs={"default_root_dir": str(tmp_path)})

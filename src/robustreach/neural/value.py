@@ -59,9 +59,9 @@ def failure_function(failure: Any) -> Callable[[Tensor], Tensor]:
     return failure.failure if isinstance(failure, ControlAffineSystem) else failure
 
 
-def _rebuild_system_failure(desc: dict) -> Callable[[Tensor], Tensor]:
+def _rebuild_system(desc: dict) -> ControlAffineSystem:
     from ..systems import rebuild_system  # registered, declared, imported or product systems
-    return rebuild_system(desc).failure
+    return rebuild_system(desc)
 
 
 def _failure_spec(failure: Any, domain: StateDomain, generator: torch.Generator, resolution: int,
@@ -74,7 +74,7 @@ def _failure_spec(failure: Any, domain: StateDomain, generator: torch.Generator,
     if owner is not None:
         desc = owner.describe()
         try:
-            rebuilt = _rebuild_system_failure(desc)
+            rebuilt = _rebuild_system(desc).failure
             x = domain.sample(2048, generator=generator)
             if torch.allclose(rebuilt(x), fn(x), atol=1e-6, rtol=0):
                 return {"kind": "system", "system": desc, **extra}
@@ -91,9 +91,7 @@ def _failure_from_spec(spec: dict, domain: StateDomain) -> tuple[Callable[[Tenso
     """The stored failure function and its graph-free numpy twin (``None`` for a tabulated one)."""
     base_np: NumpyFailure | None = None
     if spec["kind"] == "system":
-        from ..systems import rebuild_system  # registered, declared, imported or product systems
-
-        owner = rebuild_system(spec["system"])
+        owner = _rebuild_system(spec["system"])
         base: Callable[[Tensor], Tensor] = owner.failure
         base_np = owner.failure_np
     else:

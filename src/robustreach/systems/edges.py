@@ -118,10 +118,6 @@ class EdgeFoldedFailure:
         k = self.smooth * self.scale  # -k log(e^(-l/k) + e^(-m/k)) <= min(l, m), within k log 2 of it
         return -k * torch.logaddexp(-l / k, -m.to(l.dtype) / k)
 
-    @property
-    def has_numpy(self) -> bool:
-        return self._base_np is not None
-
     def margin_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The edge margin ``(B,)`` and its gradient ``(B, n)`` for a float64 batch (closed form)."""
         margin, grad = np.full(len(x), np.inf), np.zeros_like(x)
