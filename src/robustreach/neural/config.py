@@ -7,6 +7,7 @@ from ..systems.edges import EDGE_BAND, EDGE_RULES
 from .networks import NetworkConfig
 
 SAMPLING = ("uniform", "residual", "level", "boundary", "safe")
+HEADS = ("single", "parts")
 
 
 @dataclass
@@ -19,7 +20,10 @@ class ValueTrainingConfig:
 
     Network: ``network`` is ``siren`` or ``mlp``; ``hidden`` the hidden widths; ``activation`` the MLP's
     (tanh / relu / softplus); ``first_omega`` / ``hidden_omega`` the SIREN frequencies; ``output_scale``
-    the size of the learnt correction in ``V = l + (tau / T) * output_scale * NN``.
+    the size of the learnt correction in ``V = l + (tau / T) * output_scale * NN``; ``heads`` ``single`` (that
+    form) or ``parts``: one output per part of a failure function ``l = min_k l_k`` (a system's
+    ``failure_parts``: keep-in and keep-out primitives, product copies, plus one part per domain edge),
+    ``V = min_k (l_k + (tau / T) * output_scale * NN_k)`` (:class:`~robustreach.neural.networks.ValueNetwork`).
     ``value_floor`` (``c > 0``; 0 = none): fit ``max(V, -c)``, the exact value of the floored failure
     function ``max(l, -c)`` (same zero level set; flat where ``V < -c``, see ``networks.floored``);
     ``pool_flat_keep``: with a floor, the share of pool states with ``l < -2c`` (where ``V = -c``) kept.
@@ -65,6 +69,7 @@ class ValueTrainingConfig:
     first_omega: float = 10.0
     hidden_omega: float = 30.0
     output_scale: float = 1.0
+    heads: str = "single"
     value_floor: float = 0.0
     pool_flat_keep: float = 1.0
     steps: int = 3000
@@ -102,6 +107,8 @@ class ValueTrainingConfig:
             raise ValueError(f"sampling must be one of {', '.join(SAMPLING)}, got {self.sampling!r}")
         if not (0.0 <= self.residual_fraction <= 1.0 and 0.0 <= self.proposal_fraction <= 1.0):
             raise ValueError("residual_fraction and proposal_fraction must lie in [0, 1]")
+        if self.heads not in HEADS:
+            raise ValueError(f"heads must be one of {', '.join(HEADS)}, got {self.heads!r}")
         if self.edges not in EDGE_RULES:
             raise ValueError(f"edges must be one of {', '.join(EDGE_RULES)}, got {self.edges!r}")
         if not 0.0 < self.edge_band <= 0.5:
@@ -118,8 +125,9 @@ class ValueTrainingConfig:
             raise ValueError(f"curriculum_fraction must be in [0, 1], got {self.curriculum_fraction}")
         self.network_config()  # validate the architecture early
 
-    def network_config(self) -> NetworkConfig:
-        return NetworkConfig(self.network, self.hidden, self.activation, self.first_omega, self.hidden_omega)
+    def network_config(self, heads: int = 1) -> NetworkConfig:
+        """The architecture, with ``heads`` outputs (the number of failure parts when ``heads="parts"``)."""
+        return NetworkConfig(self.network, self.hidden, self.activation, self.first_omega, self.hidden_omega, heads)
 
     def to_dict(self) -> dict:
         d = asdict(self)

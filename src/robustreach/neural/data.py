@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, IterableDataset
 
+from ..systems.edges import parts_function
 from ..uncertainty.model import UncertainModel
 from .config import ValueTrainingConfig
 from .sampling import AdaptivePoints, PointBatch, PointPool, Scorer, concat_batches
@@ -51,8 +52,10 @@ class CollocationData(L.LightningDataModule):
     def __init__(self, model: UncertainModel, failure: Callable[[Tensor], Tensor], config: ValueTrainingConfig) -> None:
         super().__init__()
         self.model, self.failure, self.config = model, failure, config
+        # A network with heads trains on the failure function's parts (B, K) and their gradients.
+        self.parts = parts_function(failure) if config.heads == "parts" else None
         proposals = config.proposal_fraction if config.sampling in ("boundary", "safe") else 0.0
-        self.adaptive = AdaptivePoints(model, failure, proposals, config.proposal_scale)
+        self.adaptive = AdaptivePoints(model, failure, proposals, config.proposal_scale, self.parts)
         self.pool: PointPool | None = None
         self.generator: torch.Generator | None = None
         self._pending: dict | None = None
@@ -65,7 +68,8 @@ class CollocationData(L.LightningDataModule):
         self.generator = torch.Generator().manual_seed(self.config.seed + 7919 * rank)
         cfg = self.config
         flat_below = -2.0 * cfg.value_floor if cfg.value_floor > 0 else None  # V = -c, grad V = 0 well below
-        self.pool = PointPool(self.model, self.failure, cfg.pool_size, self.generator, flat_below, cfg.pool_flat_keep)
+        self.pool = PointPool(self.model, self.failure, cfg.pool_size, self.generator, flat_below, cfg.pool_flat_keep,
+                              self.parts)
         if self._pending is not None:
             self._restore(self._pending)
 

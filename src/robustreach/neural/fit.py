@@ -43,7 +43,9 @@ def solved_failure(failure: Any, model: UncertainModel, config: ValueTrainingCon
     owner = failure_owner(failure)
     return EdgeFoldedFailure.of_domain(fn, model.domain, seed=config.seed, band=config.edge_band,
                                        smooth=config.edge_smooth,
-                                       failure_np=owner.failure_np if owner is not None else None)
+                                       failure_np=owner.failure_np if owner is not None else None,
+                                       parts=owner.failure_parts if owner is not None else None,
+                                       parts_np=owner.failure_parts_np if owner is not None else None)
 
 
 def build_module(model: UncertainModel, failure: Any, horizon: float, config: ValueTrainingConfig,

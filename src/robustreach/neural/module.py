@@ -22,7 +22,7 @@ import torch
 from lightning.pytorch.callbacks import Timer
 from torch import Tensor
 
-from ..systems.edges import EdgeFoldedFailure
+from ..systems.edges import EdgeFoldedFailure, parts_function
 from ..uncertainty.model import UncertainModel
 from .config import ValueTrainingConfig
 from .networks import ValueNetwork
@@ -45,7 +45,12 @@ class ValueModule(L.LightningModule):
                  config: ValueTrainingConfig, reference: Any = None) -> None:
         super().__init__()
         self.config, self.model, self.failure, self.horizon = config, model, failure, float(horizon)
-        self.net = ValueNetwork(config.network_config(), model.domain, horizon, config.output_scale,
+        self.parts = parts_function(failure) if config.heads == "parts" else None
+        heads = 1
+        if self.parts is not None:
+            with torch.no_grad():
+                heads = int(self.parts(model.domain.sample(2, generator=torch.Generator().manual_seed(0))).shape[-1])
+        self.net = ValueNetwork(config.network_config(heads), model.domain, horizon, config.output_scale,
                                 config.value_floor or None)
         if config.bf16_hidden:
             self.net.layers.hidden_dtype = torch.bfloat16
@@ -61,7 +66,11 @@ class ValueModule(L.LightningModule):
     def setup(self, stage: str) -> None:
         for name, ref in self.references.items():
             if name not in self._ref_l:
-                self._ref_l[name] = self.failure(torch.as_tensor(ref.points(), dtype=torch.float32)).detach().float()
+                self._ref_l[name] = self.failure_values(torch.as_tensor(ref.points(), dtype=torch.float32)).detach().float()
+
+    def failure_values(self, x: Tensor) -> Tensor:
+        """What the network takes as ``l``: ``l(x)`` ``(B,)``, or its parts ``(B, K)`` for a network with heads."""
+        return self.parts(x) if self.parts is not None else self.failure(x)
 
     def configure_optimizers(self):
         # fused: one kernel for all parameters (the per-tensor loop was ~6% of a 2-D pendulum step)
@@ -144,7 +153,7 @@ class ValueModule(L.LightningModule):
     def value_at(self, states: np.ndarray, l: Tensor | None = None) -> np.ndarray:
         """The network's ``min(V(x, T), l(x))`` at states ``(N, n)``, in chunks."""
         x_all = torch.as_tensor(states, dtype=torch.float32)
-        l_all = self.failure(x_all).float() if l is None else l
+        l_all = self.failure_values(x_all).float() if l is None else l
         out = []
         for i in range(0, x_all.shape[0], VALIDATION_CHUNK):
             x = x_all[i:i + VALIDATION_CHUNK].to(self.device)

@@ -26,7 +26,8 @@ class NetworkConfig:
     """Architecture of the value network (stored in checkpoints to rebuild it).
 
     ``kind``: ``siren`` (sine activations, SIREN initialisation, ``first_omega`` on the first layer) or
-    ``mlp`` (``activation`` in tanh / relu / softplus, Xavier initialisation).
+    ``mlp`` (``activation`` in tanh / relu / softplus, Xavier initialisation). ``heads``: outputs, one per
+    part of the failure function (:class:`ValueNetwork`); 1 is the plain form.
     """
 
     kind: str = "siren"
@@ -34,9 +35,13 @@ class NetworkConfig:
     activation: str = "tanh"
     first_omega: float = 10.0
     hidden_omega: float = 30.0
+    heads: int = 1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        object.__setattr__(self, "heads", int(self.heads))
+        if self.heads < 1:
+            raise ValueError(f"heads must be at least 1, got {self.heads}")
         if self.kind not in ("siren", "mlp"):
             raise ValueError(f"network kind must be 'siren' or 'mlp', got {self.kind!r}")
         if self.kind == "mlp" and self.activation not in ("tanh", "relu", "softplus"):
@@ -140,22 +145,33 @@ class _Layers(nn.Module):
             h = self._act(lin(h), self.omegas[k])[0]
         return self.linears[-1](h)
 
-    def forward_with_input_gradient(self, h: Tensor) -> tuple[Tensor, Tensor]:
-        """Scalar output ``(B,)`` and its gradient w.r.t. the input features ``(B, in)``.
+    def forward_with_input_gradient(self, h: Tensor, choose: Callable[[Tensor], Tensor] | None = None
+                                    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """One output ``(B,)``, its gradient w.r.t. the input features ``(B, in)`` and which output it is.
 
-        The input gradient is back-propagated by hand (one matmul a layer), so the result stays an
-        ordinary differentiable function of the weights: the training step needs one backward pass.
+        With one output that is it (the index is None); with several, ``choose`` maps all outputs ``(B, K)``
+        to the index ``(B,)`` of the one to differentiate. The input gradient is back-propagated by hand
+        (one matmul a layer), so the result stays an ordinary differentiable function of the weights: the
+        training step needs one backward pass.
         """
         slopes = []
         for j in range(len(self.linears) - 1):
             h, da = self._act(self._linear(j, h), self.omegas[j])
             slopes.append(da)
         last = self.linears[-1]
-        out = last(h).squeeze(-1)
-        g = last.weight.expand(h.shape[0], -1)  # d out / d h_L, (B, H_L)
+        outs = last(h)
+        if outs.shape[-1] == 1:
+            k, out = None, outs.squeeze(-1)
+            g = last.weight.expand(h.shape[0], -1)  # d out / d h_L, (B, H_L)
+        else:
+            if choose is None:
+                raise ValueError("a network with several outputs needs choose() to pick the one to differentiate")
+            k = choose(outs.detach())
+            out = outs.gather(1, k.unsqueeze(1)).squeeze(1)
+            g = last.weight[k]
         for j in range(len(slopes) - 1, -1, -1):
             g = self._back(j, g * slopes[j])
-        return out, g
+        return out, g, k
 
 
 def _siren_init(layers: _Layers, first_omega: float, hidden_omega: float) -> None:
@@ -170,7 +186,7 @@ def _siren_init(layers: _Layers, first_omega: float, hidden_omega: float) -> Non
 
 def build_layers(config: NetworkConfig, in_features: int) -> _Layers:
     """The hidden stack ``in_features -> hidden... -> 1`` for a :class:`NetworkConfig`."""
-    sizes = [in_features, *config.hidden, 1]
+    sizes = [in_features, *config.hidden, config.heads]
     if config.kind == "siren":
         omegas = [config.first_omega] + [config.hidden_omega] * (len(config.hidden) - 1)
         layers = _Layers(sizes, "sine", omegas)
@@ -206,6 +222,14 @@ class ValueNetwork(nn.Module):
     take them as arguments. ``scale`` sets the size of the learnt correction (about the range of ``l``).
     ``floor`` (``c > 0``, or None): the network represents ``max(V, -c)``, the value of the floored
     failure function ``max(l, -c)`` (:func:`floored`), so ``l`` is floored on the way in.
+
+    Heads (``config.heads = K > 1``): the caller passes the parts ``l_k`` ``(B, K)`` of a failure function
+    ``l = min_k l_k`` (keep-in bounds, obstacles, domain edges, product copies) and the network is
+    ``V = min_k (l_k + (tau / T) * scale * NN_k)``, one output per part. The boundary condition stays
+    exact (``min_k l_k = l`` at ``tau = 0``) and every function ``V <= l`` is still representable
+    (``NN_k = (V - l_k) T / (tau scale)``), but a value that is a minimum of per-part values, exactly so
+    for independent copies and nearly so where constraints barely interact, needs no kink inside one
+    smooth output: each head learns its own part's value, and only where it is the smallest.
     """
 
     def __init__(self, config: NetworkConfig, domain: StateDomain, horizon: float, scale: float = 1.0,
@@ -220,35 +244,75 @@ class ValueNetwork(nn.Module):
         self.horizon = float(horizon)
         self.scale = float(scale)
         self.floor = None if floor is None else float(floor)
+        self.heads = config.heads
         self.embed = InputEmbedding(domain, horizon)
         self.layers = build_layers(config, self.embed.out_features)
 
+    def _parts(self, l: Tensor) -> Tensor:
+        """The failure values as ``(B, K)`` parts (a plain ``(B,)`` ``l`` is one part)."""
+        parts = l.unsqueeze(-1) if l.ndim == 1 else l
+        if parts.shape[-1] != self.heads:
+            raise ValueError(f"this network has {self.heads} head(s) and needs that many failure parts, got "
+                             f"{parts.shape[-1]}")
+        return parts
+
     def correction(self, x: Tensor, tau: Tensor) -> Tensor:
-        """``NN(x, tau)``, shape ``(B,)``."""
-        return self.layers(self.embed(x, tau)).squeeze(-1)
+        """``NN(x, tau)``, shape ``(B,)``, or ``(B, K)`` with several heads."""
+        out = self.layers(self.embed(x, tau))
+        return out.squeeze(-1) if self.heads == 1 else out
 
     def value(self, x: Tensor, tau: Tensor, l: Tensor, clamp: bool = True) -> Tensor:
-        """``V(x, tau)`` from the precomputed failure values ``l = l(x)``, shape ``(B,)``.
+        """``V(x, tau)`` from the precomputed failure values ``l = l(x)`` (``(B, K)`` parts with heads), ``(B,)``.
 
         ``clamp``: return ``min(V, l)``. The true value never exceeds ``l`` (the state has not failed
         yet), so clamping can only move the network closer to it, pointwise; training uses the raw form,
         whose residual term ``l - V`` already penalises ``V > l`` and keeps a gradient there.
         """
-        l = floored(l, None, self.floor)[0]
-        v = l + (tau / self.horizon) * self.scale * self.correction(x, tau)
-        return torch.minimum(v, l) if clamp else v
+        parts = floored(self._parts(l), None, self.floor)[0]
+        w = (tau / self.horizon * self.scale).unsqueeze(-1)
+        v = (parts + w * self.layers(self.embed(x, tau))).amin(-1)
+        return torch.minimum(v, parts.amin(-1)) if clamp else v
 
     def value_and_derivatives(self, x: Tensor, tau: Tensor, l: Tensor, grad_l: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``V``, ``grad_x V`` ``(B, n)`` and ``dV/dtau`` ``(B,)`` by forward tangents (differentiable in the weights)."""
+        """``V``, ``grad_x V`` ``(B, n)`` and ``dV/dtau`` ``(B,)`` by forward tangents (differentiable in the weights).
+
+        With heads, ``l`` ``(B, K)`` and ``grad_l`` ``(B, K, n)`` are the parts and their gradients; the
+        derivatives are those of the smallest head (a subgradient where two tie)."""
+        if self.heads > 1:
+            l = self._parts(l)
         l, grad_l = floored(l, grad_l, self.floor)
         h, dh = self.embed.forward_with_tangents(x, tau)
-        nn_val, gh = self.layers.forward_with_input_gradient(h)
-        dnn = torch.einsum("kbf,bf->kb", dh, gh)  # d NN / d (x, tau), (n + 1, B)
         w = self.scale / self.horizon
+        if self.heads == 1:
+            nn_val, gh, _ = self.layers.forward_with_input_gradient(h)
+        else:
+            wt = (w * tau).unsqueeze(-1)
+            nn_val, gh, k = self.layers.forward_with_input_gradient(h, lambda out: (l + wt * out).argmin(-1))
+            l = l.gather(1, k.unsqueeze(1)).squeeze(1)
+            grad_l = grad_l.gather(1, k.view(-1, 1, 1).expand(-1, 1, grad_l.shape[-1])).squeeze(1)
+        dnn = torch.einsum("kbf,bf->kb", dh, gh)  # d NN / d (x, tau), (n + 1, B)
         v = l + w * tau * nn_val
         grad_x = grad_l + (w * tau).unsqueeze(-1) * dnn[:-1].T
         dv_dtau = w * (nn_val + tau * dnn[-1])
         return v, grad_x, dv_dtau
+
+
+def parts_with_gradient(parts: Callable[[Tensor], Tensor], x: Tensor) -> tuple[Tensor, Tensor]:
+    """Failure parts ``(B, K)`` and their gradients ``(B, K, n)`` by autograd (one backward pass a part)."""
+    with torch.enable_grad():
+        xg = x.detach().requires_grad_(True)
+        values = parts(xg)
+        grads = []
+        for k in range(values.shape[-1]):
+            col = values[:, k]
+            if not col.requires_grad:
+                if col.numel() and bool((col != col.reshape(-1)[0]).any()):
+                    raise ValueError("a failure part varies with the state but has no autograd graph")
+                grads.append(torch.zeros_like(xg))
+                continue
+            (g,) = torch.autograd.grad(col.sum(), xg, retain_graph=k + 1 < values.shape[-1])
+            grads.append(g)
+    return values.detach(), torch.stack(grads, 1).detach()
 
 
 def failure_with_gradient(failure: Callable[[Tensor], Tensor], x: Tensor) -> tuple[Tensor, Tensor]:

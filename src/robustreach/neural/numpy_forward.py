@@ -68,8 +68,10 @@ class NumpyValueNetwork:
             self.weights.append(omega * lin.weight.detach().cpu().double().numpy())
             self.biases.append(omega * lin.bias.detach().cpu().double().numpy())
         self.weights_t = [np.ascontiguousarray(w.T) for w in self.weights[:-1]]  # hidden, (in, out): h @ W^T
-        self.out_row = self.weights[-1][0]  # d NN / d h_L, (H_L,)
+        self.heads = int(self.weights[-1].shape[0])
+        self.out_row = self.weights[-1][0]  # d NN / d h_L, (H_L,) (one head)
         self.out_bias = float(self.biases[-1][0])
+        self.out_t = np.ascontiguousarray(self.weights[-1].T)  # (H_L, K): every head
         # The embedding as one affine map of (x, tau) followed by sin on the periodic columns, with
         # cos(a) = sin(a + pi/2): features = where(wave, sin(arg), arg), arg = [x, tau] @ A + c. Columns
         # in the torch order: per dim (sin, cos) if periodic, else one linear feature; time last.
@@ -106,13 +108,14 @@ class NumpyValueNetwork:
                            clamp: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """``V`` ``(B,)`` and ``grad_x V`` ``(B, n)`` at states ``x`` ``(B, n)`` and times-to-go ``tau`` ``(B,)``.
 
-        ``l``, ``grad_l``: the failure function and its gradient at ``x``. ``clamp``: return ``min(V, l)``
-        with the gradient of whichever side is taken (``l``'s where ``V > l``), as ``NeuralValue`` does.
+        ``l``, ``grad_l``: the failure function and its gradient at ``x`` (with heads: its parts ``(B, K)``
+        and theirs ``(B, K, n)``). ``clamp``: return ``min(V, l)`` with the gradient of whichever side is
+        taken (``l``'s where ``V > l``), as ``NeuralValue`` does.
         """
         x = np.asarray(x, dtype=np.float64)
         tau = np.asarray(tau, dtype=np.float64)
         if self.floor is not None:  # as networks.floored
-            grad_l = np.where((l > -self.floor)[:, None], grad_l, 0.0)
+            grad_l = np.where((l > -self.floor)[..., None], grad_l, 0.0)
             l = np.maximum(l, -self.floor)
         arg = np.concatenate((x, tau[:, None]), axis=1) @ self.embed_map
         arg += self.embed_offset
@@ -124,15 +127,28 @@ class NumpyValueNetwork:
             z += bias
             h, slope = self.act(z)
             slopes.append(slope)
-        nn_val = h @ self.out_row + self.out_bias
-        g = self.out_row * slopes[-1]
+        w = (self.scale / self.horizon) * tau
+        rows = np.arange(x.shape[0])
+        if self.heads == 1:
+            nn_val = h @ self.out_row + self.out_bias
+            g = self.out_row * slopes[-1]
+        else:  # the smallest head, as ValueNetwork.value_and_derivatives; l and grad l of its part
+            if l.ndim != 2 or l.shape[1] != self.heads:
+                raise ValueError(f"this network has {self.heads} heads and needs that many failure parts")
+            outs = h @ self.out_t + self.biases[-1]
+            k = np.argmin(l + w[:, None] * outs, axis=1)
+            nn_val = outs[rows, k]
+            g = self.weights[-1][k] * slopes[-1]
+            l_min, grad_min = l.min(axis=1), grad_l[rows, l.argmin(axis=1)]
+            l, grad_l = l[rows, k], grad_l[rows, k]
         for j in range(len(slopes) - 1, 0, -1):
             g = (g @ self.weights[j]) * slopes[j - 1]
         g = g @ self.weights[0]  # d NN / d features, (B, F)
         dnn = (g * dh) @ self.embed_map_x_t  # through the embedding: d NN / d x, (B, n)
-        w = (self.scale / self.horizon) * tau
         v = l + w * nn_val
         grad = grad_l + w[:, None] * dnn
+        if self.heads > 1:
+            l, grad_l = l_min, grad_min
         if clamp:
             over = v > l
             v = np.where(over, l, v)

@@ -7,7 +7,8 @@ substitute time-to-go ``tau = T - t`` (so ``D_t V = -D_tau V``) to get
 
 Where the constraint ``V <= l`` is slack, ``D_tau V = H``; where it binds, ``V = l`` and ``D_tau V <= H``.
 (Equivalently ``D_tau V = min(0, H)`` in the tube form the grid solver uses.) ``H`` is the one robust
-Hamiltonian, :func:`robustreach.hamiltonian.hamiltonian_value`, on the uncertain model's fields.
+Hamiltonian, :func:`robustreach.hamiltonian.hamiltonian_value`, on the uncertain model's fields. A batch of a
+network with heads carries the failure function's parts ``(B, K)``; ``l`` is their minimum.
 """
 from __future__ import annotations
 
@@ -25,4 +26,6 @@ def hji_residual(net: ValueNetwork, batch: PointBatch, u_lo: Tensor, u_hi: Tenso
     f = batch.fields
     H = hamiltonian_value(grad_x, f.f1, f.f2, f.D1, f.D2, u_lo, u_hi)
     l = floored(batch.l, None, net.floor)[0]  # the VI of the failure function the network solves
+    if l.ndim == 2:  # the parts of l (a network with heads): l is their minimum
+        l = l.amin(-1)
     return torch.minimum(H - dv_dtau, l - v), v

@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from ..uncertainty.model import ModelFields, UncertainModel
-from .networks import failure_with_gradient
+from .networks import failure_with_gradient, parts_with_gradient
 
 Failure = Callable[[Tensor], Tensor]
 # States per model evaluation: an ensemble of 5 x 2 sub-nets 512 wide holds 10 x chunk x 512 floats a layer
@@ -44,8 +44,8 @@ class PointBatch:
 
     x: Tensor        # (B, n)
     tau: Tensor      # (B,)
-    l: Tensor        # (B,)
-    grad_l: Tensor   # (B, n)
+    l: Tensor        # (B,), or the failure parts (B, K) for a network with heads
+    grad_l: Tensor   # (B, n), or (B, K, n)
     fields: ModelFields | None  # None only for scoring candidates whose fields are not evaluated yet
 
     def to(self, device: torch.device | str) -> "PointBatch":
@@ -64,9 +64,11 @@ class PointSet:
         self.fields = fields.map(lambda t: t.detach().to(torch.float32))
 
     @classmethod
-    def evaluate(cls, model: UncertainModel, failure: Failure, x: Tensor, chunk: int = FIELD_CHUNK) -> "PointSet":
+    def evaluate(cls, model: UncertainModel, failure: Failure, x: Tensor, chunk: int = FIELD_CHUNK,
+                 parts: Failure | None = None) -> "PointSet":
+        """Fields, ``l`` and ``grad l`` at ``x``; with ``parts`` (``x -> (B, K)``), the parts and their gradients."""
         x = x.detach().to(torch.float32)
-        l, grad_l = failure_with_gradient(failure, x)
+        l, grad_l = parts_with_gradient(parts, x) if parts is not None else failure_with_gradient(failure, x)
         return cls(x, l, grad_l, fields_in_chunks(model, x, chunk))
 
     @property
@@ -93,13 +95,13 @@ class PointPool(PointSet):
     (seeded per rank, so data-parallel processes hold different pools)."""
 
     def __init__(self, model: UncertainModel, failure: Failure, size: int, generator: torch.Generator,
-                 flat_below: float | None = None, flat_keep: float = 1.0) -> None:
+                 flat_below: float | None = None, flat_keep: float = 1.0, parts: Failure | None = None) -> None:
         if size < 1:
             raise ValueError(f"pool size must be positive, got {size}")
         if not 0.0 < flat_keep <= 1.0:
             raise ValueError(f"flat_keep must lie in (0, 1], got {flat_keep}")
         self.model, self.failure, self.generator, self.pool_size = model, failure, generator, int(size)
-        self.flat_below, self.flat_keep = flat_below, float(flat_keep)
+        self.flat_below, self.flat_keep, self.parts = flat_below, float(flat_keep), parts
         self.resample()
 
     def _draw_states(self) -> Tensor:
@@ -129,7 +131,7 @@ class PointPool(PointSet):
         VI transports values along trajectories into the failure set), and a pool restricted to
         ``{l > -0.05}`` left the network optimistic (4-D product: IoU 0.11 against 0.57 uniform, 400 steps).
         """
-        fresh = PointSet.evaluate(self.model, self.failure, self._draw_states())
+        fresh = PointSet.evaluate(self.model, self.failure, self._draw_states(), parts=self.parts)
         self.x, self.l, self.grad_l, self.fields = fresh.x, fresh.l, fresh.grad_l, fresh.fields
 
     def random_indices(self, count: int) -> Tensor:
@@ -150,8 +152,8 @@ class AdaptivePoints:
     """
 
     def __init__(self, model: UncertainModel, failure: Failure, proposal_fraction: float = 0.0,
-                 proposal_scale: float = 0.05) -> None:
-        self.model, self.failure = model, failure
+                 proposal_scale: float = 0.05, parts: Failure | None = None) -> None:
+        self.model, self.failure, self.parts = model, failure, parts
         self.proposal_fraction, self.proposal_scale = float(proposal_fraction), float(proposal_scale)
         self.points: PointSet | None = None
         self.unit_time: Tensor | None = None
@@ -187,14 +189,15 @@ class AdaptivePoints:
         scores = [scorer(pool.batch(idx, tau_max * u_pool))]
         if n_prop:
             xp, up = self._proposals(n_prop, generator)
-            lp, gp = failure_with_gradient(self.failure, xp)
+            lp, gp = (parts_with_gradient(self.parts, xp) if self.parts is not None
+                      else failure_with_gradient(self.failure, xp))
             scores.append(scorer(PointBatch(xp, tau_max * up, lp, gp, None)))
         score = torch.cat(scores)
         top = torch.topk(score, max(1, min(keep, score.numel()))).indices
         from_pool, from_prop = top[top < idx.numel()], top[top >= idx.numel()] - idx.numel()
         parts, times = [pool.take(idx[from_pool])], [u_pool[from_pool]]
         if n_prop and from_prop.numel():
-            parts.append(PointSet.evaluate(self.model, self.failure, xp[from_prop]))
+            parts.append(PointSet.evaluate(self.model, self.failure, xp[from_prop], parts=self.parts))
             times.append(up[from_prop])
         self.points, self.unit_time = PointSet.concat(parts), torch.cat(times)
 
@@ -213,7 +216,7 @@ class AdaptivePoints:
     def load_state_dict(self, state: dict) -> None:
         """Restore kept points (their fields are evaluated again: the model is not in the checkpoint)."""
         if state and "x" in state:
-            self.points = PointSet.evaluate(self.model, self.failure, state["x"])
+            self.points = PointSet.evaluate(self.model, self.failure, state["x"], parts=self.parts)
             self.unit_time = state["unit_time"].float()
 
 

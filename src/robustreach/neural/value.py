@@ -26,10 +26,10 @@ from torch import Tensor
 
 from ..files import torch_save
 from ..systems.base import ControlAffineSystem, ControlBox, StateDomain
-from ..systems.edges import EDGE_BAND, EdgeFoldedFailure
+from ..systems.edges import EDGE_BAND, EdgeFoldedFailure, parts_function
 from ..uncertainty.model import ModelFields, UncertainModel
 from ..value import PointQuery, ValueFunction
-from .networks import NetworkConfig, ValueNetwork, failure_with_gradient, floored
+from .networks import NetworkConfig, ValueNetwork, failure_with_gradient, floored, parts_with_gradient
 from .numpy_forward import NumpyValueNetwork
 from .fields import FieldStore, fields_from_dict, tabulate_fields
 from .table import StateTable
@@ -65,9 +65,10 @@ def _rebuild_system(desc: dict) -> ControlAffineSystem:
 
 
 def _failure_spec(failure: Any, domain: StateDomain, generator: torch.Generator, resolution: int,
-                  edges: dict | None = None) -> dict:
-    """How the checkpoint stores ``l``: as the registered system (if it rebuilds identically) or as a table,
-    plus the conservative edge margin folded into it (``edges``: :meth:`EdgeFoldedFailure.describe`)."""
+                  edges: dict | None = None, parts: bool = False) -> dict:
+    """How the checkpoint stores ``l``: as the registered system (if it rebuilds identically) or as a table
+    (of its parts, one column each, when ``parts``: a network with heads), plus the conservative edge margin
+    folded into it (``edges``: :meth:`EdgeFoldedFailure.describe`)."""
     fn = failure_function(failure)
     owner = failure_owner(failure)
     extra = {"edges": dict(edges)} if edges else {}
@@ -80,29 +81,39 @@ def _failure_spec(failure: Any, domain: StateDomain, generator: torch.Generator,
                 return {"kind": "system", "system": desc, **extra}
         except (ValueError, TypeError, KeyError):
             pass
-    table = StateTable.tabulate(lambda x: fn(x).unsqueeze(-1), domain, generator, resolution)
+    columns = parts_function(fn if owner is None else owner.failure) if parts else (lambda x: fn(x).unsqueeze(-1))
+    table = StateTable.tabulate(columns, domain, generator, resolution)
     return {"kind": "table", "table": table.state_dict(), **extra}
 
 
 NumpyFailure = Callable[[np.ndarray], "tuple[np.ndarray, np.ndarray]"]
 
 
-def _failure_from_spec(spec: dict, domain: StateDomain) -> tuple[Callable[[Tensor], Tensor], NumpyFailure | None]:
-    """The stored failure function and its graph-free numpy twin (``None`` for a tabulated one)."""
-    base_np: NumpyFailure | None = None
-    if spec["kind"] == "system":
-        owner = _rebuild_system(spec["system"])
-        base: Callable[[Tensor], Tensor] = owner.failure
-        base_np = owner.failure_np
-    else:
-        table = StateTable.from_state_dict(spec["table"])
-        base = lambda x: table(x).squeeze(-1)  # noqa: E731
-    edges = spec.get("edges")
-    if not edges:  # a value fitted with edges="extrapolate" (or saved before edges were folded in)
-        return base, base_np
-    folded = EdgeFoldedFailure(base, domain, edges["scale"], base_np, edges.get("band", EDGE_BAND),
-                               edges.get("smooth", 0.0))
-    return folded, (folded.failure_np if base_np is not None else None)
+class StoredFailure:
+    """The stored failure function: ``l`` (torch), its graph-free numpy twin, and its parts (torch, numpy)
+    for a network with heads; a numpy twin is ``None`` where there is no closed form (a table)."""
+
+    def __init__(self, spec: dict, domain: StateDomain) -> None:
+        base_np: NumpyFailure | None = None
+        base_parts_np: Callable | None = None
+        if spec["kind"] == "system":
+            owner = _rebuild_system(spec["system"])
+            base: Callable[[Tensor], Tensor] = owner.failure
+            base_np, base_parts, base_parts_np = owner.failure_np, owner.failure_parts, owner.failure_parts_np
+        else:
+            table = StateTable.from_state_dict(spec["table"])  # one column, or one a part
+            base = lambda x: table(x).amin(-1)  # noqa: E731
+            base_parts = table
+        edges = spec.get("edges")
+        if not edges:  # a value fitted with edges="extrapolate" (or saved before edges were folded in)
+            self.failure, self.failure_np, self.parts = base, base_np, base_parts
+            self.parts_np = base_parts_np
+            return
+        folded = EdgeFoldedFailure(base, domain, edges["scale"], base_np, edges.get("band", EDGE_BAND),
+                                   edges.get("smooth", 0.0), base_parts, base_parts_np)
+        self.failure, self.parts = folded, folded.parts
+        self.failure_np = folded.failure_np if base_np is not None else None
+        self.parts_np = folded.parts_np if base_np is not None and folded.smooth == 0 else None
 
 
 class NeuralValue(ValueFunction):
@@ -127,7 +138,13 @@ class NeuralValue(ValueFunction):
             p.requires_grad_(False)
         self.failure_spec = failure_spec
         # A rebuilt system has a graph-free l and grad l; a table has not.
-        self.failure, self._failure_np = _failure_from_spec(failure_spec, domain)
+        stored = StoredFailure(failure_spec, domain)
+        self.failure, self._failure_np = stored.failure, stored.failure_np
+        self._parts, self._parts_np = stored.parts, stored.parts_np
+        if net.heads > 1:
+            k = int(self._parts(domain.sample(2, generator=torch.Generator().manual_seed(0))).shape[-1])
+            if k != net.heads:
+                raise ValueError(f"the stored failure function has {k} parts, the network {net.heads} heads")
         self._np_cache: tuple[ValueNetwork, Any, list[Tensor], list[int], NumpyValueNetwork | None] | None = None
         self.field_store = field_store  # TabulatedFields, or ProductFields (one table per copy)
         self.controls, self.domain, self.system = controls, domain, dict(system)
@@ -147,7 +164,7 @@ class NeuralValue(ValueFunction):
         (``failure`` without edges; ``edges``: the margin the network was fitted with, if any)."""
         gen = torch.Generator().manual_seed(seed)
         store = tabulate_fields(model, gen, table_resolution)
-        spec = _failure_spec(failure, model.domain, gen, table_resolution, edges)
+        spec = _failure_spec(failure, model.domain, gen, table_resolution, edges, parts=net.heads > 1)
         owner = failure_owner(failure)
         if system is None:
             system = owner.describe() if owner is not None else dict((model.info or {}).get("system", {}))
@@ -162,8 +179,16 @@ class NeuralValue(ValueFunction):
         t = torch.as_tensor(self.horizon if tau is None else tau, dtype=torch.float32)
         return x, torch.broadcast_to(t, x.shape[:1]).contiguous()
 
+    def failure_values(self, x: Tensor) -> Tensor:
+        """What the network takes as ``l``: ``l(x)`` ``(B,)``, or its parts ``(B, K)`` for a network with heads."""
+        return self._parts(x) if self.net.heads > 1 else self.failure(x)
+
+    def _failure_and_gradient(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``l`` and ``grad l`` at ``x`` (float32, by autograd), or the parts and theirs for a network with heads."""
+        return parts_with_gradient(self._parts, x) if self.net.heads > 1 else failure_with_gradient(self.failure, x)
+
     def _value(self, x: Tensor, tau: Tensor) -> Tensor:
-        return self.net.value(x, tau, self.failure(x))
+        return self.net.value(x, tau, self.failure_values(x))
 
     def value(self, x: Tensor, tau: float | Tensor | None = None, chunk: int = 65536) -> Tensor:
         x, t = self._prepare(x, tau)
@@ -238,10 +263,12 @@ class NeuralValue(ValueFunction):
         return self._chunked(xs, lambda c: self._numpy_chunk(mirror, c), QUERY_CHUNK)
 
     def _numpy_chunk(self, mirror: NumpyValueNetwork, xs: np.ndarray) -> PointQuery:
-        if self._failure_np is not None:
-            l, grad_l = self._failure_np(xs)
+        closed = self._parts_np if self.net.heads > 1 else self._failure_np
+        found = closed(xs) if closed is not None else None
+        if found is not None:
+            l, grad_l = found
         else:
-            lt, gt = failure_with_gradient(self.failure, torch.as_tensor(xs, dtype=torch.float32))
+            lt, gt = self._failure_and_gradient(torch.as_tensor(xs, dtype=torch.float32))
             l, grad_l = lt.double().numpy(), gt.double().numpy()
         v, g = mirror.value_and_gradient(xs, np.full(xs.shape[0], self.horizon), l, grad_l)
         return PointQuery(v, g, *self._fields_np(xs))
@@ -254,10 +281,13 @@ class NeuralValue(ValueFunction):
 
     def _torch_chunk(self, xs: np.ndarray) -> PointQuery:
         xt, t = self._prepare(torch.as_tensor(xs, dtype=torch.float32), None)
-        l, grad_l = failure_with_gradient(self.failure, xt)
+        l, grad_l = self._failure_and_gradient(xt)
         with torch.no_grad():
             v, g, _ = self.net.value_and_derivatives(xt, t, l, grad_l)
             l, grad_l = floored(l, grad_l, self.net.floor)  # min(V, l) of the function the network holds
+            if l.ndim == 2:  # parts: l is their minimum, grad l the smallest part's
+                k = l.argmin(-1)
+                l, grad_l = l.gather(1, k[:, None]).squeeze(1), grad_l[torch.arange(k.numel()), k]
             clamped = v > l
             v, g = torch.where(clamped, l, v), torch.where(clamped[:, None], grad_l, g)
         return PointQuery(v.numpy().astype(np.float64), g.numpy().astype(np.float64), *self._fields_np(xs))

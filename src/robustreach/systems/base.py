@@ -185,6 +185,20 @@ class ControlAffineSystem(ABC):
             grad = torch.autograd.grad(l.sum(), xt)[0] if l.requires_grad else torch.zeros_like(xt)
         return l.detach().numpy(), grad.numpy()
 
+    def failure_parts(self, x: Tensor) -> Tensor:
+        """The failure function as the parts it is the minimum of, ``(B, K)``: ``l = min_k parts_k``.
+
+        This default is one part, ``l`` itself. Systems whose ``l`` is a minimum of margins (keep-in
+        bounds, obstacles, product copies) override it; the neural solver's ``heads="parts"`` gives each
+        part its own output (:class:`~robustreach.neural.networks.ValueNetwork`).
+        """
+        return self.failure(x).unsqueeze(-1)
+
+    def failure_parts_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`failure_parts` ``(B, K)`` and their gradients ``(B, K, n)`` for a float64 numpy batch."""
+        l, g = self.failure_np(x)
+        return l[:, None], g[:, None, :]
+
     def dynamics(self, x: Tensor, u: Tensor) -> Tensor:
         """``f1(x) + f2(x) u``, shape ``(B, n)``."""
         import torch
@@ -231,6 +245,13 @@ class FailureSetSystem(ControlAffineSystem):
 
     def failure_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.failure_set.numpy(x)
+
+    def failure_parts(self, x: Tensor) -> Tensor:
+        """One part per keep-in or keep-out primitive."""
+        return self.failure_set.parts(x)[0]
+
+    def failure_parts_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.failure_set.parts(np.asarray(x, dtype=np.float64), grad=True)
 
     def keep_set(self, keep_in: list | tuple = (), keep_out: list | tuple = ()) -> FailureSet:
         """A failure set on this system's domain (periodic states are wrapped before the margins)."""

@@ -88,23 +88,60 @@ class EdgeFoldedFailure:
 
     def __init__(self, failure: Callable[[Tensor], Tensor], box: Box, scale: float,
                  failure_np: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
-                 band: float = EDGE_BAND, smooth: float = 0.0) -> None:
+                 band: float = EDGE_BAND, smooth: float = 0.0, parts: Callable[[Tensor], Tensor] | None = None,
+                 parts_np: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None) -> None:
         if not (math.isfinite(scale) and scale > 0 and 0 < band <= 0.5 and smooth >= 0):
             raise ValueError(f"the edge margin needs scale > 0, band in (0, 0.5] and smooth >= 0, got {scale}, "
                              f"{band}, {smooth}")
         self.base, self.box, self.scale, self.band, self._base_np = failure, box, float(scale), float(band), failure_np
         self.smooth = float(smooth)
         self.axes = _bounded_axes(box)
+        self._base_parts, self._base_parts_np = parts, parts_np
 
     @classmethod
     def of_domain(cls, failure: Callable[[Tensor], Tensor], domain: Any, samples: int = 65536, seed: int = 0,
-                  failure_np: Callable | None = None, band: float = EDGE_BAND,
-                  smooth: float = 0.0) -> "EdgeFoldedFailure":
+                  failure_np: Callable | None = None, band: float = EDGE_BAND, smooth: float = 0.0,
+                  parts: Callable | None = None, parts_np: Callable | None = None) -> "EdgeFoldedFailure":
         """Scale ``max l`` over ``samples`` uniform states of ``domain`` (seeded: the same for every rank)."""
         x = domain.sample(samples, generator=torch.Generator().manual_seed(seed))
         with torch.no_grad():
             scale = max(float(failure(x).max()), 1e-6)
-        return cls(failure, domain, scale, failure_np, band, smooth)
+        return cls(failure, domain, scale, failure_np, band, smooth, parts, parts_np)
+
+    def axis_margins(self, x: Tensor) -> Tensor:
+        """The ramp of each non-periodic axis ``(B, A)`` (their minimum is :meth:`margin`)."""
+        cols = [self.scale * torch.minimum(x[:, i] - lo, hi - x[:, i]) / (self.band * (hi - lo)) for i, lo, hi in self.axes]
+        return torch.stack(cols, -1) if cols else x.new_zeros(x.shape[0], 0)
+
+    def parts(self, x: Tensor) -> Tensor:
+        """``l_edge`` as the parts it is the minimum of, ``(B, K)``: the base failure's parts, then one ramp per
+        non-periodic axis. With ``smooth > 0`` the soft minimum does not split: one part, ``l_edge``."""
+        if self.smooth > 0:
+            return self(x).unsqueeze(-1)
+        base = self._base_parts(x) if self._base_parts is not None else self.base(x).unsqueeze(-1)
+        return torch.cat([base, self.axis_margins(x).to(base.dtype)], -1)
+
+    def parts_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """:meth:`parts` ``(B, K)`` and their gradients ``(B, K, n)`` for a float64 batch (closed form), or
+        None when the base failure has no numpy twin or the minimum is soft."""
+        if self.smooth > 0 or (self._base_parts_np is None and self._base_np is None):
+            return None
+        if self._base_parts_np is not None:
+            values, grads = self._base_parts_np(x)
+        else:
+            l, g = self._base_np(x)
+            values, grads = l[:, None], g[:, None, :]
+        ramps, ramp_grads = [], []
+        for i, lo, hi in self.axes:
+            k = self.scale / (self.band * (hi - lo))
+            low = x[:, i] - lo <= hi - x[:, i]
+            ramps.append(k * np.where(low, x[:, i] - lo, hi - x[:, i]))
+            g = np.zeros_like(x)
+            g[:, i] = np.where(low, k, -k)
+            ramp_grads.append(g)
+        if not ramps:
+            return values, grads
+        return np.concatenate([values, np.stack(ramps, 1)], 1), np.concatenate([grads, np.stack(ramp_grads, 1)], 1)
 
     def margin(self, x: Tensor) -> Tensor:
         """The edge margin alone at ``x`` ``(B, n)``; ``+inf`` where every axis is periodic."""
@@ -151,4 +188,15 @@ class EdgeFoldedFailure:
         return {"rule": "conservative", "band": self.band, "scale": self.scale, "smooth": self.smooth}
 
 
-__all__ = ["EDGE_BAND", "EDGE_RULES", "edge_margin", "fold_edges", "EdgeFoldedFailure"]
+def parts_function(failure: Callable[[Tensor], Tensor]) -> Callable[[Tensor], Tensor]:
+    """``x -> (B, K)``: the parts whose minimum is ``failure`` (an :class:`EdgeFoldedFailure`'s, a system's
+    ``failure_parts`` for its bound ``failure`` method, else the one part ``failure(x)``)."""
+    if isinstance(failure, EdgeFoldedFailure):
+        return failure.parts
+    owner = getattr(failure, "__self__", None)
+    if owner is not None and getattr(owner, "failure", None) == failure and hasattr(owner, "failure_parts"):
+        return owner.failure_parts
+    return lambda x: failure(x).unsqueeze(-1)
+
+
+__all__ = ["EDGE_BAND", "EDGE_RULES", "edge_margin", "fold_edges", "EdgeFoldedFailure", "parts_function"]

@@ -152,6 +152,14 @@ class FailureSet:
         grads = xp.stack([g for _, g in parts], -1)  # (..., n, k)
         return value, (grads * weight[..., None, :]).sum(-1)
 
+    def parts(self, x: Array, grad: bool = False) -> tuple[Array, Array | None]:
+        """Each primitive's margin ``(..., K)`` (their minimum is ``l``) and, with ``grad``, their
+        gradients ``(..., K, n)``, in ``x``'s namespace."""
+        parts = [m.value_and_gradient(x, self.wrap, grad) for m in self.margins]
+        xp = _xp(x)
+        values = xp.stack([v for v, _ in parts], -1)
+        return values, (xp.stack([g for _, g in parts], -2) if grad else None)
+
     def numpy(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``failure_np``: value and gradient of a float64 numpy batch."""
         value, g = self.value_and_gradient(np.asarray(x, dtype=np.float64), grad=True)

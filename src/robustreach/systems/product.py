@@ -136,6 +136,22 @@ class ProductSystem(ControlAffineSystem):
         grad = np.concatenate([share[:, i:i + 1] * p[1] for i, p in enumerate(parts)], axis=-1)
         return lmin, grad
 
+    def failure_parts(self, x: Tensor) -> Tensor:
+        """The copies' parts side by side, ``(B, sum K_i)``."""
+        return torch.cat([f.failure_parts(xb) for f, xb in zip(self.factors, self.blocks(x))], dim=-1)
+
+    def failure_parts_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The copies' parts ``(B, K)`` and their gradients ``(B, K, n)`` (zero outside each copy's block)."""
+        x = np.asarray(x, dtype=np.float64)
+        values, grads = [], []
+        for f, s, xb in zip(self.factors, self.state_slices, self.blocks(x)):
+            v, g = f.failure_parts_np(xb)
+            full = np.zeros((x.shape[0], v.shape[1], self.state_dim))
+            full[:, :, s] = g
+            values.append(v)
+            grads.append(full)
+        return np.concatenate(values, axis=1), np.concatenate(grads, axis=1)
+
     def step(self, x: Tensor, u: Tensor, dt: float, generator: torch.Generator | None = None) -> Tensor:
         """Each copy's own simulator step (its own noise, lag or payload effects) on its own block."""
         return torch.cat([f.step(xb, u[..., c], dt, generator)

@@ -1,0 +1,140 @@
+"""One value head per failure part (``heads="parts"``): ``V = min_k (l_k + (tau / T) scale NN_k)``.
+
+Properties: the parts' minimum is the failure function (systems, products, folded edges; torch and the
+closed-form numpy twins), the boundary condition stays exact, the hand-propagated derivatives and the
+numpy mirror equal float64 autograd of the torch value, a checkpoint round trip keeps the heads, and a
+tiny fit of a 4-D product with heads is scored against the exact ``min_i V_i``.
+"""
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from robustreach.checkpoints import load_value
+from robustreach.neural import ValueTrainingConfig, fit_value
+from robustreach.neural.fit import solved_failure
+from robustreach.neural.networks import NetworkConfig, ValueNetwork, parts_with_gradient
+from robustreach.neural.numpy_forward import NumpyValueNetwork
+from robustreach.neural.value import NeuralValue
+from robustreach.systems import DoubleIntegrator, InvertedPendulum, make_system
+from robustreach.systems.edges import EdgeFoldedFailure, parts_function
+from robustreach.systems.product import ProductSystem
+from robustreach.uncertainty.model import system_model
+
+
+def _product() -> ProductSystem:
+    return ProductSystem([InvertedPendulum(), DoubleIntegrator(max_accel=1.0, bound=1.0, extent=2.0)])
+
+
+def _states(system, count: int, seed: int) -> torch.Tensor:
+    return system.domain.sample(count, generator=torch.Generator().manual_seed(seed))
+
+
+@pytest.mark.parametrize("name", ["inverted_pendulum", "payload_turtlebot", "product"])
+def test_the_parts_minimum_is_the_failure_function_in_torch_and_numpy(name):
+    system = _product() if name == "product" else make_system(name)
+    x = _states(system, 2000, 0).double()
+    parts = system.failure_parts(x)
+    assert torch.allclose(parts.amin(-1), system.failure(x), atol=1e-12)
+    values, grads = system.failure_parts_np(x.numpy())
+    np.testing.assert_allclose(values, parts.numpy(), atol=1e-12)
+    _, ref = parts_with_gradient(system.failure_parts, x)
+    np.testing.assert_allclose(grads, ref.numpy(), atol=1e-12)
+
+
+def test_folded_edges_add_one_part_per_bounded_axis_and_keep_the_minimum():
+    system = _product()
+    folded = solved_failure(system, system_model(system), ValueTrainingConfig(heads="parts"))
+    assert isinstance(folded, EdgeFoldedFailure) and parts_function(folded) == folded.parts
+    x = _states(system, 3000, 1).double()
+    parts = folded.parts(x)
+    bounded = sum(not p for p in system.domain.periodic)
+    assert parts.shape == (3000, 2 + bounded)
+    assert torch.allclose(parts.amin(-1), folded(x), atol=1e-12)
+    values, grads = folded.parts_np(x.numpy())
+    _, ref = parts_with_gradient(folded.parts, x)
+    np.testing.assert_allclose(values, parts.numpy(), atol=1e-12)
+    np.testing.assert_allclose(grads, ref.numpy(), atol=1e-12)
+    smooth = EdgeFoldedFailure(system.failure, system.domain, 1.0, system.failure_np, smooth=0.1)
+    assert smooth.parts(x).shape == (3000, 1) and smooth.parts_np(x.numpy()) is None  # a soft minimum does not split
+
+
+def _heads_value(seed: int = 0) -> tuple[NeuralValue, ProductSystem]:
+    system = _product()
+    folded = solved_failure(system, system_model(system), ValueTrainingConfig(heads="parts"))
+    k = folded.parts(_states(system, 2, 0)).shape[-1]
+    torch.manual_seed(seed)
+    net = ValueNetwork(NetworkConfig("siren", (32, 32), heads=k), system.domain, horizon=0.7, scale=2.0)
+    with torch.no_grad():  # larger, varied heads: several heads are the smallest somewhere
+        net.layers.linears[-1].weight.mul_(20.0)
+    value = NeuralValue.from_model(net, system_model(system), system, table_resolution=9,
+                                   edges=folded.describe())
+    return value, system
+
+
+def test_heads_boundary_condition_and_derivatives_equal_autograd():
+    value, system = _heads_value()
+    net = copy.deepcopy(value.net).double()
+    x = _states(system, 500, 2).double()
+    parts, grad_parts = parts_with_gradient(value._parts, x)
+    tau = torch.rand(500, dtype=torch.float64, generator=torch.Generator().manual_seed(3)) * 0.7
+    assert torch.allclose(net.value(x, torch.zeros_like(tau), parts, clamp=False), parts.amin(-1), atol=1e-12)
+    v, gx, gt = net.value_and_derivatives(x, tau, parts, grad_parts)
+    xg, tg = x.clone().requires_grad_(True), tau.clone().requires_grad_(True)
+    v_ref = net.value(xg, tg, value._parts(xg), clamp=False)
+    gx_ref, gt_ref = torch.autograd.grad(v_ref.sum(), (xg, tg))
+    chosen = (net.value(x, tau, parts, clamp=False)[:, None] == parts + (tau / 0.7 * 2.0)[:, None]
+              * net.correction(x, tau)).sum(-1)
+    assert torch.allclose(v, v_ref, atol=1e-10)
+    assert torch.allclose(gx, gx_ref, atol=1e-8) and torch.allclose(gt, gt_ref, atol=1e-8)
+    assert (chosen == 1).all()  # no ties among the heads at these states: one derivative
+    heads_used = (parts + (tau / 0.7 * 2.0)[:, None] * net.correction(x, tau)).argmin(-1).unique()
+    assert heads_used.numel() >= 2  # the test exercises more than one head
+
+
+def test_heads_numpy_mirror_and_both_query_paths_agree_with_the_torch_value():
+    value, system = _heads_value(1)
+    x = _states(system, 300, 4)
+    mirror = NumpyValueNetwork.from_network(value.net)
+    assert mirror is not None and mirror.heads == value.net.heads
+    q_np, q_torch = value.query_np_numpy(x.double().numpy()), value.query_np_torch(x.double().numpy())
+    v_t, g_t = value.value_and_gradient(x)
+    np.testing.assert_allclose(q_np.value, v_t.double().numpy(), atol=2e-5)
+    np.testing.assert_allclose(q_torch.value, v_t.double().numpy(), atol=2e-5)
+    np.testing.assert_allclose(q_np.gradient, g_t.double().numpy(), atol=5e-3)
+    np.testing.assert_allclose(q_torch.gradient, g_t.double().numpy(), atol=5e-3)
+
+
+def test_heads_checkpoint_round_trip(tmp_path):
+    value, system = _heads_value(2)
+    path = value.save(tmp_path / "heads.ckpt")
+    loaded = load_value(path)
+    assert loaded.net.heads == value.net.heads > 1
+    x = _states(system, 400, 5)
+    assert torch.equal(loaded.value(x), value.value(x))
+
+
+def test_tiny_heads_fit_of_a_four_d_product_is_scored_against_the_exact_reference(one_thread):
+    from robustreach.grid import Grid, GridValue, SolverSettings, solve_brt
+    from robustreach.neural.validation import safe_set_metrics
+    from robustreach.value.product import ProductValue
+
+    system = _product()
+    refs = []
+    for copy_system in system.factors:
+        grid = Grid.from_domain(copy_system.domain, 51)
+        sol = solve_brt(system_model(copy_system), copy_system.failure, grid, SolverSettings(compile=False), 0.5,
+                        device="cpu", progress=False)
+        refs.append(GridValue.from_solution(sol, grid, copy_system.describe(), copy_system.controls,
+                                            copy_system.domain, {}))
+    reference = ProductValue(refs)
+    cfg = ValueTrainingConfig(steps=300, batch_points=1024, pool_size=20_000, hidden=(64, 64), lr=1e-3,
+                              heads="parts", table_resolution=9)
+    value = fit_value(system_model(system), system, 0.5, cfg, system=system.describe())
+    assert value.net.heads == 2 + sum(not p for p in system.domain.periodic)
+    x = _states(system, 20_000, 6)
+    m = safe_set_metrics(value.value(x).double().numpy(), reference.value(x).double().numpy())
+    assert m["iou"] > 0.45, m  # 300 steps (0.60 measured): a coarse but real set, scored against min_i V_i
