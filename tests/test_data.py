@@ -117,3 +117,27 @@ def test_npz_trajectories_with_ids(tmp_path):
     d = load_trajectories(csv_config(path, trajectory="run"))
     assert len(d) == 18  # one transition fewer per trajectory, none across the seam
     assert set(np.round(d.derivatives[:, 0], 4)) == {1.0, -2.0}
+
+
+def test_central_labels_are_exact_for_a_held_quadratic_and_never_straddle_a_control_switch():
+    t = np.arange(21) * 0.05
+    u = np.where(t[:-1] < 0.5 - 1e-9, 1.0, -1.0)[:, None]  # one switch at t = 0.5 (sample 10)
+    x = np.where(t < 0.5, t ** 2, 0.25 + (t - 0.5) - (t - 0.5) ** 2)  # xdot = 2 t, then 1 - 2 (t - 0.5)
+    d = finite_difference_transitions(t, np.stack([x, t], 1), u, window=2)  # state 2 is the clock
+    kept = np.round(d.states[:, 1] / 0.05).astype(int)
+    assert kept.tolist() == [2, 3, 4, 5, 6, 7, 8, 12, 13, 14, 15, 16, 17, 18]  # 2 samples clear of the switch and ends
+    xdot = np.where(t[kept] < 0.5, 2 * t[kept], 1 - 2 * (t[kept] - 0.5))
+    np.testing.assert_allclose(d.derivatives[:, 0], xdot, atol=1e-12)  # central differences: exact for quadratics
+    np.testing.assert_allclose(d.derivatives[:, 1], 1.0, atol=1e-12)
+    np.testing.assert_array_equal(d.controls[:, 0], np.where(kept < 10, 1.0, -1.0))
+
+
+def test_central_labels_shrink_white_measurement_noise_by_twice_the_window():
+    g = np.random.default_rng(0)
+    t = np.arange(4001) * 0.05
+    noisy = np.stack([0.002 * g.standard_normal(t.size)], 1)
+    u = np.zeros((t.size - 1, 1))
+    forward = finite_difference_transitions(t, noisy, u).derivatives[:, 0].std()
+    central = finite_difference_transitions(t, noisy, u, window=2).derivatives[:, 0].std()
+    assert abs(forward - 0.002 * np.sqrt(2) / 0.05) < 0.003
+    assert abs(central / forward - 0.25) < 0.02

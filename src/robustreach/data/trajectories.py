@@ -27,13 +27,20 @@ from .readers import read_columns
 def finite_difference_transitions(times: np.ndarray, states: np.ndarray, controls: np.ndarray,
                                   periodic: Sequence[bool] = (), domain: StateDomain | None = None,
                                   source: str = "<trajectory>", row_offset: int = 0,
-                                  lines: np.ndarray | None = None) -> TransitionDataset:
-    """Midpoint forward differences of one sampled trajectory under zero-order-hold controls.
+                                  lines: np.ndarray | None = None, window: int = 1) -> TransitionDataset:
+    """Finite-difference labels of one sampled trajectory under zero-order-hold controls.
 
     ``states (T, n)`` are sampled at ``times (T,)``; ``controls`` hold ``(T-1, m)`` or ``(T, m)`` (the last
-    is ignored) and act on ``[t_k, t_{k+1})``. The label ``(x_{k+1} - x_k) / dt_k`` is assigned to the
-    midpoint state, which makes it second-order accurate for a held control. Periodic dimensions are
-    unwrapped before differencing, so a heading crossing +-pi gives the right rate.
+    is ignored) and act on ``[t_k, t_{k+1})``. ``window = 1``: midpoint forward differences, the label
+    ``(x_{k+1} - x_k) / dt_k`` at the midpoint state (second-order accurate for a held control).
+    ``window = w > 1``: central differences over ``w`` samples each side, the label
+    ``(x_{k+w} - x_{k-w}) / (t_{k+w} - t_{k-w})`` at the sample ``x_k``, kept only where one control is held
+    over all of ``[t_{k-w}, t_{k+w})`` (still second order, with an error of ``(w dt)^2 / 6`` times the third
+    derivative). Why: white measurement noise of std ``s`` on the states puts ``s sqrt(2) / dt`` of noise on a
+    forward label and ``s sqrt(2) / (2 w dt)`` on a central one, and bounds calibrated on the labels must
+    cover that noise as if it were model error; the price is the labels within ``w`` samples of a control
+    switch or an end. Periodic dimensions are unwrapped before differencing, so a heading crossing +-pi
+    gives the right rate.
 
     Errors name sample ``row_offset + k``, or ``lines[k]`` (a file's line numbers) when given.
     """
@@ -56,13 +63,27 @@ def finite_difference_transitions(times: np.ndarray, states: np.ndarray, control
         for i, p in enumerate(periodic):
             if p:
                 x[:, i] = np.unwrap(x[:, i], period=period[i])
-    xdot = np.diff(x, axis=0) / dt[:, None]
-    mid = 0.5 * (x[1:] + x[:-1])
+    if window < 1:
+        raise ValueError(f"window must be at least 1 sample, got {window}")
+    if window == 1:
+        xdot = np.diff(x, axis=0) / dt[:, None]
+        at = 0.5 * (x[1:] + x[:-1])
+        u = controls[: len(at)]
+    else:
+        held = controls[: len(times) - 1].reshape(len(times) - 1, -1)
+        if len(held) < 2 * window:
+            return TransitionDataset(np.zeros((0, x.shape[1])), np.zeros((0, held.shape[1])), np.zeros((0, x.shape[1])),
+                                     {"source": source})
+        spans = np.lib.stride_tricks.sliding_window_view(held, 2 * window, axis=0)  # (T - 2w, m, 2w)
+        one = (spans == spans[..., :1]).all(axis=(1, 2))  # one control over [t_{k-w}, t_{k+w})
+        k = np.flatnonzero(one) + window
+        xdot = (x[k + window] - x[k - window]) / (times[k + window] - times[k - window])[:, None]
+        at, u = x[k].copy(), held[k]
     if period is not None:
         for i, p in enumerate(periodic):
             if p:
-                mid[:, i] = domain.lo[i] + np.mod(mid[:, i] - domain.lo[i], period[i])
-    return TransitionDataset(mid, controls[: len(mid)], xdot, {"source": source})
+                at[:, i] = domain.lo[i] + np.mod(at[:, i] - domain.lo[i], period[i])
+    return TransitionDataset(at, u, xdot, {"source": source})
 
 
 @dataclass

@@ -35,6 +35,10 @@ class VehicleTrajectoryConfig:
             time-to-go, still 19% at 8 s; with the 0.5 s hold it converges at 37% by 8 s).
         state_noise_std: std of the pose measurement noise [m, rad, rad/s]; labels are finite
             differences of the noisy samples, as on hardware.
+        label_window: samples each side of a central-difference label within one held set point (1: the
+            midpoint forward difference of consecutive samples; see
+            :func:`~robustreach.data.trajectories.finite_difference_transitions`). At 0.002 pose noise
+            every 0.05 s a forward label carries 0.057 m/s of noise, a window of 2 carries 0.014.
         start_box: runs start with ``|px|, |py| <= start_box`` [m] (near the middle of the 2 m arena,
             so that few runs reach a wall early: 83 samples a run on average), any heading.
         start_omega: initial yaw rates uniform in ``[-start_omega, start_omega]`` (0: at rest).
@@ -46,6 +50,7 @@ class VehicleTrajectoryConfig:
     dt: float = 0.05
     hold_steps: int = 10
     state_noise_std: float = 0.002
+    label_window: int = 1
     start_box: float = 0.3
     start_omega: float = 0.0
     seed: int = 0
@@ -61,6 +66,10 @@ def collect_trajectories(system: ControlAffineSystem, cfg: VehicleTrajectoryConf
     if cfg.trajectories < 1 or cfg.hold_steps < 1 or cfg.dt <= 0 or cfg.duration <= 0:
         raise ConfigError("data: trajectories, hold_steps, dt and duration must be positive, got "
                           f"{cfg.trajectories}, {cfg.hold_steps}, {cfg.dt}, {cfg.duration}")
+    window = int(getattr(cfg, "label_window", 1))
+    if not 1 <= window <= max(1, cfg.hold_steps // 2):
+        raise ConfigError(f"data.label_window must lie in [1, hold_steps // 2] (a central label needs one held set "
+                          f"point over 2 x window samples), got {window} with hold_steps {cfg.hold_steps}")
     if system.state_dim < 4:
         raise ValueError(f"collect_trajectories needs a vehicle state (px, py, theta, omega, ...), "
                          f"{system.name} has {system.state_dim} states")
@@ -89,7 +98,8 @@ def collect_trajectories(system: ControlAffineSystem, cfg: VehicleTrajectoryConf
         keep = int(alive[b].sum())  # alive is a prefix of the run
         if keep >= 3:
             parts.append(finite_difference_transitions(times[:keep], S[b, :keep], U[b, :keep - 1],
-                                                       periodic=system.domain.periodic, domain=system.domain))
+                                                       periodic=system.domain.periodic, domain=system.domain,
+                                                       window=window))
     if not parts:
         raise ConfigError("no run stayed inside the arena for 3 samples; shorten dt or start further inside")
     data = TransitionDataset.concatenate(parts)
