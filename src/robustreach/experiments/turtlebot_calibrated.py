@@ -61,6 +61,7 @@ def calibrated_model(ensemble, vehicle: ControlAffineSystem, runs: HeldOutRuns, 
 
     seed = cfg.data.seed + CALIBRATION_SEED
     return calibrated_bounds(ensemble, vehicle, runs.calibration, cfg.calibration_level, training=training,
+                             floor_rule=cfg.calibration_floor_rule,
                              description=f"{runs.calibration.meta['trajectories']} recorded runs like the training "
                                          f"runs, seed {seed} ({len(runs.calibration)} samples)",
                              training_description="study's recorded training runs, validation split included")

@@ -87,7 +87,10 @@ class TurtleBotStudyConfig:
             spread times split-conformal multipliers from ``calibration_trajectories`` held-out runs
             recorded like the training runs (another seed), at level ``calibration_level`` (1 - epsilon)
             per component; its bounds' coverage is measured on two further held-out sets
-            (:mod:`robustreach.experiments.turtlebot_calibrated`).
+            (:mod:`robustreach.experiments.turtlebot_calibrated`). ``calibration_floor_rule``: ``fixed``
+            (0.1 x the median spread) or ``width`` (the floor with the narrowest mean bound, chosen on half
+            of the calibration runs, ``kappa`` from the other half; see
+            :func:`~robustreach.uncertainty.calibrated.calibrated_bounds`).
         evaluation: the closed-loop tests.
         trainer: how Lightning trains the ensemble and the value network (accelerator, devices, strategy;
             default: one CPU device, the setting of the recorded results).
@@ -118,6 +121,7 @@ class TurtleBotStudyConfig:
     calibrated: bool = True
     calibration_level: float = 0.99
     calibration_trajectories: int = 120
+    calibration_floor_rule: str = "fixed"
     evaluation: TurtleBotEvalConfig = field(default_factory=TurtleBotEvalConfig)
     trainer: TrainerConfig | None = None
     slice_theta: float = 0.7
