@@ -69,9 +69,15 @@ def test_calibration_is_held_out_and_kappa_is_the_conformal_quantile(study):
     vehicle = cfg.system.build()
     record = metrics["calibration"]
     calibration = collect_trajectories(vehicle, replace(cfg.data, trajectories=cfg.calibration_trajectories,
-                                                        seed=cfg.data.seed + CALIBRATION_SEED))
+                                                        seed=cfg.data.seed + CALIBRATION_SEED,
+                                                        label_window=cfg.calibration_label_window))
+    assert cfg.calibration_label_window == 2 and cfg.data.label_window == 1  # central labels for calibration only
     training = collect_trajectories(vehicle, cfg.data)
     assert overlap_count(calibration, training) == 0 and "disjoint" in record["overlap_check"]
+    # The width floor rule: the floor from a seeded tuning part, kappa from the rest alone.
+    assert record["floor_rule"] == "width" and record["tune_samples"] == round(0.5 * len(calibration))
+    order = torch.randperm(len(calibration), generator=torch.Generator().manual_seed(0)).numpy()
+    calibration = calibration.subset(order[record["tune_samples"]:])
     assert record["level"] == 0.99 and record["samples"] == len(calibration) and record["rows"] == [0, 1, 2, 3]
     err, s1, s2u = moments(load_ensemble(out / "ensemble.ckpt"), calibration)
     floor = np.asarray(record["floor"])

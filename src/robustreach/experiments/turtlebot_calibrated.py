@@ -13,6 +13,10 @@ with the training data (checked row by row when the bounds are built):
 The labels are finite differences of noisy poses, as on hardware, so the realised error that the
 bounds must cover includes that measurement noise (and the vehicle's yaw-rate process noise): the
 calibration cannot tell either from model error. ``exact`` shows how much of the error is pose noise.
+So all four sets take central-difference labels over ``cfg.calibration_label_window`` samples each side
+within one held set point (the training runs keep ``cfg.data.label_window``): 4x less pose noise on a
+label at a window of 2, and the calibration distribution (whose labels the guarantee is about) is
+defined with them.
 """
 from __future__ import annotations
 
@@ -42,7 +46,7 @@ class HeldOutRuns:
 
 def record_held_out(vehicle: ControlAffineSystem, cfg: TurtleBotStudyConfig) -> HeldOutRuns:
     """Record the calibration and coverage runs (seeds offset from ``cfg.data.seed``; see the module doc)."""
-    d = cfg.data
+    d = replace(cfg.data, label_window=cfg.calibration_label_window)
     runs = cfg.calibration_trajectories
     calibration = collect_trajectories(vehicle, replace(d, trajectories=runs, seed=d.seed + CALIBRATION_SEED))
     heldout = collect_trajectories(vehicle, replace(d, trajectories=runs, seed=d.seed + HELDOUT_SEED))

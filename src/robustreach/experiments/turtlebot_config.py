@@ -45,10 +45,14 @@ def _default_value() -> ValueTrainingConfig:
     # network settled on V ~ l (IoU 0.69 with the grid); over 80% it reached IoU 0.95 in 3000 steps.
     # compile and fields_from_table change no figure (scripts/bench_turtlebot.py, quick ensemble: IoU 0.8613
     # with and without) and take the 8,000-step fit from 5.8 to 4.2 min on 2 cores.
+    # One head per failure part (the arena's two bounds, the three edge ramps): with the conservative edges
+    # folded into l a single output settled on V ~ l in the --quick budget (IoU 0.658 with the grid; the
+    # edges left out: 0.966); with the heads 0.919 (bench_turtlebot.py --quick, one thread). Full config:
+    # 0.937 single, 0.942 heads.
     return ValueTrainingConfig(network="siren", hidden=(128, 128, 128), first_omega=10.0, hidden_omega=30.0,
                                steps=8000, batch_points=8192, lr=1e-3, lr_final_ratio=0.05, lr_decay_fraction=0.5,
                                curriculum_fraction=0.8, pool_size=200_000, validation_interval=1000,
-                               table_resolution=121, compile=True, fields_from_table=True)
+                               table_resolution=121, compile=True, fields_from_table=True, heads="parts")
 
 
 @dataclass
@@ -87,10 +91,16 @@ class TurtleBotStudyConfig:
             spread times split-conformal multipliers from ``calibration_trajectories`` held-out runs
             recorded like the training runs (another seed), at level ``calibration_level`` (1 - epsilon)
             per component; its bounds' coverage is measured on two further held-out sets
-            (:mod:`robustreach.experiments.turtlebot_calibrated`). ``calibration_floor_rule``: ``fixed``
-            (0.1 x the median spread) or ``width`` (the floor with the narrowest mean bound, chosen on half
-            of the calibration runs, ``kappa`` from the other half; see
-            :func:`~robustreach.uncertainty.calibrated.calibrated_bounds`).
+            (:mod:`robustreach.experiments.turtlebot_calibrated`). ``calibration_label_window``: the
+            calibration and coverage runs' labels are central differences over this many samples each side
+            within one held set point (``data.label_window`` of those runs; the training runs keep theirs).
+            The guarantee is about the labels the calibration distribution defines, and forward labels of
+            the 0.002 pose noise carry 0.057 m/s of noise that the bounds would have to cover as if it were
+            model error (measured: an empty set). ``calibration_floor_rule``: ``fixed`` (0.1 x the median
+            spread) or ``width`` (the floor with the narrowest mean bound, chosen on half of the calibration
+            runs, ``kappa`` from the other half; :func:`~robustreach.uncertainty.calibrated.calibrated_bounds`):
+            the vehicle's label error is mostly noise of one size everywhere, which the ensemble's spread does
+            not shape.
         evaluation: the closed-loop tests.
         trainer: how Lightning trains the ensemble and the value network (accelerator, devices, strategy;
             default: one CPU device, the setting of the recorded results).
@@ -121,7 +131,8 @@ class TurtleBotStudyConfig:
     calibrated: bool = True
     calibration_level: float = 0.99
     calibration_trajectories: int = 120
-    calibration_floor_rule: str = "fixed"
+    calibration_label_window: int = 2
+    calibration_floor_rule: str = "width"
     evaluation: TurtleBotEvalConfig = field(default_factory=TurtleBotEvalConfig)
     trainer: TrainerConfig | None = None
     slice_theta: float = 0.7
