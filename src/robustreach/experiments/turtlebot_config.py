@@ -45,14 +45,16 @@ def _default_value() -> ValueTrainingConfig:
     # network settled on V ~ l (IoU 0.69 with the grid); over 80% it reached IoU 0.95 in 3000 steps.
     # compile and fields_from_table change no figure (scripts/bench_turtlebot.py, quick ensemble: IoU 0.8613
     # with and without) and take the 8,000-step fit from 5.8 to 4.2 min on 2 cores.
-    # One head per failure part (the arena's two bounds, the three edge ramps): with the conservative edges
-    # folded into l a single output settled on V ~ l in the --quick budget (IoU 0.658 with the grid; the
-    # edges left out: 0.966); with the heads 0.919 (bench_turtlebot.py --quick, one thread). Full config:
-    # 0.937 single, 0.942 heads.
+    # edges="extrapolate" (flagged in the value's caveats): with the conservative edges folded into l the
+    # network's safety controller drives the true vehicle out of the arena from 200 of 200 starts inside its
+    # set (--quick ensemble and budget; one head: IoU 0.658 with the grid, one head per failure part: 0.919),
+    # against 0 of 200 with the edges left out (IoU 0.966); the grid, which folds them, keeps 0 of 200. The
+    # vehicle itself never leaves the box: its yaw rate relaxes to gain * u (|.| <= 0.75 < 1.2) and the arena
+    # lies inside the position range; the learned model's worst case is what the grid's edges catch.
     return ValueTrainingConfig(network="siren", hidden=(128, 128, 128), first_omega=10.0, hidden_omega=30.0,
                                steps=8000, batch_points=8192, lr=1e-3, lr_final_ratio=0.05, lr_decay_fraction=0.5,
                                curriculum_fraction=0.8, pool_size=200_000, validation_interval=1000,
-                               table_resolution=121, compile=True, fields_from_table=True, heads="parts")
+                               table_resolution=121, compile=True, fields_from_table=True, edges="extrapolate")
 
 
 @dataclass
