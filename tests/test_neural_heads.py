@@ -138,3 +138,42 @@ def test_tiny_heads_fit_of_a_four_d_product_is_scored_against_the_exact_referenc
     x = _states(system, 20_000, 6)
     m = safe_set_metrics(value.value(x).double().numpy(), reference.value(x).double().numpy())
     assert m["iou"] > 0.45, m  # 300 steps (0.60 measured): a coarse but real set, scored against min_i V_i
+
+
+@pytest.mark.parametrize("settings", [{"edges": "extrapolate"}, {"edge_smooth": 0.1}])
+def test_heads_of_a_one_part_failure_train_one_plain_head(settings, one_thread):
+    """The pendulum's l has one primitive: without edges (or with a soft minimum) heads="parts" is one part,
+    so the network is the plain single-head one and the residual stays one value a point."""
+    from robustreach.neural.data import CollocationData
+    from robustreach.neural.fit import build_module
+    from robustreach.neural.residual import hji_residual
+
+    system = InvertedPendulum()
+    model = system_model(system)
+    cfg = ValueTrainingConfig(heads="parts", pool_size=512, batch_points=64, hidden=(16,), **settings)
+    module = build_module(model, system, 0.7, cfg)
+    data = CollocationData(model, module.failure, cfg)
+    data.setup("fit")
+    batch = data.draw()
+    assert module.net.heads == 1 and batch.l.shape == (64,)
+    lo, hi = model.controls.tensors()
+    r, v = hji_residual(module.net, batch.with_times(batch.tau * 0.7), lo, hi)
+    assert r.shape == (64,) and v.shape == (64,)
+    net = module.net  # a (B, 1) part is l itself
+    x, tau = batch.x, batch.tau * 0.7
+    a = net.value_and_derivatives(x, tau, batch.l, batch.grad_l)
+    b = net.value_and_derivatives(x, tau, batch.l[:, None], batch.grad_l[:, None])
+    assert all(torch.equal(p, q) for p, q in zip(a, b))
+
+
+def test_a_value_fitted_on_an_already_folded_failure_stores_its_base_and_loads(tmp_path):
+    system = _product()
+    folded = solved_failure(system, system_model(system), ValueTrainingConfig(heads="parts"))
+    k = folded.parts(_states(system, 2, 0)).shape[-1]
+    net = ValueNetwork(NetworkConfig("siren", (16,), heads=k), system.domain, horizon=0.7)
+    value = NeuralValue.from_model(net, system_model(system), folded, table_resolution=9)
+    assert value.failure_spec["edges"] == folded.describe()  # the edges once, around the stored base
+    loaded = load_value(value.save(tmp_path / "folded.ckpt"))
+    x = _states(system, 300, 7)
+    assert torch.allclose(loaded.failure(x), folded(x), atol=1e-3)
+    assert torch.allclose(loaded.value(x), value.value(x))

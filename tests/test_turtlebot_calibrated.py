@@ -28,6 +28,7 @@ from robustreach.experiments.turtlebot_calibrated import (
     EXACT_POSES,
     IN_DISTRIBUTION,
     OFF_DISTRIBUTION,
+    calibrated_model,
     record_held_out,
 )
 from robustreach.experiments.turtlebot_figures import vehicle_loop
@@ -72,8 +73,13 @@ def test_calibration_is_held_out_and_kappa_is_the_conformal_quantile(study):
                                                         seed=cfg.data.seed + CALIBRATION_SEED,
                                                         label_window=cfg.calibration_label_window))
     assert cfg.calibration_label_window == 2 and cfg.data.label_window == 1  # central labels for calibration only
-    training = collect_trajectories(vehicle, cfg.data)
+    training = collect_trajectories(vehicle, replace(cfg.data, label_window=cfg.calibration_label_window))
     assert overlap_count(calibration, training) == 0 and "disjoint" in record["overlap_check"]
+    # Calibrating on the training runs themselves is refused, although their labels (central, at the samples)
+    # differ from the training labels (forward, at the midpoints): the check labels the training runs alike.
+    reused = replace(record_held_out(vehicle, cfg), calibration=training)
+    with pytest.raises(ValueError, match="calibration samples also occur in the study"):
+        calibrated_model(load_ensemble(out / "ensemble.ckpt"), vehicle, reused, collect_trajectories(vehicle, cfg.data), cfg)
     # The width floor rule: the floor from a seeded tuning part, kappa from the rest alone.
     assert record["floor_rule"] == "width" and record["tune_samples"] == round(0.5 * len(calibration))
     order = torch.randperm(len(calibration), generator=torch.Generator().manual_seed(0)).numpy()

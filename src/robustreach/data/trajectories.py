@@ -35,8 +35,8 @@ def finite_difference_transitions(times: np.ndarray, states: np.ndarray, control
     ``(x_{k+1} - x_k) / dt_k`` at the midpoint state (second-order accurate for a held control).
     ``window = w > 1``: central differences over ``w`` samples each side, the label
     ``(x_{k+w} - x_{k-w}) / (t_{k+w} - t_{k-w})`` at the sample ``x_k``, kept only where one control is held
-    over all of ``[t_{k-w}, t_{k+w})`` (still second order, with an error of ``(w dt)^2 / 6`` times the third
-    derivative). Why: white measurement noise of std ``s`` on the states puts ``s sqrt(2) / dt`` of noise on a
+    over all of ``[t_{k-w}, t_{k+w})`` (at evenly spaced samples still second order, with an error of
+    ``(w dt)^2 / 6`` times the third derivative). Why: white measurement noise of std ``s`` on the states puts ``s sqrt(2) / dt`` of noise on a
     forward label and ``s sqrt(2) / (2 w dt)`` on a central one, and bounds calibrated on the labels must
     cover that noise as if it were model error; the price is the labels within ``w`` samples of a control
     switch or an end. Periodic dimensions are unwrapped before differencing, so a heading crossing +-pi

@@ -212,7 +212,8 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print, r
             t = lap("certify_s", t)
             log(f"certified level {neural.level:.4f}: {json.dumps(neural.info['certification'])}")
         neural.save(path)
-        metrics["neural"] = {k: neural.info.get(k) for k in ("train_time_s", "steps", "certification", "history")}
+        metrics["neural"] = {k: neural.info.get(k) for k in ("train_time_s", "steps", "certification", "history",
+                                                             "edges", "caveats")}
         values["ours"] = neural
         if neural.level != 0.0:  # the network's own set {V > 0}, to show what certification changed
             values["ours_uncertified"] = copy.copy(neural)
@@ -227,7 +228,7 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print, r
     on_nodes = {k: exact[id(values[k])] - float(values[k].level) if id(values[k]) in exact else v
                 for k, v in values_on(values, nodes).items()}
     # Off the grid's non-periodic edge planes: the arena walls (failure for every set) and |omega| = 1.2,
-    # where conservative edges make every grid set unsafe (and the neural one, which folds the same edges).
+    # where conservative edges make every grid set unsafe (the study's neural value leaves the edges out).
     index = np.indices(grid.shape).reshape(len(grid.shape), -1)
     interior = np.all([(index[d] > 0) & (index[d] < n - 1) for d, n in enumerate(grid.shape)
                        if not grid.periodic[d]], axis=0)

@@ -3,7 +3,7 @@
 Three sets of recordings besides the training runs, each from its own seed so none shares a sample
 with the training data (checked row by row when the bounds are built):
 
-- ``calibration``: runs recorded exactly like the training runs (``cfg.data``, seed + 20,000): the
+- ``calibration``: runs recorded like the training runs (``cfg.data``, seed + 20,000; labels below): the
   calibration distribution, on which the conformal guarantee holds;
 - ``heldout``: another such set (seed + 10,000), on which coverage is measured (in distribution);
 - ``off``: runs whose set points are held 2 s and that start at yaw rates up to 1 rad/s (seed + 30,000),
@@ -60,9 +60,14 @@ def record_held_out(vehicle: ControlAffineSystem, cfg: TurtleBotStudyConfig) -> 
 def calibrated_model(ensemble, vehicle: ControlAffineSystem, runs: HeldOutRuns, training: TransitionDataset,
                      cfg: TurtleBotStudyConfig) -> UncertainModel:
     """The ``calibrated`` bounds at ``cfg.calibration_level`` from ``runs.calibration``; an overlap with
-    ``training`` (all recorded training runs, validation split included) is refused."""
+    ``training`` (all recorded training runs, validation split included) is refused. The check is row by row,
+    so when the calibration labels differ from the training labels (another window puts them at other
+    states) the training runs are labelled again like the calibration runs first: a shared run then shares
+    its rows."""
     from ..uncertainty.calibrated import calibrated_bounds
 
+    if cfg.calibration_label_window != cfg.data.label_window:
+        training = collect_trajectories(vehicle, replace(cfg.data, label_window=cfg.calibration_label_window))
     seed = cfg.data.seed + CALIBRATION_SEED
     return calibrated_bounds(ensemble, vehicle, runs.calibration, cfg.calibration_level, training=training,
                              floor_rule=cfg.calibration_floor_rule,

@@ -23,7 +23,8 @@ class ValueTrainingConfig:
     the size of the learnt correction in ``V = l + (tau / T) * output_scale * NN``; ``heads`` ``single`` (that
     form) or ``parts``: one output per part of a failure function ``l = min_k l_k`` (a system's
     ``failure_parts``: keep-in and keep-out primitives, product copies, plus one part per domain edge),
-    ``V = min_k (l_k + (tau / T) * output_scale * NN_k)`` (:class:`~robustreach.neural.networks.ValueNetwork`).
+    ``V = min_k (l_k + (tau / T) * output_scale * NN_k)`` (:class:`~robustreach.neural.networks.ValueNetwork`);
+    a failure function of one part (``edge_smooth > 0`` makes the folded one a single part) gets one head.
     ``value_floor`` (``c > 0``; 0 = none): fit ``max(V, -c)``, the exact value of the floored failure
     function ``max(l, -c)`` (same zero level set; flat where ``V < -c``, see ``networks.floored``);
     ``pool_flat_keep``: with a floor, the share of pool states with ``l < -2c`` (where ``V = -c``) kept.

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, IterableDataset
 
-from ..systems.edges import parts_function
+from ..systems.edges import head_parts
 from ..uncertainty.model import UncertainModel
 from .config import ValueTrainingConfig
 from .sampling import AdaptivePoints, PointBatch, PointPool, Scorer, concat_batches
@@ -53,7 +53,7 @@ class CollocationData(L.LightningDataModule):
         super().__init__()
         self.model, self.failure, self.config = model, failure, config
         # A network with heads trains on the failure function's parts (B, K) and their gradients.
-        self.parts = parts_function(failure) if config.heads == "parts" else None
+        self.parts = head_parts(failure, model.domain) if config.heads == "parts" else None
         proposals = config.proposal_fraction if config.sampling in ("boundary", "safe") else 0.0
         self.adaptive = AdaptivePoints(model, failure, proposals, config.proposal_scale, self.parts)
         self.pool: PointPool | None = None

@@ -22,7 +22,7 @@ import torch
 from lightning.pytorch.callbacks import Timer
 from torch import Tensor
 
-from ..systems.edges import EdgeFoldedFailure, parts_function
+from ..systems.edges import EdgeFoldedFailure, head_parts
 from ..uncertainty.model import UncertainModel
 from .config import ValueTrainingConfig
 from .networks import ValueNetwork
@@ -45,7 +45,7 @@ class ValueModule(L.LightningModule):
                  config: ValueTrainingConfig, reference: Any = None) -> None:
         super().__init__()
         self.config, self.model, self.failure, self.horizon = config, model, failure, float(horizon)
-        self.parts = parts_function(failure) if config.heads == "parts" else None
+        self.parts = head_parts(failure, model.domain) if config.heads == "parts" else None
         heads = 1
         if self.parts is not None:
             with torch.no_grad():

@@ -185,7 +185,7 @@ def _siren_init(layers: _Layers, first_omega: float, hidden_omega: float) -> Non
 
 
 def build_layers(config: NetworkConfig, in_features: int) -> _Layers:
-    """The hidden stack ``in_features -> hidden... -> 1`` for a :class:`NetworkConfig`."""
+    """The hidden stack ``in_features -> hidden... -> heads`` for a :class:`NetworkConfig`."""
     sizes = [in_features, *config.hidden, config.heads]
     if config.kind == "siren":
         omegas = [config.first_omega] + [config.hidden_omega] * (len(config.hidden) - 1)
@@ -280,6 +280,8 @@ class ValueNetwork(nn.Module):
         derivatives are those of the smallest head (a subgradient where two tie)."""
         if self.heads > 1:
             l = self._parts(l)
+        elif l.ndim == 2:  # one part given as (B, 1), (B, 1, n): l itself
+            l, grad_l = self._parts(l)[:, 0], grad_l[:, 0]
         l, grad_l = floored(l, grad_l, self.floor)
         h, dh = self.embed.forward_with_tangents(x, tau)
         w = self.scale / self.horizon

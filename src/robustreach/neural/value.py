@@ -71,6 +71,10 @@ def _failure_spec(failure: Any, domain: StateDomain, generator: torch.Generator,
     folded into it (``edges``: :meth:`EdgeFoldedFailure.describe`)."""
     fn = failure_function(failure)
     owner = failure_owner(failure)
+    if isinstance(fn, EdgeFoldedFailure):  # store the base; its edges are folded in again on load
+        edges = edges or fn.describe()
+        fn = fn.base
+        owner = failure_owner(fn)
     extra = {"edges": dict(edges)} if edges else {}
     if owner is not None:
         desc = owner.describe()

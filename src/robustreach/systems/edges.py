@@ -199,4 +199,13 @@ def parts_function(failure: Callable[[Tensor], Tensor]) -> Callable[[Tensor], Te
     return lambda x: failure(x).unsqueeze(-1)
 
 
-__all__ = ["EDGE_BAND", "EDGE_RULES", "edge_margin", "fold_edges", "EdgeFoldedFailure", "parts_function"]
+def head_parts(failure: Callable[[Tensor], Tensor], domain: Any) -> Callable[[Tensor], Tensor] | None:
+    """:func:`parts_function` of ``failure`` when it has at least two parts on ``domain``, else None (one
+    part is the plain failure function: a network with one head trains on ``l`` itself)."""
+    parts = parts_function(failure)
+    with torch.no_grad():
+        count = int(parts(domain.sample(2, generator=torch.Generator().manual_seed(0))).shape[-1])
+    return parts if count > 1 else None
+
+
+__all__ = ["EDGE_BAND", "EDGE_RULES", "edge_margin", "fold_edges", "EdgeFoldedFailure", "parts_function", "head_parts"]
