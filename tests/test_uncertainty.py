@@ -19,7 +19,7 @@ class PerturbedPendulum:
         return f1 + 0.3 * torch.sin(3 * x) * x[:, 1:2].abs() ** 0.5, f2 * (1 + 0.1 * torch.cos(x[:, :1, None]))
 
     def std(self, x):
-        f1, f2 = self.s.f1(x), self.s.f2(x)
+        f2 = self.s.f2(x)
         return 0.05 + 0.02 * x.abs(), (0.1 + 0.4 * (x[:, :1, None] > 0)) * f2.abs()
 
 
