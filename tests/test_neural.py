@@ -281,3 +281,21 @@ def test_learnt_robust_pendulum_matches_the_grid_and_certifies(tmp_path):
     certified = safe_set_metrics(v_grid, ref.value, level=result.delta)["false_safe"]
     assert certified < 0.02 < optimistic
     torch.set_num_threads(threads)
+
+
+def test_slope_weighted_residual_loss_divides_each_point_by_one_plus_the_failure_slope():
+    from robustreach.neural import ValueTrainingConfig
+    from robustreach.neural.module import ValueModule, slope_weight
+
+    l = torch.tensor([[0.5, 2.0], [3.0, -1.0]])
+    grad = torch.tensor([[[3.0, 4.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 1.0]]])  # the smallest part's slopes: 5, 1
+    assert torch.allclose(slope_weight(l, grad), torch.tensor([6.0, 2.0]))
+    assert torch.allclose(slope_weight(l[:, 0], grad[:, 0]), torch.tensor([6.0, 1.0]))
+    model, batch = _drift_problem(0.8)
+    plain = ValueModule(model, lambda x: x[:, 0], 1.0, ValueTrainingConfig(hidden=(4,)))
+    weighted = ValueModule(model, lambda x: x[:, 0], 1.0, ValueTrainingConfig(hidden=(4,), residual_weight="failure_slope"))
+    weighted.net.load_state_dict(plain.net.state_dict())
+    lo, hi = model.controls.tensors()
+    r, _ = hji_residual(plain.net, batch, lo, hi)
+    assert torch.allclose(weighted.residual_loss(batch, lo, hi), (r.abs() / slope_weight(batch.l, batch.grad_l)).mean())
+    assert torch.allclose(plain.residual_loss(batch, lo, hi), r.abs().mean())

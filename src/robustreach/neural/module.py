@@ -31,6 +31,19 @@ from .sampling import PointBatch
 from .validation import Reference, as_references, safe_set_metrics, zero_level_figure
 
 STATE_KEY = "robustreach_value_module"
+
+
+def slope_weight(l: Tensor, grad_l: Tensor) -> Tensor:
+    """``1 + |grad l|`` a point ``(B,)``; for failure parts ``l (B, K)``, ``grad_l (B, K, n)``, the slope of the
+    smallest part (the one ``l = min_k l_k`` follows there).
+
+    Dividing the residual by it leaves the VI's solution alone (a positive weight a point) and keeps steep
+    parts of ``l``, such as the conservative edge ramps (20x the failure's own slope across the axis),
+    from owning the loss: there ``|H|`` scales with ``|grad V| ~ |grad l|``.
+    """
+    if grad_l.ndim == 3:
+        grad_l = grad_l[torch.arange(grad_l.shape[0], device=grad_l.device), l.argmin(-1)]
+    return 1.0 + grad_l.norm(dim=-1)
 VALIDATION_CHUNK = 65536
 
 
@@ -128,6 +141,8 @@ class ValueModule(L.LightningModule):
     def residual_loss(self, batch: PointBatch, u_lo: Tensor, u_hi: Tensor) -> Tensor:
         """Mean absolute (``l1``) or squared (``l2``) HJI-VI residual over a batch."""
         r, _ = hji_residual(self.net, batch, u_lo, u_hi)
+        if self.config.residual_weight == "failure_slope":
+            r = r / slope_weight(batch.l, batch.grad_l)
         return r.abs().mean() if self.config.loss == "l1" else r.square().mean()
 
     def training_step(self, batch: PointBatch, batch_idx: int) -> Tensor:
