@@ -45,16 +45,17 @@ def _default_value() -> ValueTrainingConfig:
     # network settled on V ~ l (IoU 0.69 with the grid); over 80% it reached IoU 0.95 in 3000 steps.
     # compile and fields_from_table change no figure (scripts/bench_turtlebot.py, quick ensemble: IoU 0.8613
     # with and without) and take the 8,000-step fit from 5.8 to 4.2 min on 2 cores.
-    # edges="extrapolate" (flagged in the value's caveats): with the conservative edges folded into l the
-    # network's safety controller drives the true vehicle out of the arena from 200 of 200 starts inside its
-    # set (--quick ensemble and budget; one head: IoU 0.658 with the grid, one head per failure part: 0.919),
-    # against 0 of 200 with the edges left out (IoU 0.966); the grid, which folds them, keeps 0 of 200. The
-    # vehicle itself never leaves the box: its yaw rate relaxes to gain * u (|.| <= 0.75 < 1.2) and the arena
-    # lies inside the position range; the learned model's worst case is what the grid's edges catch.
+    # residual_weight="failure_slope": with the conservative edges folded into l (the grid's rule) and the
+    # plain residual, the steep edge ramps owned the loss and the network settled on V ~ l: IoU 0.658 with
+    # the grid in the --quick budget, and its safety controller drove the true vehicle out of the arena from
+    # 200 of 200 starts inside its set. Each residual divided by 1 + |grad l|: IoU 0.965 counting the edge
+    # planes, 0 of 200 (bench_turtlebot.py --quick; the study's quick run). Edges left out instead: IoU 0.843
+    # counting the planes (0.968 off them), also 0 of 200, but the network then solves another problem.
     return ValueTrainingConfig(network="siren", hidden=(128, 128, 128), first_omega=10.0, hidden_omega=30.0,
                                steps=8000, batch_points=8192, lr=1e-3, lr_final_ratio=0.05, lr_decay_fraction=0.5,
                                curriculum_fraction=0.8, pool_size=200_000, validation_interval=1000,
-                               table_resolution=121, compile=True, fields_from_table=True, edges="extrapolate")
+                               table_resolution=121, compile=True, fields_from_table=True,
+                               residual_weight="failure_slope")
 
 
 @dataclass
