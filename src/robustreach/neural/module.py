@@ -22,15 +22,16 @@ import torch
 from lightning.pytorch.callbacks import Timer
 from torch import Tensor
 
-from ..systems.edges import EdgeFoldedFailure, head_parts
+from ..systems.edges import EdgeFoldedFailure, head_parts, part_count
 from ..uncertainty.model import UncertainModel
 from .config import ValueTrainingConfig
-from .networks import ValueNetwork
+from .networks import ValueNetwork, smallest_part
 from .residual import hji_residual
 from .sampling import PointBatch
 from .validation import Reference, as_references, safe_set_metrics, zero_level_figure
 
 STATE_KEY = "robustreach_value_module"
+VALIDATION_CHUNK = 65536
 
 
 def slope_weight(l: Tensor, grad_l: Tensor) -> Tensor:
@@ -42,9 +43,8 @@ def slope_weight(l: Tensor, grad_l: Tensor) -> Tensor:
     from owning the loss: there ``|H|`` scales with ``|grad V| ~ |grad l|``.
     """
     if grad_l.ndim == 3:
-        grad_l = grad_l[torch.arange(grad_l.shape[0], device=grad_l.device), l.argmin(-1)]
+        grad_l = smallest_part(l, grad_l)[1]
     return 1.0 + grad_l.norm(dim=-1)
-VALIDATION_CHUNK = 65536
 
 
 class ValueModule(L.LightningModule):
@@ -59,10 +59,7 @@ class ValueModule(L.LightningModule):
         super().__init__()
         self.config, self.model, self.failure, self.horizon = config, model, failure, float(horizon)
         self.parts = head_parts(failure, model.domain) if config.heads == "parts" else None
-        heads = 1
-        if self.parts is not None:
-            with torch.no_grad():
-                heads = int(self.parts(model.domain.sample(2, generator=torch.Generator().manual_seed(0))).shape[-1])
+        heads = 1 if self.parts is None else part_count(self.parts, model.domain)
         self.net = ValueNetwork(config.network_config(heads), model.domain, horizon, config.output_scale,
                                 config.value_floor or None)
         if config.bf16_hidden:

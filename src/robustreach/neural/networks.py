@@ -299,6 +299,14 @@ class ValueNetwork(nn.Module):
         return v, grad_x, dv_dtau
 
 
+def smallest_part(parts: Tensor, grads: Tensor) -> tuple[Tensor, Tensor]:
+    """``min_k l_k`` ``(B,)`` and the gradient of the part that attains it ``(B, n)``, from parts ``(B, K)`` and
+    their gradients ``(B, K, n)`` (the first of tied parts)."""
+    k = parts.argmin(-1)
+    rows = torch.arange(k.numel(), device=k.device)
+    return parts[rows, k], grads[rows, k]
+
+
 def parts_with_gradient(parts: Callable[[Tensor], Tensor], x: Tensor) -> tuple[Tensor, Tensor]:
     """Failure parts ``(B, K)`` and their gradients ``(B, K, n)`` by autograd (one backward pass a part)."""
     with torch.enable_grad():

@@ -26,10 +26,10 @@ from torch import Tensor
 
 from ..files import torch_save
 from ..systems.base import ControlAffineSystem, ControlBox, StateDomain
-from ..systems.edges import EDGE_BAND, EdgeFoldedFailure, parts_function
+from ..systems.edges import EDGE_BAND, EdgeFoldedFailure, part_count, parts_function
 from ..uncertainty.model import ModelFields, UncertainModel
 from ..value import PointQuery, ValueFunction
-from .networks import NetworkConfig, ValueNetwork, failure_with_gradient, floored, parts_with_gradient
+from .networks import NetworkConfig, ValueNetwork, failure_with_gradient, floored, parts_with_gradient, smallest_part
 from .numpy_forward import NumpyValueNetwork
 from .fields import FieldStore, fields_from_dict, tabulate_fields
 from .table import StateTable
@@ -146,7 +146,7 @@ class NeuralValue(ValueFunction):
         self.failure, self._failure_np = stored.failure, stored.failure_np
         self._parts, self._parts_np = stored.parts, stored.parts_np
         if net.heads > 1:
-            k = int(self._parts(domain.sample(2, generator=torch.Generator().manual_seed(0))).shape[-1])
+            k = part_count(self._parts, domain)
             if k != net.heads:
                 raise ValueError(f"the stored failure function has {k} parts, the network {net.heads} heads")
         self._np_cache: tuple[ValueNetwork, Any, list[Tensor], list[int], NumpyValueNetwork | None] | None = None
@@ -290,8 +290,7 @@ class NeuralValue(ValueFunction):
             v, g, _ = self.net.value_and_derivatives(xt, t, l, grad_l)
             l, grad_l = floored(l, grad_l, self.net.floor)  # min(V, l) of the function the network holds
             if l.ndim == 2:  # parts: l is their minimum, grad l the smallest part's
-                k = l.argmin(-1)
-                l, grad_l = l.gather(1, k[:, None]).squeeze(1), grad_l[torch.arange(k.numel()), k]
+                l, grad_l = smallest_part(l, grad_l)
             clamped = v > l
             v, g = torch.where(clamped, l, v), torch.where(clamped[:, None], grad_l, g)
         return PointQuery(v.numpy().astype(np.float64), g.numpy().astype(np.float64), *self._fields_np(xs))

@@ -58,15 +58,30 @@ def _bounded_axes(box: Box) -> list[tuple[int, float, float]]:
     return [(i, float(box.lo[i]), float(box.hi[i])) for i, p in enumerate(box.periodic) if not p]
 
 
+def axis_ramps(points: Tensor, box: Box, scale: float, band: float = EDGE_BAND) -> Tensor:
+    """``scale * d_i / (band * width_i)`` for each non-periodic axis ``i`` at ``points`` ``(N, n)``: ``(N, A)``."""
+    cols = [scale * (torch.minimum(points[:, i] - lo, hi - points[:, i]) / (band * (hi - lo)))
+            for i, lo, hi in _bounded_axes(box)]
+    return torch.stack(cols, -1) if cols else points.new_zeros(points.shape[0], 0)
+
+
+def axis_ramps_np(x: np.ndarray, axes: list[tuple[int, float, float]], scale: float,
+                  band: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`axis_ramps` ``(B, A)`` for a float64 batch and their gradients ``(B, A, n)`` (closed form)."""
+    values, grads = np.zeros((len(x), len(axes))), np.zeros((len(x), len(axes), x.shape[1]))
+    for j, (i, lo, hi) in enumerate(axes):
+        k = scale / (band * (hi - lo))
+        low = x[:, i] - lo <= hi - x[:, i]
+        values[:, j] = k * np.where(low, x[:, i] - lo, hi - x[:, i])
+        grads[:, j, i] = np.where(low, k, -k)
+    return values, grads
+
+
 def edge_margin(points: Tensor, box: Box, scale: float, band: float = EDGE_BAND) -> Tensor | None:
     """``scale * min_i d_i / (band * width_i)`` over the non-periodic axes at ``points`` ``(N, n)``
     (negative outside the box); None when every axis is periodic (no artificial edge)."""
-    margin = None
-    for i, lo, hi in _bounded_axes(box):
-        x = points[:, i]
-        d = torch.minimum(x - lo, hi - x) / (band * (hi - lo))
-        margin = d if margin is None else torch.minimum(margin, d)
-    return None if margin is None else scale * margin
+    ramps = axis_ramps(points, box, scale, band)
+    return ramps.amin(-1) if ramps.shape[-1] else None
 
 
 def fold_edges(failure: Tensor, points: Tensor, box: Box) -> Tensor:
@@ -108,18 +123,13 @@ class EdgeFoldedFailure:
             scale = max(float(failure(x).max()), 1e-6)
         return cls(failure, domain, scale, failure_np, band, smooth, parts, parts_np)
 
-    def axis_margins(self, x: Tensor) -> Tensor:
-        """The ramp of each non-periodic axis ``(B, A)`` (their minimum is :meth:`margin`)."""
-        cols = [self.scale * torch.minimum(x[:, i] - lo, hi - x[:, i]) / (self.band * (hi - lo)) for i, lo, hi in self.axes]
-        return torch.stack(cols, -1) if cols else x.new_zeros(x.shape[0], 0)
-
     def parts(self, x: Tensor) -> Tensor:
         """``l_edge`` as the parts it is the minimum of, ``(B, K)``: the base failure's parts, then one ramp per
         non-periodic axis. With ``smooth > 0`` the soft minimum does not split: one part, ``l_edge``."""
         if self.smooth > 0:
             return self(x).unsqueeze(-1)
         base = self._base_parts(x) if self._base_parts is not None else self.base(x).unsqueeze(-1)
-        return torch.cat([base, self.axis_margins(x).to(base.dtype)], -1)
+        return torch.cat([base, axis_ramps(x, self.box, self.scale, self.band).to(base.dtype)], -1)
 
     def parts_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """:meth:`parts` ``(B, K)`` and their gradients ``(B, K, n)`` for a float64 batch (closed form), or
@@ -131,17 +141,8 @@ class EdgeFoldedFailure:
         else:
             l, g = self._base_np(x)
             values, grads = l[:, None], g[:, None, :]
-        ramps, ramp_grads = [], []
-        for i, lo, hi in self.axes:
-            k = self.scale / (self.band * (hi - lo))
-            low = x[:, i] - lo <= hi - x[:, i]
-            ramps.append(k * np.where(low, x[:, i] - lo, hi - x[:, i]))
-            g = np.zeros_like(x)
-            g[:, i] = np.where(low, k, -k)
-            ramp_grads.append(g)
-        if not ramps:
-            return values, grads
-        return np.concatenate([values, np.stack(ramps, 1)], 1), np.concatenate([grads, np.stack(ramp_grads, 1)], 1)
+        ramps, ramp_grads = axis_ramps_np(x, self.axes, self.scale, self.band)
+        return np.concatenate([values, ramps], 1), np.concatenate([grads, ramp_grads], 1)
 
     def margin(self, x: Tensor) -> Tensor:
         """The edge margin alone at ``x`` ``(B, n)``; ``+inf`` where every axis is periodic."""
@@ -157,16 +158,12 @@ class EdgeFoldedFailure:
 
     def margin_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The edge margin ``(B,)`` and its gradient ``(B, n)`` for a float64 batch (closed form)."""
-        margin, grad = np.full(len(x), np.inf), np.zeros_like(x)
-        for i, lo, hi in self.axes:
-            k = self.scale / (self.band * (hi - lo))
-            low = x[:, i] - lo <= hi - x[:, i]
-            m = k * np.where(low, x[:, i] - lo, hi - x[:, i])
-            closer = m < margin
-            margin = np.where(closer, m, margin)
-            grad[closer] = 0.0
-            grad[closer, i] = np.where(low, k, -k)[closer]
-        return margin, grad
+        if not self.axes:
+            return np.full(len(x), np.inf), np.zeros_like(x)
+        ramps, grads = axis_ramps_np(x, self.axes, self.scale, self.band)
+        nearest = ramps.argmin(1)  # the first of equal ramps, as the strict comparison it replaces
+        rows = np.arange(len(x))
+        return ramps[rows, nearest], grads[rows, nearest]
 
     def failure_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``l_edge(x)`` ``(B,)`` and its gradient ``(B, n)`` for a float64 batch, by the closed form."""
@@ -203,9 +200,14 @@ def head_parts(failure: Callable[[Tensor], Tensor], domain: Any) -> Callable[[Te
     """:func:`parts_function` of ``failure`` when it has at least two parts on ``domain``, else None (one
     part is the plain failure function: a network with one head trains on ``l`` itself)."""
     parts = parts_function(failure)
+    return parts if part_count(parts, domain) > 1 else None
+
+
+def part_count(parts: Callable[[Tensor], Tensor], domain: Any) -> int:
+    """How many parts ``parts`` gives (evaluated on two seeded states of ``domain``)."""
     with torch.no_grad():
-        count = int(parts(domain.sample(2, generator=torch.Generator().manual_seed(0))).shape[-1])
-    return parts if count > 1 else None
+        return int(parts(domain.sample(2, generator=torch.Generator().manual_seed(0))).shape[-1])
 
 
-__all__ = ["EDGE_BAND", "EDGE_RULES", "edge_margin", "fold_edges", "EdgeFoldedFailure", "parts_function", "head_parts"]
+__all__ = ["EDGE_BAND", "EDGE_RULES", "axis_ramps", "axis_ramps_np", "edge_margin", "fold_edges", "EdgeFoldedFailure", "parts_function", "head_parts",
+           "part_count"]

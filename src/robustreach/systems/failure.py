@@ -139,18 +139,16 @@ class FailureSet:
 
     def value_and_gradient(self, x: Array, grad: bool = True) -> tuple[Array, Array | None]:
         """``(l (...,), grad l (..., n))``; ties of the minimum share the gradient equally."""
-        parts = [m.value_and_gradient(x, self.wrap, grad) for m in self.margins]
-        if len(parts) == 1:
-            return parts[0]
+        if len(self.margins) == 1:
+            return self.margins[0].value_and_gradient(x, self.wrap, grad)
         xp = _xp(x)
-        values = xp.stack([v for v, _ in parts], -1)
+        values, grads = self.parts(x, grad)
         value = values.min(-1) if xp is np else values.amin(-1)
         if not grad:
             return value, None
         tied = (values == value[..., None]) * xp.ones_like(values)  # as floats of the batch's dtype
         weight = tied / tied.sum(-1)[..., None]
-        grads = xp.stack([g for _, g in parts], -1)  # (..., n, k)
-        return value, (grads * weight[..., None, :]).sum(-1)
+        return value, (grads * weight[..., :, None]).sum(-2)  # grads (..., k, n)
 
     def parts(self, x: Array, grad: bool = False) -> tuple[Array, Array | None]:
         """Each primitive's margin ``(..., K)`` (their minimum is ``l``) and, with ``grad``, their
