@@ -32,6 +32,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--quick", action="store_true", help="the --quick study config (small nets, coarse grid)")
     p.add_argument("--steps", type=int, help="neural training steps (default: the config's)")
     p.add_argument("--grid", help="4-D grid shape, e.g. 31,31,24,11 (default: the config's)")
+    p.add_argument("--neural-horizon", type=float, help="time-to-go [s] of the neural solve (default: the config's)")
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="neural ValueTrainingConfig overrides (JSON values), e.g. batch_points=4096")
@@ -52,6 +53,8 @@ def study_config(args):
         cfg = replace(cfg, value=replace(cfg.value, steps=args.steps))
     if args.grid:
         cfg = replace(cfg, grid_shape=[int(v) for v in args.grid.split(",")])
+    if args.neural_horizon:
+        cfg = replace(cfg, neural_horizon=args.neural_horizon)
     if args.set:
         overrides = {k: json.loads(v) for k, v in (a.split("=", 1) for a in args.set)}
         cfg = replace(cfg, value=replace(cfg.value, **overrides))
@@ -137,6 +140,7 @@ def main(argv=None) -> int:
             cmd = [sys.executable, __file__, "--stage", stage, "--work", work, "--ensemble", ensemble,
                    "--threads", str(args.threads)] + (["--quick"] if args.quick else []) + \
                   (["--steps", str(args.steps)] if args.steps else []) + (["--grid", args.grid] if args.grid else []) + \
+                  (["--neural-horizon", str(args.neural_horizon)] if args.neural_horizon else []) + \
                   (["--set", *args.set] if args.set else [])
             proc = subprocess.run(cmd, capture_output=True, text=True)
             lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]

@@ -73,8 +73,9 @@ def num_steps(horizon: float, dt: float) -> int:
     return max(0, math.ceil(horizon / dt - 1e-9))
 
 
-def rk4_step(f: Callable[[Tensor], Tensor], x: Tensor, dt: float) -> Tensor:
-    """Classical fourth-order Runge-Kutta step of ``x' = f(x)``."""
+def rk4_step(f: Callable[[Tensor], Tensor], x: Tensor, dt: float | Tensor) -> Tensor:
+    """Classical fourth-order Runge-Kutta step of ``x' = f(x)`` (``dt`` a number, or a tensor that broadcasts
+    against ``x``: one step length a row)."""
     k1 = f(x)
     k2 = f(x + 0.5 * dt * k1)
     k3 = f(x + 0.5 * dt * k2)

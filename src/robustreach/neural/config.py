@@ -66,6 +66,12 @@ class ValueTrainingConfig:
     (fuses the elementwise work; ~2-15 s to compile once a process); ``bf16_hidden`` runs the hidden
     128-wide matmuls in bfloat16 (fast on CPUs with AMX and on GPUs) while the input layer, the
     Hamiltonian and the residual stay in float32.
+    Sample and hold: ``hold > 0`` (seconds) fits the discrete-time robust value of a plant that holds each
+    control for ``hold`` instead of the HJI-VI: each point's residual is ``V(x, tau)`` minus the one-hold
+    backup of the network's earlier time, the best of ``hold_controls`` values per control component held
+    against the gradient-sign disturbance, integrated with ``hold_substeps`` RK4 sub-steps
+    (:mod:`robustreach.neural.held_residual`; the time-to-go is then ``holds * hold``; ``compile`` does not
+    apply to it). An estimate of the grid solver's recursion, certified afterwards by rollouts.
     """
 
     network: str = "siren"
@@ -105,6 +111,9 @@ class ValueTrainingConfig:
     compile: bool = False
     fields_from_table: bool = False
     bf16_hidden: bool = False
+    hold: float = 0.0
+    hold_substeps: int = 2
+    hold_controls: int = 9
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -129,6 +138,12 @@ class ValueTrainingConfig:
             raise ValueError(f"value_floor must be >= 0 (0 = none), got {self.value_floor}")
         if self.steps < 1 or self.batch_points < 1:
             raise ValueError("steps and batch_points must be positive")
+        if self.hold < 0 or self.hold_substeps < 1 or self.hold_controls < 2:
+            raise ValueError(f"need hold >= 0 (0 = continuous time), hold_substeps >= 1 and hold_controls >= 2, got "
+                             f"{self.hold}, {self.hold_substeps}, {self.hold_controls}")
+        if self.hold > 0 and (self.heads != "single" or self.sampling == "residual"):
+            raise ValueError("a sample-and-hold fit (hold > 0) takes heads='single' and a sampling other than "
+                             "'residual' (its residual is the discrete-time backup, not the HJI residual)")
         if not 0.0 <= self.curriculum_fraction <= 1.0:
             raise ValueError(f"curriculum_fraction must be in [0, 1], got {self.curriculum_fraction}")
         self.network_config()  # validate the architecture early

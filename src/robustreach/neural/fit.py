@@ -102,5 +102,9 @@ def fit_value(model: UncertainModel, failure: Any, horizon: float, config: Value
             "steps": int(trainer.global_step), "edges": config.edges}
     if config.edges == "extrapolate":
         info["caveats"] = [EXTRAPOLATE_CAVEAT]
+    if config.hold > 0:
+        info["sample_and_hold"] = {"dt": config.hold, "holds": horizon / config.hold,
+                                   "controls_per_axis": config.hold_controls, "substeps": config.hold_substeps,
+                                   "meaning": "V(x, k dt) estimates the discrete-time robust value over k holds"}
     edges = solved.describe() if isinstance(solved, EdgeFoldedFailure) else None
     return NeuralValue.from_model(net, model, failure, system, config.table_resolution, config.seed, info, edges)

@@ -22,10 +22,12 @@ import torch
 from lightning.pytorch.callbacks import Timer
 from torch import Tensor
 
+from ..grid.discrete_boxes import candidate_controls
 from ..systems.edges import EdgeFoldedFailure, head_parts, part_count
 from ..uncertainty.model import UncertainModel
 from .config import ValueTrainingConfig
 from .networks import ValueNetwork, smallest_part
+from .held_residual import held_residual
 from .residual import hji_residual
 from .sampling import PointBatch
 from .validation import Reference, as_references, safe_set_metrics, zero_level_figure
@@ -70,7 +72,9 @@ class ValueModule(L.LightningModule):
         self._ref_l: dict[str, Tensor] = {}
         self.history: list[dict] = []   # one row a validation: step, train_time_s, metrics
         self._train_time_offset = 0.0   # training time of the runs before a resume (when no Timer restores it)
-        self._loss_fn = torch.compile(self.residual_loss) if config.compile else self.residual_loss
+        self._held = (candidate_controls(model.controls, config.hold_controls).float() if config.hold > 0 else None)
+        compiled = config.compile and self._held is None
+        self._loss_fn = torch.compile(self.residual_loss) if compiled else self.residual_loss
 
     # ---- set-up ----------------------------------------------------------------------------------
     def setup(self, stage: str) -> None:
@@ -136,8 +140,13 @@ class ValueModule(L.LightningModule):
 
     # ---- training --------------------------------------------------------------------------------
     def residual_loss(self, batch: PointBatch, u_lo: Tensor, u_hi: Tensor) -> Tensor:
-        """Mean absolute (``l1``) or squared (``l2``) HJI-VI residual over a batch."""
-        r, _ = hji_residual(self.net, batch, u_lo, u_hi)
+        """Mean absolute (``l1``) or squared (``l2``) HJI-VI residual over a batch (with ``config.hold``, the
+        discrete-time backup's residual, :func:`~robustreach.neural.held_residual.held_residual`)."""
+        if self._held is not None:
+            r, _ = held_residual(self.net, batch, self.model, self.failure, self.config.hold,
+                                 self._held.to(batch.x.device), self.config.hold_substeps)
+        else:
+            r, _ = hji_residual(self.net, batch, u_lo, u_hi)
         if self.config.residual_weight == "failure_slope":
             r = r / slope_weight(batch.l, batch.grad_l)
         return r.abs().mean() if self.config.loss == "l1" else r.square().mean()

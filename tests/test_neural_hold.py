@@ -1,0 +1,99 @@
+"""The neural solver's sample-and-hold (discrete-time) residual, ``ValueTrainingConfig.hold > 0``.
+
+Properties: the held step is exact for a polynomial flow; the one-hold backup of a network equal to ``l``
+is the closed-form one-step robust value of a single integrator against a disturbance stronger than its
+control, and it is ``l`` at zero time-to-go; a tiny held fit of the double integrator matches the grid's
+discrete-time solve (the reference) better than the continuous-time safe set.
+"""
+from __future__ import annotations
+
+import torch
+
+from robustreach.grid import Grid
+from robustreach.grid.discrete import DiscreteSettings, solve_discrete
+from robustreach.neural import ValueTrainingConfig, fit_value
+from robustreach.neural.held_residual import held_backup, held_step
+from robustreach.neural.networks import NetworkConfig, ValueNetwork, failure_with_gradient
+from robustreach.systems import DoubleIntegrator
+from robustreach.systems.base import ControlBox, StateDomain
+from robustreach.uncertainty.model import ModelFields, UncertainModel, system_model
+
+
+def _single_integrator(d: float = 1.5) -> UncertainModel:
+    """``x' = u + d``, ``|u| <= 1``, ``|d| <= 1.5`` on ``[-1, 1]`` (a second, inert axis)."""
+    domain = StateDomain((-1.0, -1.0), (1.0, 1.0), (False, False))
+
+    def fields(x):
+        f2 = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
+        f2[:, 0, 0] = 1.0
+        D1 = torch.zeros_like(x)
+        D1[:, 0] = d
+        return ModelFields(torch.zeros_like(x), f2, D1, torch.zeros_like(f2))
+
+    return UncertainModel(fields, ControlBox((-1.0,), (1.0,)), domain, "single")
+
+
+def _keep_in(x):
+    return 1.0 - x[:, 0].abs()
+
+
+def test_held_step_is_exact_for_the_double_integrator():
+    model = system_model(DoubleIntegrator())
+    x = torch.tensor([[0.3, -0.7], [-1.0, 0.4]], dtype=torch.float64)
+    u = torch.tensor([[1.0], [-0.5]], dtype=torch.float64)
+    h = torch.tensor([0.2, 0.05], dtype=torch.float64)
+    z = held_step(model, x, u, h, substeps=1)
+    exact = torch.stack([x[:, 0] + x[:, 1] * h + u[:, 0] * h * h / 2, x[:, 1] + u[:, 0] * h], -1)
+    assert torch.allclose(z, exact, atol=1e-12)
+
+
+def test_backup_of_the_failure_function_is_the_exact_one_hold_value():
+    # With V(., tau) = l for every tau (the network's correction zeroed), one hold of 0.1 s: the best
+    # candidate u = -sign(x) moves the state 0.1 back, the disturbance 0.15 out, so the exact one-step
+    # value is min(l(x), l(x) - 0.05) = 0.95 - |x| wherever |x| >= 0.1; at tau = 0 the backup is l itself.
+    model = _single_integrator()
+    net = ValueNetwork(NetworkConfig("mlp", (8,)), model.domain, horizon=1.0).double()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.zero_()
+    x = torch.stack([torch.linspace(-0.9, 0.9, 91, dtype=torch.float64), torch.zeros(91, dtype=torch.float64)], -1)
+    l = _keep_in(x)
+    candidates = torch.tensor([[-1.0], [0.0], [1.0]], dtype=torch.float64)
+    one = held_backup(net, model, _keep_in, x, torch.full((91,), 0.5, dtype=torch.float64), l, 0.1, candidates, 2)
+    moving = x[:, 0].abs() >= 0.1 - 1e-12
+    assert torch.allclose(one[moving], 0.95 - x[moving, 0].abs(), atol=1e-9)
+    assert (one <= l + 1e-12).all()
+    zero = held_backup(net, model, _keep_in, x, torch.zeros(91, dtype=torch.float64), l, 0.1, candidates, 2)
+    assert torch.allclose(zero, l, atol=1e-12)
+
+
+def test_gradient_of_the_failure_function_is_available_at_next_states():
+    x = torch.tensor([[0.5, 0.0], [-0.2, 0.3]])
+    l, g = failure_with_gradient(_keep_in, x)
+    assert torch.allclose(g[:, 0], -torch.sign(x[:, 0]))
+
+
+def test_tiny_held_fit_of_the_double_integrator_matches_the_discrete_time_grid_solve():
+    # Holds of 0.4 s: braking starts up to a hold late, so the discrete-time set (the grid recursion, the
+    # reference) is smaller than the continuous-time one; the held fit must find the former.
+    dt, holds = 0.4, 5
+    system = DoubleIntegrator()
+    model = system_model(system)
+    grid = Grid.from_domain(system.domain, (81, 81))
+    sol = solve_discrete(model, lambda x: torch.minimum(1.0 - x[:, 0].abs(), 2.0 - x[:, 1].abs()), grid,
+                         DiscreteSettings(dt=dt, substeps=4, controls_per_axis=9, dtype="float64"), steps=holds,
+                         device="cpu")
+    reference = sol.value.reshape(-1).numpy() > 0
+    points = grid.points()
+    continuous = system.analytic_safe(points).numpy()
+    cfg = ValueTrainingConfig(network="mlp", hidden=(64, 64), steps=600, batch_points=1024, pool_size=8000, lr=3e-3,
+                              curriculum_fraction=0.5, hold=dt, hold_controls=3, validation_interval=600, seed=0)
+    value = fit_value(model, system, dt * holds, cfg)
+    assert value.info["sample_and_hold"]["dt"] == dt and value.info["sample_and_hold"]["holds"] == holds
+    safe = value.value(points).numpy() > 0
+
+    def iou(a, b):
+        return (a & b).sum() / (a | b).sum()
+
+    assert iou(safe, reference) >= 0.93
+    assert iou(safe, reference) > iou(safe, continuous) + 0.02
