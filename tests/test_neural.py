@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from robustreach.checkpoints import CheckpointError
-from robustreach.neural import (CertificationConfig, GridReference, NetworkConfig, NeuralValue,
+from robustreach.neural import (CertificationConfig, GridReference, NetworkConfig, NeuralValue, Reference,
                                 ValueNetwork, ValueTrainingConfig, certify, fit_value, safe_set_metrics,
                                 violation_bound)
 from robustreach.neural.networks import failure_with_gradient
@@ -228,6 +228,21 @@ def test_fit_resumes_from_a_lightning_checkpoint(tmp_path):
     # A Lightning training checkpoint is not a value checkpoint, and says so.
     with pytest.raises(CheckpointError, match="last.ckpt"):
         load_value(tmp_path / "last.ckpt")
+
+
+def test_intermediate_validations_score_a_subsample_and_the_last_every_reference_state():
+    system = InvertedPendulum()
+    model = synthetic_robust_model(system)
+    x = system.domain.sample(3000, generator=torch.Generator().manual_seed(0)).double().numpy()
+    reference = Reference(x, np.minimum(system.failure_np(x)[0], 0.1))
+    cfg = ValueTrainingConfig(steps=9, batch_points=128, pool_size=1024, table_resolution=21, validation_interval=3,
+                              validation_points=500)
+    history = fit_value(model, system, 0.7, cfg, reference=reference).info["history"]
+    assert [r["step"] for r in history] == [3, 6, 9]
+    assert [r["points"] for r in history] == [500, 500, 3000]
+    assert ValueTrainingConfig(validation_points=0).validation_points == 0
+    with pytest.raises(ValueError, match="validation_points"):
+        ValueTrainingConfig(validation_points=-1)
 
 
 def test_ddp_fit_with_two_cpu_processes(tmp_path):

@@ -50,7 +50,9 @@ class ValueTrainingConfig:
     The adaptive points are kept as unit times ``tau / tau_max``, so they follow the curriculum; fresh
     candidates get unit times uniform in ``[candidate_time_min, 1]``.
     Validation: every ``validation_interval`` steps against the reference, if one is given, with a
-    level-set picture every ``figure_interval`` validations (0 = only at the end).
+    level-set picture every ``figure_interval`` validations (0 = only at the end); the validations before the
+    last score a seeded subsample of ``validation_points`` reference states (0 = all: a 4-D grid's 1.8 M
+    nodes cost ~4 s a validation on 2 cores), the last one every state.
     Edges: ``edges`` ``conservative`` (default) folds the distance to the domain's non-periodic edges into
     the failure function (:mod:`robustreach.systems.edges`), as the grid solver does, so a state whose
     trajectory leaves the box within the horizon is unsafe and the two solvers solve the same problem;
@@ -103,6 +105,7 @@ class ValueTrainingConfig:
     candidate_time_min: float = 0.0
     safe_band: float = 0.05
     validation_interval: int = 500
+    validation_points: int = 200_000
     figure_interval: int = 0
     edges: str = "conservative"
     edge_band: float = EDGE_BAND
@@ -136,6 +139,8 @@ class ValueTrainingConfig:
             raise ValueError(f"loss must be 'l1' or 'l2', got {self.loss!r}")
         if self.value_floor < 0:
             raise ValueError(f"value_floor must be >= 0 (0 = none), got {self.value_floor}")
+        if self.validation_points < 0:
+            raise ValueError(f"validation_points must be >= 0 (0 = all reference states), got {self.validation_points}")
         if self.steps < 1 or self.batch_points < 1:
             raise ValueError("steps and batch_points must be positive")
         if self.hold < 0 or self.hold_substeps < 1 or self.hold_controls < 2:

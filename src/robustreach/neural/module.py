@@ -70,6 +70,7 @@ class ValueModule(L.LightningModule):
         self.save_hyperparameters({"config": config.to_dict(), "horizon": self.horizon})
         self.references: dict[str, Reference] = as_references(reference) if reference is not None else {}
         self._ref_l: dict[str, Tensor] = {}
+        self._val_rows: dict[str, np.ndarray] = {}  # intermediate validations' subsample a reference
         self.history: list[dict] = []   # one row a validation: step, train_time_s, metrics
         self._train_time_offset = 0.0   # training time of the runs before a resume (when no Timer restores it)
         self._held = (candidate_controls(model.controls, config.hold_controls).float() if config.hold > 0 else None)
@@ -186,19 +187,36 @@ class ValueModule(L.LightningModule):
         if not self.references:
             return
         row: dict[str, Any] = {"step": int(self.global_step), "train_time_s": self.train_time}
+        # The last validation, and any run outside a fit (trainer.validate), scores every reference state.
+        last = self.global_step >= self.config.steps or self.trainer.state.fn != "fit"
         for k, (name, ref) in enumerate(self.references.items()):
-            metrics = safe_set_metrics(self.value_at(ref.points(), self._ref_l.get(name)), ref.value)
+            rows = None if last else self._validation_rows(name, ref)
+            points, l, value = ref.points(), self._ref_l.get(name), ref.value
+            if rows is not None:
+                points, l, value = points[rows], None if l is None else l[torch.as_tensor(rows)], value[rows]
+            metrics = safe_set_metrics(self.value_at(points, l), value)
+            if k == 0:
+                row["points"] = int(len(points))
             prefix = "" if k == 0 else f"{name}/"
             row.update({f"{prefix}{key}": v for key, v in metrics.items()})
             self.log_dict({f"val/{prefix}{key}": v for key, v in metrics.items()}, sync_dist=True, batch_size=1)
         self.log("val/train_time_s", row["train_time_s"], sync_dist=True, batch_size=1)
         self.history.append(row)
-        last = self.global_step >= self.config.steps
         fig_every = self.config.figure_interval
         first = next(iter(self.references.values()))
         if self.global_rank == 0 and first.dim >= 2 and self.logger is not None \
                 and (last or (fig_every and len(self.history) % fig_every == 0)):
             self.log_figure(first, row)
+
+    def _validation_rows(self, name: str, ref: Reference) -> np.ndarray | None:
+        """The seeded subsample of ``ref``'s states an intermediate validation scores (None: all of them)."""
+        count, total = self.config.validation_points, ref.points().shape[0]
+        if not count or total <= count:
+            return None
+        if name not in self._val_rows:
+            rng = np.random.default_rng(self.config.seed)
+            self._val_rows[name] = np.sort(rng.choice(total, size=count, replace=False))
+        return self._val_rows[name]
 
     def log_figure(self, ref: Reference, metrics: dict) -> None:
         """Both zero level sets: to the logger if it takes images (wandb), else a PNG in the log dir."""
