@@ -12,8 +12,9 @@ import torch
 from robustreach.grid import Grid
 from robustreach.grid.discrete import DiscreteSettings, solve_discrete
 from robustreach.neural import ValueTrainingConfig, fit_value
-from robustreach.neural.held_residual import held_backup, held_step
+from robustreach.neural.held_residual import held_backup, held_residual, held_step
 from robustreach.neural.networks import NetworkConfig, ValueNetwork, failure_with_gradient
+from robustreach.neural.sampling import PointBatch
 from robustreach.systems import DoubleIntegrator
 from robustreach.systems.base import ControlBox, StateDomain
 from robustreach.uncertainty.model import ModelFields, UncertainModel, system_model
@@ -65,6 +66,12 @@ def test_backup_of_the_failure_function_is_the_exact_one_hold_value():
     assert (one <= l + 1e-12).all()
     zero = held_backup(net, model, _keep_in, x, torch.zeros(91, dtype=torch.float64), l, 0.1, candidates, 2)
     assert torch.allclose(zero, l, atol=1e-12)
+    # The residual's backup reads the target network when one is given, not the trained one.
+    trained = ValueNetwork(NetworkConfig("mlp", (8,)), model.domain, horizon=1.0).double()
+    tau = torch.full((91,), 0.5, dtype=torch.float64)
+    batch = PointBatch(x, tau, l, failure_with_gradient(_keep_in, x)[1], None)
+    r, v = held_residual(trained, batch, model, _keep_in, 0.1, candidates, 2, target_net=net)
+    assert torch.allclose(v - r, one, atol=1e-9)
 
 
 def test_gradient_of_the_failure_function_is_available_at_next_states():
@@ -97,3 +104,6 @@ def test_tiny_held_fit_of_the_double_integrator_matches_the_discrete_time_grid_s
 
     assert iou(safe, reference) >= 0.93
     assert iou(safe, reference) > iou(safe, continuous) + 0.02
+    # The averaged target copy runs too (a short fit: it lags, so only a looser agreement is asked).
+    averaged = fit_value(model, system, dt * holds, ValueTrainingConfig(**{**cfg.to_dict(), "hold_target_decay": 0.99}))
+    assert iou(averaged.value(points).numpy() > 0, reference) >= 0.85

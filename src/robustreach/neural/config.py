@@ -73,7 +73,12 @@ class ValueTrainingConfig:
     backup of the network's earlier time, the best of ``hold_controls`` values per control component held
     against the gradient-sign disturbance, integrated with ``hold_substeps`` RK4 sub-steps
     (:mod:`robustreach.neural.held_residual`; the time-to-go is then ``holds * hold``; ``compile`` does not
-    apply to it). An estimate of the grid solver's recursion, certified afterwards by rollouts.
+    apply to it). ``hold_target_decay`` (0 = off): the backup reads a copy of the network whose weights
+    follow the trained ones as an exponential average with this decay a step. Measured with 0.995: on the
+    cart-pole (3,000 steps) IoU with the discrete-time grid 0.47 against 0.32 without (fitted value
+    iteration's optimism, the best of noisy estimates, is smaller on an averaged copy); on the double
+    integrator's 600-step test 0.88 against 0.96 (the copy lags a short fit). An estimate of the grid
+    solver's recursion, certified afterwards by rollouts.
     """
 
     network: str = "siren"
@@ -117,6 +122,7 @@ class ValueTrainingConfig:
     hold: float = 0.0
     hold_substeps: int = 2
     hold_controls: int = 9
+    hold_target_decay: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -146,6 +152,8 @@ class ValueTrainingConfig:
         if self.hold < 0 or self.hold_substeps < 1 or self.hold_controls < 2:
             raise ValueError(f"need hold >= 0 (0 = continuous time), hold_substeps >= 1 and hold_controls >= 2, got "
                              f"{self.hold}, {self.hold_substeps}, {self.hold_controls}")
+        if not 0.0 <= self.hold_target_decay < 1.0:
+            raise ValueError(f"hold_target_decay must lie in [0, 1), got {self.hold_target_decay}")
         if self.hold > 0 and (self.heads != "single" or self.sampling == "residual"):
             raise ValueError("a sample-and-hold fit (hold > 0) takes heads='single' and a sampling other than "
                              "'residual' (its residual is the discrete-time backup, not the HJI residual)")

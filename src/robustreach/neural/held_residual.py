@@ -82,11 +82,13 @@ def held_backup(net: ValueNetwork, model: UncertainModel, failure: Callable[[Ten
 
 
 def held_residual(net: ValueNetwork, batch: PointBatch, model: UncertainModel, failure: Callable[[Tensor], Tensor],
-                  dt: float, candidates: Tensor, substeps: int) -> tuple[Tensor, Tensor]:
-    """``(V - backup, V)`` at a batch, both ``(B,)``; differentiable in the weights through ``V`` only."""
+                  dt: float, candidates: Tensor, substeps: int,
+                  target_net: ValueNetwork | None = None) -> tuple[Tensor, Tensor]:
+    """``(V - backup, V)`` at a batch, both ``(B,)``; differentiable in the weights through ``V`` only.
+    ``target_net``: the network the backup reads (default ``net`` itself)."""
     if batch.l.ndim != 1:
         raise ValueError("the sample-and-hold residual takes a single-head network (heads='single')")
-    target = held_backup(net, model, failure, batch.x, batch.tau, batch.l, dt, candidates, substeps)
+    target = held_backup(target_net or net, model, failure, batch.x, batch.tau, batch.l, dt, candidates, substeps)
     v = net.value(batch.x, batch.tau, batch.l, clamp=False)
     return v - target, v
 

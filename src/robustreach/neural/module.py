@@ -12,6 +12,7 @@ data module draws different points on every rank.
 """
 from __future__ import annotations
 
+import copy
 import math
 from pathlib import Path
 from typing import Any, Callable
@@ -74,6 +75,10 @@ class ValueModule(L.LightningModule):
         self.history: list[dict] = []   # one row a validation: step, train_time_s, metrics
         self._train_time_offset = 0.0   # training time of the runs before a resume (when no Timer restores it)
         self._held = (candidate_controls(model.controls, config.hold_controls).float() if config.hold > 0 else None)
+        # The backup's own copy of the network, an average of its recent weights (a list: not a submodule,
+        # so neither the checkpoint nor the optimiser sees it).
+        decay = config.hold_target_decay if self._held is not None else 0.0
+        self._target = [copy.deepcopy(self.net).requires_grad_(False) if decay else None]
         compiled = config.compile and self._held is None
         self._loss_fn = torch.compile(self.residual_loss) if compiled else self.residual_loss
 
@@ -145,7 +150,7 @@ class ValueModule(L.LightningModule):
         discrete-time backup's residual, :func:`~robustreach.neural.held_residual.held_residual`)."""
         if self._held is not None:
             r, _ = held_residual(self.net, batch, self.model, self.failure, self.config.hold,
-                                 self._held.to(batch.x.device), self.config.hold_substeps)
+                                 self._held.to(batch.x.device), self.config.hold_substeps, self._target[0])
         else:
             r, _ = hji_residual(self.net, batch, u_lo, u_hi)
         if self.config.residual_weight == "failure_slope":
@@ -162,6 +167,11 @@ class ValueModule(L.LightningModule):
 
     def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
         cfg, step = self.config, self.global_step  # global_step already counts the finished step
+        if self._target[0] is not None:
+            self._target[0].to(self.device)
+            with torch.no_grad():
+                for pt, p in zip(self._target[0].parameters(), self.net.parameters()):
+                    pt.lerp_(p.detach(), 1.0 - cfg.hold_target_decay)
         data = self.trainer.datamodule
         if data is None:
             raise RuntimeError("ValueModule trains on a CollocationData data module: trainer.fit(module, datamodule=...)")
