@@ -76,8 +76,8 @@ class ValueTrainingConfig:
     apply to it). ``hold_target_decay`` (0 = off): the backup reads a copy of the network whose weights
     follow the trained ones as an exponential average with this decay a step. Measured with 0.995: on the
     cart-pole (3,000 steps) IoU with the discrete-time grid 0.47 against 0.32 without (fitted value
-    iteration's optimism, the best of noisy estimates, is smaller on an averaged copy); on the double
-    integrator's 600-step test 0.88 against 0.96 (the copy lags a short fit). An estimate of the grid
+    iteration's optimism, the best of noisy estimates, is smaller on an averaged copy), but 0.33 after
+    6,000 steps; on the double integrator's 600-step test 0.88 against 0.96 (the copy lags a short fit). An estimate of the grid
     solver's recursion, certified afterwards by rollouts.
     """
 
