@@ -240,6 +240,9 @@ def test_intermediate_validations_score_a_subsample_and_the_last_every_reference
     history = fit_value(model, system, 0.7, cfg, reference=reference).info["history"]
     assert [r["step"] for r in history] == [3, 6, 9]
     assert [r["points"] for r in history] == [500, 500, 3000]
+    # A fit stopped before its steps still ends with a validation on every state.
+    stopped = fit_value(model, system, 0.7, cfg, reference=reference, trainer_kwargs={"max_steps": 6}).info["history"]
+    assert [(r["step"], r["points"]) for r in stopped] == [(3, 500), (6, 500), (6, 3000)]
     assert ValueTrainingConfig(validation_points=0).validation_points == 0
     with pytest.raises(ValueError, match="validation_points"):
         ValueTrainingConfig(validation_points=-1)

@@ -7,6 +7,8 @@ discrete-time solve (the reference) better than the continuous-time safe set.
 """
 from __future__ import annotations
 
+import itertools
+
 import torch
 
 from robustreach.grid import Grid
@@ -74,10 +76,53 @@ def test_backup_of_the_failure_function_is_the_exact_one_hold_value():
     assert torch.allclose(v - r, one, atol=1e-9)
 
 
-def test_gradient_of_the_failure_function_is_available_at_next_states():
-    x = torch.tensor([[0.5, 0.0], [-0.2, 0.3]])
-    l, g = failure_with_gradient(_keep_in, x)
-    assert torch.allclose(g[:, 0], -torch.sign(x[:, 0]))
+def test_backup_with_two_controls_equals_the_brute_force_max_min_over_disturbance_corners():
+    # x' = (I + d2) u + d1 with both uncertainties, a linear l: the gradient-sign disturbance is then the
+    # exact minimum, so the backup must equal the max over candidates of the min over every corner.
+    domain = StateDomain((-1.0, -1.0), (1.0, 1.0), (False, False))
+    D1 = torch.tensor([0.3, 0.1], dtype=torch.float64)
+    D2 = torch.tensor([[0.2, 0.1], [0.05, 0.3]], dtype=torch.float64)
+
+    def fields(x):
+        b = x.shape[0]
+        return ModelFields(torch.zeros_like(x), torch.eye(2, dtype=x.dtype).expand(b, 2, 2), D1.expand(b, 2),
+                           D2.expand(b, 2, 2))
+
+    model = UncertainModel(fields, ControlBox((-1.0, -0.5), (1.0, 0.5)), domain, "two")
+
+    def linear(x):
+        return 0.5 - 0.7 * x[:, 0] + 0.4 * x[:, 1]
+
+    net = ValueNetwork(NetworkConfig("mlp", (8,)), domain, horizon=1.0).double()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.zero_()
+    x = torch.tensor([[0.2, -0.3], [-0.6, 0.5], [0.0, 0.0]], dtype=torch.float64)
+    candidates = torch.tensor([[a, b] for a in (-1.0, 0.0, 1.0) for b in (-0.5, 0.5)], dtype=torch.float64)
+    h = 0.1
+    got = held_backup(net, model, linear, x, torch.full((3,), 0.5, dtype=torch.float64), linear(x), h, candidates, 1)
+    corners = torch.tensor(list(itertools.product((-1.0, 1.0), repeat=6)), dtype=torch.float64)
+    best = torch.full((3,), -float("inf"), dtype=torch.float64)
+    for u in candidates:
+        worst = torch.full((3,), float("inf"), dtype=torch.float64)
+        for c in corners:
+            rate = c[:2] * D1 + (torch.eye(2, dtype=torch.float64) + c[2:].reshape(2, 2) * D2) @ u
+            worst = torch.minimum(worst, linear(x + h * rate))
+        best = torch.maximum(best, worst)
+    assert torch.allclose(got, torch.minimum(linear(x), best), atol=1e-12)
+
+
+def test_backup_uses_the_floored_failure_function_of_a_floored_network():
+    model = _single_integrator()
+    net = ValueNetwork(NetworkConfig("mlp", (8,)), model.domain, horizon=1.0, floor=0.3).double()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.zero_()
+    x = torch.tensor([[0.95, 0.0], [1.4, 0.0]], dtype=torch.float64)  # l = 0.05 and -0.4 (below the floor)
+    l = _keep_in(x)
+    one = held_backup(net, model, _keep_in, x, torch.zeros(2, dtype=torch.float64), l, 0.1,
+                      torch.tensor([[0.0]], dtype=torch.float64), 1)
+    assert torch.allclose(one, torch.tensor([0.05, -0.3], dtype=torch.float64))
 
 
 def test_tiny_held_fit_of_the_double_integrator_matches_the_discrete_time_grid_solve():
@@ -107,3 +152,18 @@ def test_tiny_held_fit_of_the_double_integrator_matches_the_discrete_time_grid_s
     # The averaged target copy runs too (a short fit: it lags, so only a looser agreement is asked).
     averaged = fit_value(model, system, dt * holds, ValueTrainingConfig(**{**cfg.to_dict(), "hold_target_decay": 0.99}))
     assert iou(averaged.value(points).numpy() > 0, reference) >= 0.85
+
+
+def test_the_averaged_target_starts_from_the_weights_the_fit_starts_with():
+    from robustreach.neural.fit import build_module
+
+    model = _single_integrator()
+    cfg = ValueTrainingConfig(network="mlp", hidden=(8,), hold=0.1, hold_controls=3, hold_target_decay=0.9,
+                              edges="extrapolate")
+    module = build_module(model, _keep_in, 1.0, cfg)
+    assert module._target[0] is None  # made at fit start, after a resumed fit's weights are restored
+    with torch.no_grad():
+        next(module.net.parameters()).add_(1.0)
+    module.on_fit_start()
+    for a, b in zip(module._target[0].parameters(), module.net.parameters()):
+        assert torch.equal(a, b) and not a.requires_grad

@@ -149,7 +149,7 @@ class ValueTrainingConfig:
             raise ValueError(f"validation_points must be >= 0 (0 = all reference states), got {self.validation_points}")
         if self.steps < 1 or self.batch_points < 1:
             raise ValueError("steps and batch_points must be positive")
-        if self.hold < 0 or self.hold_substeps < 1 or self.hold_controls < 2:
+        if not self.hold >= 0 or self.hold == float("inf") or self.hold_substeps < 1 or self.hold_controls < 2:
             raise ValueError(f"need hold >= 0 (0 = continuous time), hold_substeps >= 1 and hold_controls >= 2, got "
                              f"{self.hold}, {self.hold_substeps}, {self.hold_controls}")
         if not 0.0 <= self.hold_target_decay < 1.0:

@@ -71,6 +71,14 @@ def with_timer(kwargs: dict) -> dict:
     return {**kwargs, "callbacks": callbacks}
 
 
+def _last_unvalidated(module: ValueModule, step: int) -> bool:
+    """No validation row at ``step`` yet, or only one on a subsample (a fit stopped before its ``steps``)."""
+    if not module.history or module.history[-1]["step"] != step:
+        return True
+    first = next(iter(module.references.values()))
+    return module.history[-1].get("points", first.points().shape[0]) < first.points().shape[0]
+
+
 def fit_value(model: UncertainModel, failure: Any, horizon: float, config: ValueTrainingConfig | None = None,
               reference: Any = None, trainer_kwargs: dict | None = None, ckpt_path: str | None = None,
               system: dict | None = None) -> NeuralValue:
@@ -95,8 +103,8 @@ def fit_value(model: UncertainModel, failure: Any, horizon: float, config: Value
     trainer = L.Trainer(**kwargs)
     fit_kwargs = {"ckpt_path": ckpt_path, "weights_only": True} if ckpt_path else {}
     trainer.fit(module, datamodule=data, **fit_kwargs)
-    if reference is not None and (not module.history or module.history[-1]["step"] != trainer.global_step):
-        trainer.validate(module, datamodule=data, verbose=False)  # the last step is always validated
+    if reference is not None and _last_unvalidated(module, trainer.global_step):
+        trainer.validate(module, datamodule=data, verbose=False)  # the last step is always validated on every state
     net = module.net.to("cpu")
     info = {"training": config.to_dict(), "history": module.history, "train_time_s": module.train_time,
             "steps": int(trainer.global_step), "edges": config.edges}

@@ -15,7 +15,8 @@ nominal next state ``c`` (the held control without disturbance), ``p = grad V(c,
 disturbance ``d1 = -D1 sign(p)``, ``d2 = -D2 sign(p u^T)`` integrated over the hold (RK4, ``substeps``; full size also
 where a component of ``p`` is 0).
 That is the exact minimum for a value linear over the reachable box, to first order in ``dt`` otherwise:
-an *estimate*, not an enclosure. What holds is therefore only what the certification checks afterwards
+an *estimate*, not an enclosure. Leaving the domain counts through ``l`` at the sample times only (the grid
+solver also checks the states between them). What holds is therefore only what the certification checks afterwards
 (worst-case held-control rollouts on the learned model, :func:`robustreach.grid.discrete_certify.
 certify_sample_and_hold`), never the grid solver's rigorous guarantee.
 
@@ -31,7 +32,7 @@ from torch import Tensor
 
 from ..simulation import rk4_step
 from ..uncertainty.model import UncertainModel
-from .networks import ValueNetwork, failure_with_gradient
+from .networks import ValueNetwork, failure_with_gradient, floored
 from .sampling import PointBatch
 
 
@@ -40,7 +41,9 @@ def held_step(model: UncertainModel, x: Tensor, u: Tensor, hold: Tensor, substep
     """States after holding ``u`` ``(B, m)`` for ``hold`` ``(B,)`` seconds from ``x`` ``(B, n)`` (RK4, ``substeps``).
 
     ``s1`` ``(B, n)`` and ``s2`` ``(B, n, m)``, signs in ``[-1, 1]``: the disturbance ``d1 = s1 D1``,
-    ``d2 = s2 D2`` (None: the nominal model). The domain's periodic axes are wrapped at the end."""
+    ``d2 = s2 D2`` (None: the nominal model). The domain's periodic axes are wrapped at the end (the fields
+    are periodic there, so the sub-steps need not be). ``model.fields`` is called on ``x``'s device: on a GPU,
+    train on the tabulated fields (``fields_from_table``), whose table follows the states."""
     h = (hold / substeps).unsqueeze(-1)
 
     def rate(z: Tensor) -> Tensor:
@@ -78,7 +81,7 @@ def held_backup(net: ValueNetwork, model: UncertainModel, failure: Callable[[Ten
     worst = held_step(model, xs, us, hs, substeps, s1, s2)
     v = net.value(worst, before, failure(worst), clamp=True)
     best = v.reshape(B, C).amax(1)
-    return torch.minimum(l, best)
+    return torch.minimum(floored(l, None, net.floor)[0], best)  # the (floored) l the network solves for
 
 
 def held_residual(net: ValueNetwork, batch: PointBatch, model: UncertainModel, failure: Callable[[Tensor], Tensor],

@@ -76,9 +76,9 @@ class ValueModule(L.LightningModule):
         self._train_time_offset = 0.0   # training time of the runs before a resume (when no Timer restores it)
         self._held = (candidate_controls(model.controls, config.hold_controls).float() if config.hold > 0 else None)
         # The backup's own copy of the network, an average of its recent weights (a list: not a submodule,
-        # so neither the checkpoint nor the optimiser sees it).
-        decay = config.hold_target_decay if self._held is not None else 0.0
-        self._target = [copy.deepcopy(self.net).requires_grad_(False) if decay else None]
+        # so neither the checkpoint nor the optimiser sees it); made in on_fit_start, from the weights the
+        # fit starts with (a resumed fit's restored ones), on their device and dtype.
+        self._target: list[ValueNetwork | None] = [None]
         compiled = config.compile and self._held is None
         self._loss_fn = torch.compile(self.residual_loss) if compiled else self.residual_loss
 
@@ -87,6 +87,10 @@ class ValueModule(L.LightningModule):
         for name, ref in self.references.items():
             if name not in self._ref_l:
                 self._ref_l[name] = self.failure_values(torch.as_tensor(ref.points(), dtype=torch.float32)).detach().float()
+
+    def on_fit_start(self) -> None:
+        if self._held is not None and self.config.hold_target_decay:
+            self._target[0] = copy.deepcopy(self.net).requires_grad_(False)
 
     def failure_values(self, x: Tensor) -> Tensor:
         """What the network takes as ``l``: ``l(x)`` ``(B,)``, or its parts ``(B, K)`` for a network with heads."""
@@ -168,7 +172,6 @@ class ValueModule(L.LightningModule):
     def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
         cfg, step = self.config, self.global_step  # global_step already counts the finished step
         if self._target[0] is not None:
-            self._target[0].to(self.device)
             with torch.no_grad():
                 for pt, p in zip(self._target[0].parameters(), self.net.parameters()):
                     pt.lerp_(p.detach(), 1.0 - cfg.hold_target_decay)
