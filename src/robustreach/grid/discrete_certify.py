@@ -23,8 +23,9 @@ from typing import Callable, Literal, Sequence
 import torch
 from torch import Tensor
 
+from ..simulation import rk4_step
 from ..systems import rebuild_system
-from ..uncertainty.model import ModelFields, UncertainModel
+from ..uncertainty.model import UncertainModel
 from ..value import ValueFunction
 
 ADVERSARIES = ("gradient", "corners")
@@ -145,14 +146,9 @@ def certify_sample_and_hold(value: ValueFunction, model: UncertainModel | None, 
                              -torch.sign(pu))
 
             def rate(z: Tensor, s1: Tensor = s1, s2: Tensor = s2, u: Tensor = u) -> Tensor:
-                f: ModelFields = fields_at(clamp(z)).map(lambda t: t.double())
-                return f.f1 + s1 * f.D1 + ((f.f2 + s2 * f.D2) @ u[:, :, None]).squeeze(-1)
+                return fields_at(clamp(z)).map(lambda t: t.double()).rate(u, s1, s2)
 
-            k1 = rate(x)
-            k2 = rate(x + 0.5 * h * k1)
-            k3 = rate(x + 0.5 * h * k2)
-            k4 = rate(x + h * k3)
-            x = domain.wrap(x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4))
+            x = domain.wrap(rk4_step(rate, x, h))
             left |= ~domain.contains(x)
             if require == "failure":
                 worst = torch.minimum(worst, fail(clamp(x).float()).double())

@@ -46,17 +46,9 @@ def held_step(model: UncertainModel, x: Tensor, u: Tensor, hold: Tensor, substep
     train on the tabulated fields (``fields_from_table``), whose table follows the states."""
     h = (hold / substeps).unsqueeze(-1)
 
-    def rate(z: Tensor) -> Tensor:
-        f = model.fields(z)
-        f1, f2 = f.f1, f.f2
-        if s1 is not None:
-            f1 = f1 + s1 * f.D1
-            f2 = f2 + s2 * f.D2
-        return f1 + (f2 @ u.unsqueeze(-1)).squeeze(-1)
-
     z = x
     for _ in range(substeps):
-        z = rk4_step(rate, z, h)
+        z = rk4_step(lambda y: model.fields(y).rate(u, s1, s2), z, h)
     return model.domain.wrap(z)
 
 

@@ -54,6 +54,14 @@ class ModelFields:
         """Per control: nominal gain ``a_j = p . f2_j`` and uncertainty ``s_j = sum_i |p_i| D2_ij``, ``(B, m)``."""
         return control_gains(p, self.f2, self.D2)
 
+    def rate(self, u: Tensor, s1: Tensor | None = None, s2: Tensor | None = None) -> Tensor:
+        """``xdot = f1 + d1 + (f2 + d2) u`` at controls ``u`` ``(B, m)`` with the disturbance ``d1 = s1 D1``,
+        ``d2 = s2 D2`` (``s1`` ``(B, n)``, ``s2`` ``(B, n, m)`` in ``[-1, 1]``; None: the nominal rate), ``(B, n)``."""
+        f1, f2 = self.f1, self.f2
+        if s1 is not None:
+            f1, f2 = f1 + s1 * self.D1, f2 + s2 * self.D2
+        return f1 + (f2 @ u.unsqueeze(-1)).squeeze(-1)
+
     def magnitude(self, controls: ControlBox) -> Tensor:
         """Per-component ``max |f_i|`` over controls and uncertainty (Lax-Friedrichs coefficients)."""
         lo, hi = controls.tensors(self.f1.device, self.f1.dtype)
