@@ -51,7 +51,7 @@ def solve_pendulum(steps: int | None = 25, save_every: int | None = None,
                    **kw) -> tuple[DiscreteGridValue, UncertainModel]:
     model = pendulum_like()
     grid = Grid.from_domain(model.domain, (41, 41))
-    settings = DiscreteSettings(dt=0.1, substeps=4, controls_per_axis=5, **kw)
+    settings = DiscreteSettings(dt=0.1, controls_per_axis=5, **{"substeps": 4, **kw})
     sol = solve_discrete(model, keep_in_q, grid, settings, steps=steps, save_every=save_every, **CPU)
     system = {"name": "pendulum_like_test"}
     return DiscreteGridValue.from_solution(sol, grid, system, model.controls, model.domain), model

@@ -76,14 +76,15 @@ def depth(poly: np.ndarray, x: np.ndarray, scale: np.ndarray) -> np.ndarray:
 
 
 # ---- held-step boxes and the box minimum --------------------------------------------------------------
-def test_hold_box_holds_every_state_the_tabulated_model_reaches():
+@pytest.mark.parametrize("substeps", [4, 16])
+def test_hold_box_holds_every_state_the_tabulated_model_reaches(substeps):
     model = pendulum_like()
     grid = Grid.from_domain(model.domain, (21, 21))
     table = FieldTable.from_model(model, grid)
     gen = torch.Generator().manual_seed(0)
     x0 = torch.tensor([[0.3, 0.5], [-0.7, -1.2], [0.05, 2.0], [0.9, -0.1]], dtype=torch.float64)
     u = torch.tensor([[2.0], [-2.0], [0.5], [0.0]], dtype=torch.float64)
-    dt, box = 0.1, hold_boxes(table, x0, u, 0.1, substeps=4)
+    dt, box = 0.1, hold_boxes(table, x0, u, 0.1, substeps=substeps)
     # Many disturbance signals (random corners switching 50 times in the hold; the first two rollouts hold
     # the all-upper and all-lower corners), fine RK4 on the tabulated model.
     R, fine = 400, 50
@@ -113,6 +114,20 @@ def test_hold_box_holds_every_state_the_tabulated_model_reaches():
     # What the boxes do not cover: the model between nodes, measured (2 sin q: at most h^2/8 * 2).
     gap = interpolation_gap(model, table, samples=2000)
     assert 0 < float(gap.f1[1]) <= grid.spacing[0] ** 2 / 4 + 1e-6 and float(gap.f1[0]) < 1e-5
+
+
+def test_more_substeps_narrow_the_boxes_and_the_safe_set_grows():
+    # The enclosure's centre is integrated to first order and its error is part of the radius, so the
+    # radius shrinks with the sub-step: the rigorous set grows towards the discrete-time value itself.
+    model = pendulum_like()
+    grid = Grid.from_domain(model.domain, (41, 41))
+    table = FieldTable.from_model(model, grid)
+    x = grid.points(dtype=torch.float64)[::7]
+    u = torch.full((x.shape[0], 1), 1.5, dtype=torch.float64)
+    widths = [(b.hi - b.lo).sum(1) for b in (hold_boxes(table, x, u, 0.1, substeps=k) for k in (4, 16))]
+    assert (widths[1] <= widths[0] + 1e-12).all() and widths[1].mean() < 0.97 * widths[0].mean()
+    shares = [float((solve_pendulum(steps=10, substeps=k)[0].value_grid > 0).mean()) for k in (4, 16)]
+    assert shares[1] > shares[0] > 0
 
 
 def test_box_minimum_is_never_above_the_interpolant_and_close_to_its_minimum():

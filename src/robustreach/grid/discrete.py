@@ -64,7 +64,10 @@ INDEX_PAD = 1e-5
 class DiscreteSettings:
     """Settings of :func:`solve_discrete`.
 
-    dt: the hold (seconds). substeps: sub-steps of the box integration over the hold. controls_per_axis:
+    dt: the hold (seconds). substeps: sub-steps of the box integration over the hold; the box's centre is
+    integrated to first order and that error is part of its radius, so more sub-steps give tighter boxes and a
+    larger (still enclosed) set (the learned robust pendulum, 201^2, 14 holds of 0.05 s: 7.2% of the box at 4,
+    8.0% at 16, 8.2% at 32; README, session 9, for what that does in closed loop). controls_per_axis:
     candidate values per control component (``lo .. hi`` evenly, plus 0). interpolation: ``separable``,
     ``multilinear`` or ``nodes`` (see :mod:`.discrete_minimum`). edges: ``conservative`` or ``clip``. lipschitz:
     the field bounds of the boxes, ``local`` (over a window of cells around each sub-step, the global ones
