@@ -3,7 +3,8 @@
 Properties: the held step is exact for a polynomial flow; the one-hold backup of a network equal to ``l``
 is the closed-form one-step robust value of a single integrator against a disturbance stronger than its
 control, and it is ``l`` at zero time-to-go; a tiny held fit of the double integrator matches the grid's
-discrete-time solve (the reference) better than the continuous-time safe set.
+discrete-time solve (the reference) better than the continuous-time safe set; the backup iterated on a
+grid (its fixed point) is the double integrator's exact discrete-time kernel and holds the rigorous box solve.
 """
 from __future__ import annotations
 
@@ -167,3 +168,30 @@ def test_the_averaged_target_starts_from_the_weights_the_fit_starts_with():
     module.on_fit_start()
     for a, b in zip(module._target[0].parameters(), module.net.parameters()):
         assert torch.equal(a, b) and not a.requires_grad
+
+
+def test_the_held_backups_fixed_point_is_the_exact_discrete_time_kernel_of_the_double_integrator():
+    # The held step is exact here, so the backup iterated on the nodes is the exact k-hold safe set up to
+    # the look-ups' interpolation; the rigorous box solve lies inside it.
+    from test_discrete import depth, exact_kernel
+
+    from robustreach.grid.discrete_boxes import candidate_controls
+    from robustreach.neural.held_fixed_point import held_fixed_point
+
+    dt, holds = 0.2, 12
+    system = DoubleIntegrator()
+    model = system_model(system)
+    grid = Grid.from_domain(system.domain, (61, 61))
+
+    def failure(x):
+        return torch.minimum(1.0 - x[:, 0].abs(), 2.0 - x[:, 1].abs())
+
+    v = held_fixed_point(model, failure, grid, dt, holds, candidate_controls(model.controls, 9), substeps=2)
+    A, B = torch.tensor([[1.0, dt], [0.0, 1.0]]).numpy(), torch.tensor([dt * dt / 2, dt]).numpy()
+    d = depth(exact_kernel(A, B, 1.0, (1.0, 2.0), holds), grid.points(dtype=torch.float64).numpy(),
+              torch.tensor(grid.spacing).numpy())
+    safe = v.reshape(-1).numpy() > 0
+    assert safe[d > 1.0].all() and not safe[d < -1.0].any()
+    boxes = solve_discrete(model, failure, grid, DiscreteSettings(dt=dt, substeps=8, controls_per_axis=9), steps=holds,
+                           device="cpu").value.reshape(-1).numpy() > 0
+    assert not (boxes & ~safe).any()
