@@ -77,8 +77,10 @@ class ValueTrainingConfig:
     follow the trained ones as an exponential average with this decay a step. Measured with 0.995: on the
     cart-pole (3,000 steps) IoU with the discrete-time grid 0.47 against 0.32 without (fitted value
     iteration's optimism, the best of noisy estimates, is smaller on an averaged copy), but 0.33 after
-    6,000 steps; on the double integrator's 600-step test 0.88 against 0.96 (the copy lags a short fit). An estimate of the grid
-    solver's recursion, certified afterwards by rollouts.
+    6,000 steps; on the double integrator's 600-step test 0.88 against 0.96 (the copy lags a short fit); on the
+    learned pendulum (1,500 steps) 0.52 against 0.90, scored against the backup's own fixed point. An estimate of
+    the grid solver's recursion, certified afterwards by rollouts. In low dimensions,
+    :func:`~robustreach.neural.held_fixed_point.held_fixed_point` gives what the fit aims at, on a grid.
     """
 
     network: str = "siren"
