@@ -10,7 +10,7 @@ separates the fit's error from the backup's.
 The rigorous discrete-time grid solve (:mod:`robustreach.grid.discrete`) solves another problem, a box
 enclosure of every disturbance signal. Measured (README, session 9): on the learned pendulum (201^2) its set
 lies inside this one and approaches it as its box sub-steps grow (IoU 0.87 at 4 sub-steps, 0.98 at 32); on a
-coarse 15^4 cart-pole grid this one was the smaller, its multilinear look-ups being the cruder step there.
+coarse 15^4 cart-pole grid this one was the smaller (why was not measured).
 """
 from __future__ import annotations
 
