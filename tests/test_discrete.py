@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from discrete_problems import CPU, keep_in_q, one_thread, pendulum_like, solve_pendulum  # noqa: F401
+from discrete_problems import CPU, depth, exact_kernel, keep_in_q, one_thread, pendulum_like, solve_pendulum  # noqa: F401
 
 from robustreach.filter.discrete import DiscreteSafetyFilter
 from robustreach.grid import Grid
@@ -22,57 +22,6 @@ from robustreach.grid.discrete_minimum import box_minimum, index_boxes
 from robustreach.grid.discrete_value import DiscreteGridValue
 from robustreach.systems import ControlBox, DoubleIntegrator, StateDomain
 from robustreach.uncertainty.model import ModelFields, UncertainModel, system_model
-
-
-def hull(points: np.ndarray) -> np.ndarray:
-    """Convex hull, counter-clockwise (Andrew's monotone chain)."""
-    pts = sorted(set(map(tuple, np.round(points, 12))))
-
-    def half(seq):
-        out: list = []
-        for p in seq:
-            while len(out) >= 2 and np.cross(np.subtract(out[-1], out[-2]), np.subtract(p, out[-2])) <= 1e-15:
-                out.pop()
-            out.append(p)
-        return out[:-1]
-
-    return np.array(half(pts) + half(pts[::-1]))
-
-
-def clip(poly: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray:
-    """``poly & {y : normal . y <= offset}`` (Sutherland-Hodgman on one half-plane)."""
-    out = []
-    for p, q in zip(poly, np.roll(poly, -1, 0)):
-        fp, fq = normal @ p - offset, normal @ q - offset
-        if fp <= 0:
-            out.append(p)
-        if fp * fq < 0:
-            out.append(p + fp / (fp - fq) * (q - p))
-    return np.array(out)
-
-
-def exact_kernel(A: np.ndarray, B: np.ndarray, u_max: float, box: tuple[float, float], steps: int) -> np.ndarray:
-    """Vertices of ``{x : some u_0..u_{K-1} in [-u_max, u_max] keep x_0..x_K in the box |x_i| <= box_i}``:
-    ``S_0 = X``, ``S_{k+1} = X & A^{-1} (S_k + (-B) [-u_max, u_max])`` (exact for linear maps and polygons)."""
-    c1, c2 = box
-    X = np.array([[-c1, -c2], [c1, -c2], [c1, c2], [-c1, c2]])
-    S, Ainv = X, np.linalg.inv(A)
-    for _ in range(steps):
-        moved = np.concatenate([S - B * u_max, S + B * u_max])
-        S = hull(moved) @ Ainv.T
-        for normal, offset in (((1, 0), c1), ((-1, 0), c1), ((0, 1), c2), ((0, -1), c2)):
-            S = clip(S, np.asarray(normal, float), offset)
-    return S
-
-
-def depth(poly: np.ndarray, x: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """Signed distance (in cells, ``scale`` = spacing) from states ``(B, 2)`` to the polygon's edges,
-    positive inside: the minimum over edges of the distance to each edge's line."""
-    p, q = poly / scale, np.roll(poly, -1, 0) / scale
-    y = x / scale
-    edge = q - p
-    normal = np.stack([edge[:, 1], -edge[:, 0]], 1) / np.linalg.norm(edge, axis=1, keepdims=True)  # outward (CCW)
-    return -(np.einsum("ed,bed->be", normal, y[:, None, :] - p[None])).max(1)
 
 
 # ---- held-step boxes and the box minimum --------------------------------------------------------------

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import itertools
 
+import numpy as np
 import torch
+from discrete_problems import depth, exact_kernel
 
 from robustreach.grid import Grid
 from robustreach.grid.discrete import DiscreteSettings, solve_discrete
@@ -173,8 +175,6 @@ def test_the_averaged_target_starts_from_the_weights_the_fit_starts_with():
 def test_the_held_backups_fixed_point_is_the_exact_discrete_time_kernel_of_the_double_integrator():
     # The held step is exact here, so the backup iterated on the nodes is the exact k-hold safe set up to
     # the look-ups' interpolation; the rigorous box solve lies inside it.
-    from test_discrete import depth, exact_kernel
-
     from robustreach.grid.discrete_boxes import candidate_controls
     from robustreach.neural.held_fixed_point import held_fixed_point
 
@@ -187,9 +187,9 @@ def test_the_held_backups_fixed_point_is_the_exact_discrete_time_kernel_of_the_d
         return torch.minimum(1.0 - x[:, 0].abs(), 2.0 - x[:, 1].abs())
 
     v = held_fixed_point(model, failure, grid, dt, holds, candidate_controls(model.controls, 9), substeps=2)
-    A, B = torch.tensor([[1.0, dt], [0.0, 1.0]]).numpy(), torch.tensor([dt * dt / 2, dt]).numpy()
+    A, B = np.array([[1.0, dt], [0.0, 1.0]]), np.array([dt * dt / 2, dt])
     d = depth(exact_kernel(A, B, 1.0, (1.0, 2.0), holds), grid.points(dtype=torch.float64).numpy(),
-              torch.tensor(grid.spacing).numpy())
+              np.asarray(grid.spacing))
     safe = v.reshape(-1).numpy() > 0
     assert safe[d > 1.0].all() and not safe[d < -1.0].any()
     boxes = solve_discrete(model, failure, grid, DiscreteSettings(dt=dt, substeps=8, controls_per_axis=9), steps=holds,

@@ -22,6 +22,7 @@ from torch import Tensor
 from ..grid import Grid
 from ..uncertainty.model import UncertainModel
 from .held_residual import held_backup
+from .networks import failure_with_gradient
 from .table import StateTable
 
 
@@ -38,11 +39,8 @@ class _TableValue:
         return torch.minimum(v, l) if clamp else v
 
     def value_and_derivatives(self, x: Tensor, tau: Tensor, l: Tensor, grad_l: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        with torch.enable_grad():
-            xg = x.detach().requires_grad_(True)
-            v = self.table(xg)[:, 0]
-            (p,) = torch.autograd.grad(v.sum(), xg)
-        return v.detach(), p, torch.zeros_like(v)
+        v, p = failure_with_gradient(lambda z: self.table(z)[:, 0], x)
+        return v, p, torch.zeros_like(v)
 
 
 @torch.no_grad()
