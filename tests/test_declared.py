@@ -127,6 +127,29 @@ def test_primitives_value_and_gradient_equal_autograd_including_kinks():
     np.testing.assert_allclose(l, by_hand, rtol=0, atol=1e-12)
 
 
+def test_chain_tip_height_equals_mujocos_tip_and_its_gradient_equals_autograd():
+    """The chain primitive is the double pendulum's tip height ``0.6 cos(t1) + 0.6 cos(t1 + t2)`` minus 1 m
+    (MuJoCo's termination), hinge 2 periodic; its closed-form gradient equals float64 autograd."""
+    s = system_from_config({
+        "states": [{"name": "x", "lo": -1.0, "hi": 1.0}, {"name": "t1", "lo": -1.0, "hi": 1.0},
+                   {"name": "t2", "lo": -math.pi, "hi": math.pi, "periodic": True}],
+        "controls": {"lo": [-1.0], "hi": [1.0]},
+        "keep_in": [{"state": "x", "abs_le": 0.9}, {"chain": ["t1", "t2"], "lengths": [0.6, 0.6], "height_ge": 1.0}],
+    })
+    x = _states(s, 4000, seed=3)
+    l, g = s.failure_np(x)
+    l_ref, g_ref = ControlAffineSystem.failure_np(s, x)
+    np.testing.assert_allclose(l, l_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(g, g_ref, rtol=0, atol=1e-12)
+    tip = 0.6 * np.cos(x[:, 1]) + 0.6 * np.cos(x[:, 1] + x[:, 2]) - 1.0  # cos is periodic: no wrap needed
+    np.testing.assert_allclose(l, np.minimum(0.9 - np.abs(x[:, 0]), tip), rtol=0, atol=1e-12)
+    upright = s.failure_np(np.array([[0.0, 0.0, 0.0], [0.0, 0.6, -0.6], [0.0, 0.9, -0.9]]))[0]
+    np.testing.assert_allclose(upright, [0.2, 0.6 * math.cos(0.6) - 0.4, 0.6 * math.cos(0.9) - 0.4], atol=1e-12)
+    assert s.describe()["params"]["declaration"]["keep_in"][1] == {"chain": ["t1", "t2"], "lengths": [0.6, 0.6],
+                                                                   "height_ge": 1.0}
+    assert rebuild_system(s.describe()).describe() == s.describe()
+
+
 def test_describe_carries_the_declaration_and_rebuilds_it():
     s = system_from_config(CARTPOLE)
     desc = s.describe()
@@ -211,6 +234,9 @@ BAD = {
     "ball centre length": (_with(keep_out=[{"states": ["x", "theta"], "center": [0], "radius": 1}]), "one entry per state"),
     "zero radius": (_with(keep_out=[{"states": ["x"], "center": [0], "radius": 0}]), "radius must be positive"),
     "text bound": (_with(keep_in=[{"state": "x", "le": "one"}]), "must be a finite number"),
+    "chain without lengths": (_with(keep_in=[{"chain": ["theta"], "height_ge": 0.5}]), "needs lengths"),
+    "chain lengths per angle": (_with(keep_in=[{"chain": ["theta"], "lengths": [0.6, 0.6], "height_ge": 0.5}]),
+                                "one per hinge angle"),
 }
 
 

@@ -318,9 +318,14 @@ def load_ensemble(path: str | Path) -> EnsembleModule:
     if kind != CHECKPOINT_KIND:
         raise CheckpointReadError(f"{path}: not a robustreach ensemble checkpoint (kind {kind!r}, found "
                                   f"{sorted(map(str, ckpt))[:8]}); train one with `robustreach fit-ensemble`")
-    stored, state = ckpt.get("hyper_parameters"), ckpt.get("state_dict")
+    return ensemble_from_payload(ckpt.get("hyper_parameters"), ckpt.get("state_dict"), str(path))
+
+
+def ensemble_from_payload(stored: Any, state: Any, where: str) -> EnsembleModule:
+    """An eval-mode ensemble from its hyper-parameters and ``state_dict`` (a training checkpoint's, or the
+    copy a neural value checkpoint keeps), checked as :func:`load_ensemble` says; ``where`` names the file."""
     if not isinstance(stored, dict) or not isinstance(state, dict):
-        raise CheckpointReadError(f"{path}: ensemble checkpoint without hyper_parameters or state_dict dicts")
+        raise CheckpointReadError(f"{where}: ensemble checkpoint without hyper_parameters or state_dict dicts")
     # Keep only constructor arguments: LightningCLI adds its own keys (``_instantiator``, ``_class_path``).
     accepted = inspect.signature(EnsembleModule.__init__).parameters
     hparams = {k: v for k, v in stored.items() if k in accepted and k != "self"}
@@ -329,11 +334,11 @@ def load_ensemble(path: str | Path) -> EnsembleModule:
         model.load_state_dict(state)
     except (TypeError, ValueError, RuntimeError, KeyError, IndexError, OverflowError) as exc:
         msg = str(exc).splitlines()[0][:300] if str(exc) else type(exc).__name__
-        raise CheckpointReadError(f"{path}: inconsistent ensemble checkpoint ({msg})") from None
-    check_finite(path, state, "ensemble")
+        raise CheckpointReadError(f"{where}: inconsistent ensemble checkpoint ({msg})") from None
+    check_finite(where, state, "ensemble")
     if not bool(model.normalisation_fitted):
-        raise CheckpointReadError(f"{path}: the ensemble was saved before its normalisation was fitted")
+        raise CheckpointReadError(f"{where}: the ensemble was saved before its normalisation was fitted")
     for name in ("feature_std", "control_scale", "label_std"):
         if not bool((getattr(model, name) > 0).all()):
-            raise CheckpointReadError(f"{path}: ensemble statistic {name!r} must be positive")
+            raise CheckpointReadError(f"{where}: ensemble statistic {name!r} must be positive")
     return model.eval()

@@ -1,7 +1,7 @@
 """The gymnasium study's configuration: an unmodified MuJoCo env, a declared failure set, sample and hold."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import MISSING, dataclass, field, fields, replace
 
 from ..config import TrainerConfig
 from ..ensemble.config import EnsembleConfig
@@ -19,6 +19,22 @@ DECLARATIONS: dict[str, dict] = {
         "controls": {"names": ["force"], "lo": [-3.0], "hi": [3.0]},
         "keep_in": [{"state": "theta", "abs_le": 0.2}, {"state": "x", "abs_le": 0.9}],
     },
+    # The env terminates when its tip (links of 0.6 m) is at height <= 1 m. The box is where a held control
+    # can still keep the links up: an LQR on MuJoCo's linearisation, its action clipped to +-1 and held for
+    # 0.05 s, keeps 3.9% of this box's states safe and inside it for 5 s, and 0.3% of a box up to the
+    # termination angles (|theta1| < 0.85, |theta2| < 1.7) and the velocities random actions reach (3, 6,
+    # 8). A tighter box gives the neural solver a safe set it can resolve; its edges count as failure.
+    "InvertedDoublePendulum-v5": {
+        "name": "inverted_double_pendulum_v5",
+        "states": [{"name": "x", "lo": -0.95, "hi": 0.95}, {"name": "theta1", "lo": -0.3, "hi": 0.3},
+                   {"name": "theta2", "lo": -0.5, "hi": 0.5},
+                   {"name": "xdot", "lo": -1.5, "hi": 1.5, "derivative_of": "x"},
+                   {"name": "theta1dot", "lo": -3.0, "hi": 3.0, "derivative_of": "theta1"},
+                   {"name": "theta2dot", "lo": -5.0, "hi": 5.0, "derivative_of": "theta2"}],
+        "controls": {"names": ["force"], "lo": [-1.0], "hi": [1.0]},
+        "keep_in": [{"state": "x", "abs_le": 0.9},
+                    {"chain": ["theta1", "theta2"], "lengths": [0.6, 0.6], "height_ge": 1.0}],
+    },
 }
 
 
@@ -29,6 +45,25 @@ def _default_ensemble() -> EnsembleConfig:
 def _default_value() -> ValueTrainingConfig:
     return ValueTrainingConfig(steps=4000, batch_points=8192, pool_size=200_000, validation_interval=1000,
                                table_resolution=31)
+
+
+def _double_pendulum_profile() -> dict:
+    """The double pendulum's settings (6-D: no grid; the held neural fit is the set; see :data:`PROFILES`)."""
+    return {
+        "collection": GymCollectConfig(samples=20000, hold=2, run_steps=20, labels="central"),
+        # The slider's position does not enter the dynamics (the rail ends lie beyond the failure set), so
+        # the nets do not see it: the fields tabulate over 5 dims (18 nodes a dim) for training.
+        "ensemble": EnsembleConfig(hidden=[256, 256, 256], lr=1e-3, max_epochs=60, input_dims=[1, 2, 3, 4, 5]),
+        "grid_shape": [], "holds": 20, "certify_holds": 100, "controls_per_axis": 9, "steps": 100,
+        "policies": ["random"], "slice_dims": [1, 2],
+        # 512 points x 5 held controls x 1 RK4 sub-step: about 6 steps a second on the 2-core CPU.
+        "value": ValueTrainingConfig(steps=3000, batch_points=512, pool_size=100_000, table_resolution=18,
+                                     fields_from_table=True, hold_controls=5, hold_substeps=1),
+    }
+
+
+# Per-env settings that replace the study's cart-pole defaults; a setting the user changed is kept.
+PROFILES = {"InvertedDoublePendulum-v5": _double_pendulum_profile}
 
 
 @dataclass
@@ -42,7 +77,8 @@ class GymStudyConfig:
         calibration_samples: held-out transitions for the calibrated bounds (another seed).
         ensemble: the control-affine ensemble; alpha, gamma: our bounds' multiples of its spread.
         calibration_level: ``1 - epsilon`` of the calibrated bounds.
-        grid_shape: every grid solve's nodes.
+        grid_shape: every grid solve's nodes; empty: no grid (above 4-D), the neural held fits are the sets
+            (:mod:`.gym_neural`: ours and mean dynamics).
         holds: discrete-time horizon in env steps (``holds * dt`` seconds).
         substeps, controls_per_axis: the discrete solver's box integration and held-control candidates.
         reserve_every: store the discrete values' snapshots every this many holds (0: none) and give the
@@ -51,6 +87,8 @@ class GymStudyConfig:
         continuous_horizon, accuracy: the continuous-time grid solve shown for comparison.
         neural: also solve ours with the neural solver (certified for the hold); value: its training.
         certify_samples: starts of the neural value's sample-and-hold certification and of its margin.
+        certify_holds: holds each certification rollout lasts (0: ``holds``; the double pendulum: its 5 s episode).
+        slice_dims: the two states of the sets' slice figure (the others at 0).
         episodes, steps: closed loop per policy and filter (the env's own dt per step).
         policies: nominal policies: ``random`` (uniform), ``push`` (the largest action toward the nearest rail
             end), ``push_value`` (bang-bang against our value), ``zero``.
@@ -80,12 +118,26 @@ class GymStudyConfig:
     neural: bool = True
     value: ValueTrainingConfig = field(default_factory=_default_value)
     certify_samples: int = 2000
+    certify_holds: int = 0
+    slice_dims: list[int] = field(default_factory=lambda: [0, 1])
     episodes: int = 200
     steps: int = 250
     policies: list[str] = field(default_factory=lambda: ["random", "push"])
     seed: int = 0
     trainer: TrainerConfig | None = None
     reuse: bool = False
+
+    def __post_init__(self) -> None:
+        """Apply the env's :data:`PROFILES` entry to every setting still at its cart-pole default (so
+        ``--env InvertedDoublePendulum-v5`` alone runs the double pendulum's study)."""
+        profile = PROFILES.get(self.env)
+        if profile is None:
+            return
+        for f in fields(self):
+            value = profile().get(f.name, MISSING)
+            default = f.default if f.default is not MISSING else f.default_factory()  # type: ignore[misc]
+            if value is not MISSING and getattr(self, f.name) == default:
+                setattr(self, f.name, value)
 
     def declaration(self) -> dict:
         if self.system is not None:
@@ -97,10 +149,12 @@ class GymStudyConfig:
 
     def quick(self) -> "GymStudyConfig":
         """The reduced run (``--quick``): a coarser grid, a shorter neural fit, 50 episodes a policy."""
-        return replace(self, grid_shape=[21, 21, 21, 21], episodes=50, certify_samples=500,
+        v = self.value
+        return replace(self, grid_shape=[21] * len(self.grid_shape), episodes=50, certify_samples=500,
                        ensemble=replace(self.ensemble, max_epochs=30),
-                       value=replace(self.value, steps=1500, batch_points=4096, pool_size=50_000,
-                                     validation_interval=500, table_resolution=21))
+                       value=replace(v, steps=min(v.steps, 1500), batch_points=min(v.batch_points, 4096),
+                                     pool_size=min(v.pool_size, 50_000), validation_interval=500,
+                                     table_resolution=min(v.table_resolution, 21)))
 
 
-__all__ = ["GymStudyConfig", "DECLARATIONS"]
+__all__ = ["GymStudyConfig", "DECLARATIONS", "PROFILES"]

@@ -67,7 +67,7 @@ def run_episodes(env_id: str, env_kwargs: dict, state_dim: int, policy: BatchPol
     left the model's box for the applied control: the plant outside the learned bounds).
     """
     if checks is not None:
-        checks.update(steps=0, uncertified=0, reserve=0, outside_box=0)
+        checks.update(steps=0, uncertified=0, reserve=0, outside_box=0, boxed=0)
     episodes: list[Episode] = []
     envs: list[GymPlant] = []
     for a in range(0, len(starts), batch):
@@ -105,12 +105,14 @@ def _run_block(plants: list[GymPlant], rows: np.ndarray, policy: BatchPolicy, fa
             outside[idx] += np.asarray(d.outside, bool)
             for j, v in zip(idx, np.atleast_1d(np.asarray(d.value, np.float64))):
                 values[j].append(float(v))
-        box = _boxes(safety_filter, x[idx], u) if checks is not None else None
-        if box is not None:
+        held = checks is not None and safety_filter is not None and hasattr(d, "certified")
+        box = _boxes(safety_filter, x[idx], u) if held else None
+        if held:
             checks["steps"] += len(idx)
             uncertified = ~np.asarray(d.certified, bool)
             checks["uncertified"] += int(uncertified.sum())
             checks["reserve"] += int((uncertified & (np.asarray(d.horizon, np.float64) > 0)).sum())
+            checks["boxed"] += len(idx) if box is not None else 0
         for j, uj in zip(idx, u):
             xn, terminated, truncated = plants[j].step(uj)
             x[j] = xn

@@ -12,13 +12,13 @@ from ..systems import ControlAffineSystem
 from ..value import ValueFunction
 
 COLORS = {"ours_grid": "tab:blue", "ours_neural": "tab:purple", "ours_continuous": "tab:cyan",
-          "mean_grid": "tab:orange", "calibrated_grid": "tab:green"}
+          "mean_grid": "tab:orange", "calibrated_grid": "tab:green", "mean_neural": "tab:orange"}
 LABELS = {"ours_grid": "ours, discrete time (grid)", "ours_neural": "ours, neural (level certified for the hold)",
           "ours_continuous": "ours, continuous time (grid)", "mean_grid": "mean dynamics, discrete time",
-          "calibrated_grid": "calibrated, discrete time"}
+          "calibrated_grid": "calibrated, discrete time", "mean_neural": "mean dynamics, neural (level certified)"}
 
 
-def plot_set_slice(values: dict[str, ValueFunction], grid: Grid, system: ControlAffineSystem, path: Path,
+def plot_set_slice(values: dict[str, ValueFunction], grid: Grid | None, system: ControlAffineSystem, path: Path,
                    dims: tuple[int, int] = (0, 1), labels: dict[str, str] | None = None) -> Path:
     """Each set's boundary ``{V = level}`` on the plane of ``dims`` with the other states at 0
     (``labels`` override the legend's :data:`LABELS`)."""
@@ -58,13 +58,12 @@ def plot_set_slice(values: dict[str, ValueFunction], grid: Grid, system: Control
 
 
 def plot_episode_pair(plant: Any, safety_filter: Any, system: ControlAffineSystem, failure: Callable, cfg: Any,
-                      starts: dict, path: Path, policy: str = "push") -> dict:
-    """The first start inside ours, under ``policy``, unfiltered and filtered: each state over time."""
+                      x0: np.ndarray, path: Path, policy: str = "push") -> dict:
+    """From the start ``x0`` (inside ours), under ``policy``, unfiltered and filtered: each state over time."""
     from matplotlib.figure import Figure
 
     from .gym_episodes import BatchPolicy
 
-    x0 = starts["ours_grid_filter"][0]
     traces = {}
     for mode, filt in (("unfiltered", None), ("filtered", safety_filter)):
         pol = BatchPolicy(policy, safety_filter.value_function, [[cfg.seed, 0]])  # the study's own policies

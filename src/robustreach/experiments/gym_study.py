@@ -47,6 +47,7 @@ from .common import device_arguments, load_solve, plain_config, solve_on_grid
 from .gym_config import GymStudyConfig
 from .gym_episodes import BatchPolicy, run_episodes
 from .gym_figures import plot_episode_pair, plot_set_slice
+from .gym_neural import neural_sets, share_points
 
 FILTERS = ("mean_filter", "ours_grid_filter", "ours_neural_filter", "ours_continuous_filter", "calibrated_grid_filter")
 
@@ -102,7 +103,80 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
                      "coverage": coverage_table(models, {"set_state resets over the box (as training)": heldout,
                                                          "env resets, long runs (off distribution)": off})}
 
-    grid = Grid.from_domain(system.domain, cfg.grid_shape)
+    if cfg.grid_shape:
+        grid = Grid.from_domain(system.domain, cfg.grid_shape)
+        values, filters = _grid_sets(models, system, grid, cfg, dt, out, reused, metrics, lap, log)
+        points = grid.points()
+    else:  # above 4-D: the held neural fits are the sets
+        grid = None
+        values, filters = neural_sets(models, system, cfg, dt, out, metrics, lap, log)
+        points = share_points(system, 200_000, cfg.seed)
+    t = time.perf_counter()
+    metrics["safe_share"] = {k: float((v.value(points).numpy() > v.level).mean()) for k, v in values.items()}
+
+    plant = GymPlant(env, EnvState(env, "auto", system.state_dim))
+    fail = lambda x: system.failure_np(np.asarray(x, np.float64))[0]  # noqa: E731
+    rng = np.random.default_rng(cfg.seed)
+    starts = {name: _starts(f, cfg.episodes, rng) for name, f in filters.items()}
+    metrics["starts"] = {name: len(s) for name, s in starts.items()}
+    metrics["start_rule"] = ("uniform in the box, kept where V > level and, for a sample-and-hold filter, some "
+                             "candidate keeps the worst-case next box above the level")
+    metrics["start_states"] = {name: np.asarray(s).tolist() for name, s in starts.items()}
+    main = "ours_grid_filter" if "ours_grid_filter" in filters else "ours_neural_filter"  # the recommended set's
+    unfiltered_from = next((n for n in (main, *filters) if len(starts[n])), None)
+    metrics["unfiltered_starts_from"] = unfiltered_from
+    metrics["policies"] = {}
+    for policy in cfg.policies:
+        row: dict = {"failure_rate": {}, "intervention_rate": {}, "mean_time_to_failure": {}, "outside_rate": {},
+                     "uncertified_rate": {}, "reserve_rate": {}, "outside_box_rate": {}}
+        runs = {"unfiltered": (None, starts[unfiltered_from] if unfiltered_from else []),
+                **{n: (f, starts[n]) for n, f in filters.items()}}
+        for name, (filt, xs) in runs.items():
+            if not len(xs):  # an empty set has no start inside it: nothing to measure
+                for key in row:
+                    row[key][name] = None
+                continue
+            ref = filt or filters[main]  # the push policy pushes against our value
+            pol = BatchPolicy(policy, ref.value_function, [[cfg.seed, i] for i in range(len(xs))])
+            checks: dict = {}
+            eps = run_episodes(cfg.env, collection.kwargs, system.state_dim, pol, fail, cfg.steps, xs,
+                               [cfg.seed * 100_003 + i for i in range(len(xs))], filt, checks=checks)
+            s = summarise(eps, dt)
+            row["failure_rate"][name], row["mean_time_to_failure"][name] = s["failure_rate"], s["mean_time_to_failure"]
+            row["intervention_rate"][name] = s["intervention_rate"] if filt is not None else None
+            row["outside_rate"][name] = s["outside_rate"] if filt is not None else None
+            for key, per in (("uncertified", "steps"), ("reserve", "steps"), ("outside_box", "boxed")):
+                # sample-and-hold filters only; outside_box only where the filter has the model's boxes (a grid's)
+                row[f"{key}_rate"][name] = checks[key] / checks[per] if checks.get(per) else None
+            row.setdefault("failures", {})[name] = s["failures"]
+        metrics["policies"][policy] = row
+        log(f"{policy}: failure rates {row['failure_rate']}")
+    t = lap("closed_loop_s", t)
+
+    labels = {}
+    for key, row in (metrics.get("neural") or {}).items():
+        if isinstance(row, dict) and row.get("certified") is False:  # the grid study's row, or each held fit's
+            labels[key] = f"{key.replace('_', ', ')} (level raised, NOT certified)"
+    if cfg.grid_shape and cfg.neural and not metrics["neural"]["certified"]:
+        labels["ours_neural"] = "ours, neural (level raised, NOT certified)"
+    plot_set_slice(values, grid, system, out / "sets.png", dims=tuple(cfg.slice_dims), labels=labels or None)
+    if len(starts[main]):
+        policy = "push" if "push" in cfg.policies else cfg.policies[0]
+        metrics["figure_episode"] = plot_episode_pair(plant, filters[main], system, fail, cfg, starts[main][0],
+                                                      out / "episode.png", policy=policy)
+    lap("figures_s", t)
+    metrics["wall_times_s"] = {**times, "total_s": time.perf_counter() - started}
+    metrics["reused"] = sorted(reused)  # loaded from an earlier run in out (their times above are load times)
+    write_json(out / "metrics.json", metrics)
+    log(f"wrote {out / 'metrics.json'} in {metrics['wall_times_s']['total_s']:.0f} s")
+    return metrics
+
+
+def _grid_sets(models: dict, system, grid: Grid, cfg: GymStudyConfig, dt: float, out: Path, reused: set, metrics: dict,
+               lap, log) -> tuple[dict, dict]:
+    """The discrete-time grid sets (ours, the recommended one; mean; calibrated), the continuous-time grid set
+    and, with ``cfg.neural``, ours by the neural solver (continuous time, level certified for the hold)."""
+    t = time.perf_counter()
     values = {}
     for name, kind in (("ours_grid", "ours"), ("mean_grid", "mean"), ("calibrated_grid", "calibrated")):
         file = "robust_grid.npz" if name == "ours_grid" else f"{name}.npz"
@@ -133,58 +207,8 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
         neural.save(out / "robust_neural.ckpt")
         values["ours_neural"] = neural
         t = lap("neural_s", t)
-    points = grid.points()
-    metrics["safe_share"] = {k: float((v.value(points).numpy() > v.level).mean()) for k, v in values.items()}
 
-    plant = GymPlant(env, EnvState(env, "auto", system.state_dim))
-    fail = lambda x: system.failure_np(np.asarray(x, np.float64))[0]  # noqa: E731
-    rng = np.random.default_rng(cfg.seed)
-    starts = {name: _starts(f, cfg.episodes, rng) for name, f in filters.items()}
-    metrics["starts"] = {name: len(s) for name, s in starts.items()}
-    metrics["start_rule"] = ("uniform in the box, kept where V > level and, for a sample-and-hold filter, some "
-                             "candidate keeps the worst-case next box above the level")
-    metrics["start_states"] = {name: np.asarray(s).tolist() for name, s in starts.items()}
-    unfiltered_from = next((n for n in ("ours_grid_filter", *filters) if len(starts[n])), None)
-    metrics["unfiltered_starts_from"] = unfiltered_from
-    metrics["policies"] = {}
-    for policy in cfg.policies:
-        row: dict = {"failure_rate": {}, "intervention_rate": {}, "mean_time_to_failure": {}, "outside_rate": {},
-                     "uncertified_rate": {}, "reserve_rate": {}, "outside_box_rate": {}}
-        runs = {"unfiltered": (None, starts[unfiltered_from] if unfiltered_from else []),
-                **{n: (f, starts[n]) for n, f in filters.items()}}
-        for name, (filt, xs) in runs.items():
-            if not len(xs):  # an empty set has no start inside it: nothing to measure
-                for key in row:
-                    row[key][name] = None
-                continue
-            ref = filt or filters["ours_grid_filter"]  # the push policy pushes against our value
-            pol = BatchPolicy(policy, ref.value_function, [[cfg.seed, i] for i in range(len(xs))])
-            checks: dict = {}
-            eps = run_episodes(cfg.env, collection.kwargs, system.state_dim, pol, fail, cfg.steps, xs,
-                               [cfg.seed * 100_003 + i for i in range(len(xs))], filt, checks=checks)
-            s = summarise(eps, dt)
-            row["failure_rate"][name], row["mean_time_to_failure"][name] = s["failure_rate"], s["mean_time_to_failure"]
-            row["intervention_rate"][name] = s["intervention_rate"] if filt is not None else None
-            row["outside_rate"][name] = s["outside_rate"] if filt is not None else None
-            for key in ("uncertified", "reserve", "outside_box"):  # sample-and-hold filters only (their model boxes)
-                row[f"{key}_rate"][name] = checks[key] / checks["steps"] if checks.get("steps") else None
-            row.setdefault("failures", {})[name] = s["failures"]
-        metrics["policies"][policy] = row
-        log(f"{policy}: failure rates {row['failure_rate']}")
-    t = lap("closed_loop_s", t)
-
-    uncertified = cfg.neural and not metrics["neural"]["certified"]
-    plot_set_slice(values, grid, system, out / "sets.png",
-                   labels={"ours_neural": "ours, neural (level raised, NOT certified)"} if uncertified else None)
-    if len(starts["ours_grid_filter"]):
-        metrics["figure_episode"] = plot_episode_pair(plant, filters["ours_grid_filter"], system, fail, cfg, starts,
-                                                      out / "episode.png")
-    lap("figures_s", t)
-    metrics["wall_times_s"] = {**times, "total_s": time.perf_counter() - started}
-    metrics["reused"] = sorted(reused)  # loaded from an earlier run in out (their times above are load times)
-    write_json(out / "metrics.json", metrics)
-    log(f"wrote {out / 'metrics.json'} in {metrics['wall_times_s']['total_s']:.0f} s")
-    return metrics
+    return values, filters
 
 
 _REUSABLE = ("ensemble.ckpt", "robust_grid.npz", "mean_grid.npz", "calibrated_grid.npz", "continuous_grid.npz")

@@ -38,6 +38,14 @@ from ..grid.value import GridValue
 from .inputs import InputChecker, InputKind
 
 
+def _is_neural(value: Any) -> bool:
+    """Whether ``value`` is a NeuralValue (imported only then: a grid filter never loads the neural code)."""
+    if type(value).__name__ != "NeuralValue":
+        return False
+    from ..neural.value import NeuralValue
+    return isinstance(value, NeuralValue)
+
+
 def _number(name: str, value: Any, positive: bool = False) -> float:
     """A finite real setting, or an error that names the argument."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
@@ -74,7 +82,10 @@ class DiscreteSafetyFilter:
 
     value: a :class:`DiscreteGridValue` (its own ``dt``, candidates and box settings), or a
     :class:`GridValue` plus ``dt`` (then ``candidates`` default to each control's bounds and 0, and
-    ``substeps``/``interpolation``/``edges`` to 4/``separable``/``conservative``). threshold: added to
+    ``substeps``/``interpolation``/``edges`` to 4/``separable``/``conservative``), or a
+    :class:`~robustreach.neural.value.NeuralValue` plus ``dt`` (where no grid can go: the look-ahead of
+    :class:`~robustreach.filter.neural_held.NeuralHeldStep`, an estimate of the worst next value; candidates
+    default to 9 a control; ``model``: the uncertain model to step, default the checkpoint's). threshold: added to
     ``value.level``. outside, on_invalid: ``"raise"`` or ``"safe"`` (module docstring). reserves: fall back
     to the value's stored shorter-horizon snapshots where ``V_K`` certifies no candidate (module docstring).
     """
@@ -82,7 +93,7 @@ class DiscreteSafetyFilter:
     def __init__(self, value: GridValue, threshold: float = 0.0, outside: Literal["raise", "safe"] = "raise",
                  on_invalid: Literal["raise", "safe"] = "raise", dt: float | None = None,
                  candidates: Any = None, substeps: int | None = None, interpolation: str | None = None,
-                 edges: str | None = None, reserves: bool = False) -> None:
+                 edges: str | None = None, reserves: bool = False, model: Any = None) -> None:
         self.reserves: list = []
         if isinstance(value, DiscreteGridValue):
             if any(a is not None for a in (dt, candidates, substeps, interpolation, edges)):
@@ -96,8 +107,14 @@ class DiscreteSafetyFilter:
             cand = candidates if candidates is not None else candidate_controls(value.controls, 3).numpy()
             self.step = HeldStep(value, _number("dt", dt, positive=True), np.asarray(cand, np.float64),
                                  substeps or 4, interpolation or "separable", edges or "conservative")
+        elif _is_neural(value):
+            if dt is None or interpolation is not None or edges is not None or reserves:
+                raise ValueError("a NeuralValue needs dt= (the hold) and takes no interpolation, edges or reserves")
+            from .neural_held import NeuralHeldStep
+            cand = candidates if candidates is not None else candidate_controls(value.controls, 9).numpy()
+            self.step = NeuralHeldStep(value, _number("dt", dt, positive=True), cand, substeps or 4, model)
         else:
-            raise TypeError(f"value must be a GridValue or DiscreteGridValue, got {type(value).__name__}")
+            raise TypeError(f"value must be a GridValue, DiscreteGridValue or NeuralValue, got {type(value).__name__}")
         self.value_function, self.threshold = value, _number("threshold", threshold)
         self.inputs = InputChecker(value, outside, on_invalid)
         self.outside, self.on_invalid = outside, on_invalid

@@ -4,7 +4,10 @@ A :class:`TabulatedFields` samples ``[f1, f2, D1, D2]`` on a grid over the state
 on (:class:`~robustreach.neural.table.StateTable`), capped at 2,000,000 nodes: fine at 2-D and 3-D, but
 only 11 nodes a dim at 6-D. The fields of a product system factor (copy ``i``'s fields depend on copy
 ``i``'s states only), so :class:`ProductFields` keeps one table per copy (201 x 201 for a 2-D copy,
-whatever the number of copies) and assembles them block-diagonally: what scales with the dimension.
+whatever the number of copies) and assembles them block-diagonally: what scales with the dimension. Fields
+that do not factor and would need a table over more than 4 dims, or a coarser one than asked, are kept as
+the ensemble's own weights
+(:class:`~robustreach.neural.ensemble_fields.EnsembleFields`), when the model came from an ensemble alone.
 """
 from __future__ import annotations
 
@@ -17,7 +20,8 @@ from torch import Tensor
 from ..systems.product import block_slices
 from ..uncertainty.model import ModelFields, UncertainModel
 from ..value.product import ProductModel, assemble_fields, product_model
-from .table import StateTable
+from .ensemble_fields import EnsembleFields
+from .table import TABLE_MAX_POINTS, StateTable, detect_dependencies
 
 NumpyFields = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
@@ -126,13 +130,28 @@ class ProductFields:
         return sum(p.nodes for p in self.parts)
 
 
-FieldStore = Any  # TabulatedFields | ProductFields: fields(x), fields_np(x), to_dict(), arrays()
+FieldStore = Any  # TabulatedFields | ProductFields | EnsembleFields: fields(x), fields_np(x), to_dict(), arrays()
+
+
+def table_too_coarse(model: UncertainModel, resolution: int) -> bool:
+    """Whether one table of ``model``'s fields would be too coarse or too large: over more than 4 dims (a
+    5-D table at 18 nodes a dim already holds 1.9 M nodes, 120 MB of fields) or with fewer than
+    ``resolution`` nodes a dim under the cap. The dims are found with a generator of their own, so a table
+    built afterwards is unchanged."""
+    dims = model.input_dims
+    if dims is None:
+        dims = detect_dependencies(lambda x: pack_fields(model.fields(x)), model.domain, torch.Generator().manual_seed(0))
+    return len(dims) > 4 or (len(dims) > 0 and int(TABLE_MAX_POINTS ** (1.0 / len(dims))) < resolution)
 
 
 def tabulate_fields(model: UncertainModel, generator: torch.Generator, resolution: int) -> FieldStore:
-    """Per-copy tables for a product model (what scales), else one table over the dims the fields use."""
+    """Per-copy tables for a product model (what scales); the ensemble itself where one table would be too
+    coarse or too large (:func:`table_too_coarse`) and the model carries its ensemble origin; else one
+    table over the dims the fields use."""
     if isinstance(model, ProductModel) and model.factors:
         return ProductFields.tabulate(model, generator, resolution)
+    if model.origin and table_too_coarse(model, resolution):
+        return EnsembleFields.from_model(model)
     return TabulatedFields.tabulate(model, generator, resolution)
 
 
@@ -159,10 +178,12 @@ def fields_from_dict(d: dict) -> FieldStore:
     """Rebuild what :meth:`to_dict` of either store wrote."""
     if d["kind"] == ProductFields.kind:
         return ProductFields([fields_from_dict(p) for p in d["factors"]])
+    if d["kind"] == EnsembleFields.kind:
+        return EnsembleFields.from_dict(d)
     if d["kind"] != TabulatedFields.kind:
         raise ValueError(f"unknown fields kind {d['kind']!r}")
     return TabulatedFields(StateTable.from_state_dict(d["table"]), int(d["state_dim"]), int(d["control_dim"]))
 
 
-__all__ = ["TabulatedFields", "ProductFields", "tabulate_fields", "tabulated_model", "tabulated_for_training", "fields_from_dict", "pack_fields",
+__all__ = ["TabulatedFields", "ProductFields", "EnsembleFields", "table_too_coarse", "tabulate_fields", "tabulated_model", "tabulated_for_training", "fields_from_dict", "pack_fields",
            "unpack_fields", "unpack_fields_np"]

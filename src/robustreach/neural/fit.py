@@ -12,7 +12,7 @@ from ..systems.edges import EdgeFoldedFailure
 from ..uncertainty.model import UncertainModel
 from .config import ValueTrainingConfig
 from .data import CollocationData
-from .fields import tabulated_for_training
+from .fields import table_too_coarse, tabulated_for_training
 from .module import ValueModule
 from .value import NeuralValue, failure_function, failure_owner
 
@@ -94,6 +94,7 @@ def fit_value(model: UncertainModel, failure: Any, horizon: float, config: Value
     ``weights_only=True``. The result carries the validation history in ``info["history"]``.
     """
     config = config or ValueTrainingConfig()
+    source = model
     if config.fields_from_table:
         model = tabulated_for_training(model, config.table_resolution, config.seed)
     solved = solved_failure(failure, model, config)  # the failure function with the edges, if folded in
@@ -115,4 +116,7 @@ def fit_value(model: UncertainModel, failure: Any, horizon: float, config: Value
                                    "controls_per_axis": config.hold_controls, "substeps": config.hold_substeps,
                                    "meaning": "V(x, k dt) estimates the discrete-time robust value over k holds"}
     edges = solved.describe() if isinstance(solved, EdgeFoldedFailure) else None
-    return NeuralValue.from_model(net, model, failure, system, config.table_resolution, config.seed, info, edges)
+    # The checkpoint keeps the table trained on, unless one table is too coarse and the ensemble itself can be
+    # kept (above 4 field dims): then the stored fields are the ensemble's, as certification and filters use.
+    kept = source if source.origin and table_too_coarse(source, config.table_resolution) else model
+    return NeuralValue.from_model(net, kept, failure, system, config.table_resolution, config.seed, info, edges)

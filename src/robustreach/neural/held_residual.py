@@ -53,16 +53,11 @@ def held_step(model: UncertainModel, x: Tensor, u: Tensor, hold: Tensor, substep
 
 
 @torch.no_grad()
-def held_backup(net: ValueNetwork, model: UncertainModel, failure: Callable[[Tensor], Tensor], x: Tensor,
-                tau: Tensor, l: Tensor, dt: float, candidates: Tensor, substeps: int) -> Tensor:
-    """The one-hold backup ``min(l(x), max_u min_d V(x_d, tau - h))`` ``(B,)`` (module docstring)."""
-    B, C = x.shape[0], candidates.shape[0]
-    hold = torch.clamp(tau, max=dt)
-    xs = x.repeat_interleave(C, 0)
-    us = candidates.to(x).repeat(B, 1)
-    hs = hold.repeat_interleave(C)
-    before = (tau - hold).repeat_interleave(C)
-    centre = held_step(model, xs, us, hs, substeps)
+def worst_held_values(net: ValueNetwork, model: UncertainModel, failure: Callable[[Tensor], Tensor], x: Tensor,
+                      us: Tensor, hold: Tensor, before: Tensor, substeps: int) -> Tensor:
+    """``min_d V(x_d(hold; x, u), before)`` ``(B,)`` for each row's held control ``us`` ``(B, m)``, taken by the
+    gradient-sign adversary at the nominal next state (module docstring; clamped to the network's range)."""
+    centre = held_step(model, x, us, hold, substeps)
     lc, glc = failure_with_gradient(failure, centre)
     _, p, _ = net.value_and_derivatives(centre, before, lc, glc)
     # Full-size disturbances even where a component of p is 0 (at a ridge of V, as |x| at 0, either sign
@@ -70,8 +65,20 @@ def held_backup(net: ValueNetwork, model: UncertainModel, failure: Callable[[Ten
     s1 = torch.where(p > 0, -1.0, 1.0).to(p)
     pu = p.unsqueeze(-1) * us.unsqueeze(1)
     s2 = torch.where(pu > 0, -1.0, 1.0).to(p)
-    worst = held_step(model, xs, us, hs, substeps, s1, s2)
-    v = net.value(worst, before, failure(worst), clamp=True)
+    worst = held_step(model, x, us, hold, substeps, s1, s2)
+    return net.value(worst, before, failure(worst), clamp=True)
+
+
+@torch.no_grad()
+def held_backup(net: ValueNetwork, model: UncertainModel, failure: Callable[[Tensor], Tensor], x: Tensor,
+                tau: Tensor, l: Tensor, dt: float, candidates: Tensor, substeps: int) -> Tensor:
+    """The one-hold backup ``min(l(x), max_u min_d V(x_d, tau - h))`` ``(B,)`` (module docstring)."""
+    B, C = x.shape[0], candidates.shape[0]
+    hold = torch.clamp(tau, max=dt)
+    xs = x.repeat_interleave(C, 0)
+    us = candidates.to(x).repeat(B, 1)
+    v = worst_held_values(net, model, failure, xs, us, hold.repeat_interleave(C), (tau - hold).repeat_interleave(C),
+                          substeps)
     best = v.reshape(B, C).amax(1)
     return torch.minimum(floored(l, None, net.floor)[0], best)  # the (floored) l the network solves for
 
@@ -88,4 +95,4 @@ def held_residual(net: ValueNetwork, batch: PointBatch, model: UncertainModel, f
     return v - target, v
 
 
-__all__ = ["held_step", "held_backup", "held_residual"]
+__all__ = ["held_step", "worst_held_values", "held_backup", "held_residual"]

@@ -17,6 +17,9 @@ from ..interpolation import Interpolator, NodeAxes
 from ..systems.base import StateDomain
 
 
+TABLE_MAX_POINTS = 2_000_000  # nodes of one table: 16 MB a field column in float64
+
+
 def detect_dependencies(fn: Callable[[Tensor], Tensor], domain: StateDomain, generator: torch.Generator,
                         samples: int = 512, tol: float = 1e-6) -> list[int]:
     """State dimensions on which ``fn`` (states ``(B, n)`` -> ``(B, C)``) changes, by resampling one dim at a time."""
@@ -61,7 +64,7 @@ class StateTable:
 
     @classmethod
     def tabulate(cls, fn: Callable[[Tensor], Tensor], domain: StateDomain, generator: torch.Generator,
-                 resolution: int = 201, max_points: int = 2_000_000) -> "StateTable":
+                 resolution: int = 201, max_points: int = TABLE_MAX_POINTS) -> "StateTable":
         """Sample ``fn`` (``(B, n)`` -> ``(B, C)``) on a grid over the dims it depends on."""
         dims = detect_dependencies(fn, domain, generator)
         axes = table_axes(domain, dims, resolution, max_points)

@@ -19,7 +19,9 @@ Example (a cart-pole)::
       - {states: [x, theta], center: [0.5, 0.0], radius: 0.1}
 
 A state may be ``periodic: true`` (wrapped into ``[lo, hi)``). ``keep_in`` also takes a ball (stay
-within ``radius`` of ``center``). ``name:`` optionally names the system (default ``declared``).
+within ``radius`` of ``center``) and a chain of hinged links whose tip must stay high,
+``{chain: [theta1, theta2], lengths: [0.6, 0.6], height_ge: 1.0}`` (``sum_k L_k cos(theta_1 + ... +
+theta_k) >= c``, 0 = upright; MuJoCo's double pendulum's termination). ``name:`` optionally names the system (default ``declared``).
 """
 from __future__ import annotations
 
@@ -28,7 +30,7 @@ from typing import TYPE_CHECKING, Any, Mapping
 
 from ..errors import ConfigError, UserError
 from .base import ControlBox, FailureSetSystem, StateDomain
-from .failure import Ball, Bound, Margin
+from .failure import Ball, Bound, ChainHeight, Margin
 
 if TYPE_CHECKING:
     from torch import Tensor
@@ -151,14 +153,28 @@ class _Parser:
         where = f"keep_in[{i}]"
         if isinstance(entry, Mapping) and "states" in entry:
             return [self._ball(entry, where, keep_out=False)]
+        if isinstance(entry, Mapping) and "chain" in entry:
+            return [self._chain(entry, where)]
         e = _mapping(entry, where, {"state", *_BOUND_KINDS})
         if "state" not in e:
-            raise ConfigError(f"{where} needs state: (one bound) or states: (a ball)")
+            raise ConfigError(f"{where} needs state: (one bound), states: (a ball) or chain: (a chain's tip height)")
         index = self._index(e["state"], where)
         kinds = [k for k in _BOUND_KINDS if k in e]
         if not kinds:
             raise ConfigError(f"{where} on {e['state']!r} needs one of {', '.join(_BOUND_KINDS)}")
         return [Bound(index, k, _number(e[k], f"{where} {k}")) for k in kinds]
+
+    def _chain(self, entry: Any, where: str) -> ChainHeight:
+        e = _mapping(entry, where, {"chain", "lengths", "height_ge"})
+        for key in ("lengths", "height_ge"):
+            if key not in e:
+                raise ConfigError(f"{where} needs {key} (a chain: chain, lengths, height_ge)")
+        names = [e["chain"]] if isinstance(e["chain"], str) else list(e["chain"])
+        indices = tuple(self._index(n, where) for n in names)
+        lengths = _numbers(e["lengths"], f"{where} lengths")
+        if len(lengths) != len(indices) or not all(v > 0 for v in lengths):
+            raise ConfigError(f"{where}: lengths {lengths} must be positive, one per hinge angle {names}")
+        return ChainHeight(indices, tuple(lengths), _number(e["height_ge"], f"{where} height_ge"))
 
     def _ball(self, entry: Any, where: str, keep_out: bool) -> Ball:
         e = _mapping(entry, where, {"states", "center", "radius"})

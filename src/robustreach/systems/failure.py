@@ -116,6 +116,45 @@ class Ball(Margin):
         return {"states": [names[i] for i in self.indices], "center": list(self.center), "radius": self.radius}
 
 
+@dataclass(frozen=True)
+class ChainHeight(Margin):
+    """Keep the tip of a planar chain of hinged links high: ``sum_k L_k cos(phi_k) - c`` with
+    ``phi_k = theta_1 + ... + theta_k`` (each hinge's angle relative to the link below, 0 = upright).
+
+    MuJoCo's double pendulum on a cart terminates when its tip is at height ``<= 1`` m: links of 0.6 m on
+    ``theta1, theta2`` with ``c = 1``. The margin is in metres of height, not a distance to the set.
+    """
+
+    indices: tuple[int, ...]
+    lengths: tuple[float, ...]
+    height: float
+
+    def __post_init__(self) -> None:
+        if not self.indices or len(self.indices) != len(self.lengths):
+            raise ValueError(f"a chain needs one length per hinge angle, got {len(self.indices)} angles and "
+                             f"lengths {self.lengths}")
+        if not all(length > 0 for length in self.lengths):
+            raise ValueError(f"a chain's link lengths must be positive, got {self.lengths}")
+
+    def value_and_gradient(self, x: Array, wrap: Periodicity, grad: bool) -> tuple[Array, Array | None]:
+        xp = _xp(x)
+        phi = xp.cumsum(xp.stack([wrap.column(x, i) for i in self.indices], -1), -1)
+        lengths = xp.asarray(self.lengths, dtype=x.dtype) if xp is np else x.new_tensor(self.lengths)
+        value = (lengths * xp.cos(phi)).sum(-1) - self.height
+        if not grad:
+            return value, None
+        # d/d theta_j of sum_k L_k cos(phi_k) = -sum_{k >= j} L_k sin(phi_k): a reversed cumulative sum.
+        rise = -(lengths * xp.sin(phi))
+        tail = xp.flip(xp.cumsum(xp.flip(rise, -1), -1), -1) if xp is np else rise.flip(-1).cumsum(-1).flip(-1)
+        g = xp.zeros_like(x)
+        for k, i in enumerate(self.indices):
+            g[..., i] = g[..., i] + tail[..., k]
+        return value, g
+
+    def spec(self, names: Sequence[str]) -> dict:
+        return {"chain": [names[i] for i in self.indices], "lengths": list(self.lengths), "height_ge": self.height}
+
+
 class FailureSet:
     """``l(x) = min`` over keep-in margins and keep-out margins; ``l < 0`` exactly on the failure set.
 
@@ -168,4 +207,4 @@ class FailureSet:
         return {"keep_in": [m.spec(names) for m in self.keep_in], "keep_out": [m.spec(names) for m in self.keep_out]}
 
 
-__all__ = ["FailureSet", "Margin", "Bound", "Ball", "Periodicity"]
+__all__ = ["FailureSet", "Margin", "Bound", "Ball", "ChainHeight", "Periodicity"]

@@ -40,10 +40,16 @@ def bounds_kind(name: str) -> BoundsKind:
     return registry.bounds_kind(name)
 
 
+# The kinds whose fields the ensemble and the bounds config alone determine: a checkpoint can rebuild them
+# from the ensemble's weights (conformal and calibrated also need calibration data).
+FROM_ENSEMBLE_ALONE = ("ours", "mean", "partial")
+
+
 def build_uncertain_model(system: ControlAffineSystem, cfg: BoundsConfig, ensemble=None) -> UncertainModel:
     """The :class:`UncertainModel` for ``cfg`` on ``system`` (``ensemble``: an already loaded one).
 
-    Every learned kind gets the system's kinematic rows (``xdot_i = x_j``) imposed exactly.
+    Every learned kind gets the system's kinematic rows (``xdot_i = x_j``) imposed exactly. The kinds of
+    :data:`FROM_ENSEMBLE_ALONE` carry their ``origin`` (:class:`~robustreach.uncertainty.model.UncertainModel`).
     """
     kind = bounds_kind(cfg.kind)
     if not kind.learned:
@@ -56,8 +62,14 @@ def build_uncertain_model(system: ControlAffineSystem, cfg: BoundsConfig, ensemb
     if ensemble.state_dim != system.state_dim or ensemble.control_dim != system.control_dim:
         raise ValueError(f"ensemble {cfg.ensemble} has {ensemble.state_dim} states / {ensemble.control_dim} controls; "
                          f"system {system.name} has {system.state_dim} / {system.control_dim}")
+    from dataclasses import asdict, replace
+
     from .kinematic import with_kinematic_rows
-    return with_kinematic_rows(kind.builder(system, cfg, ensemble), system)
+    model = with_kinematic_rows(kind.builder(system, cfg, ensemble), system)
+    if cfg.kind not in FROM_ENSEMBLE_ALONE:
+        return model
+    bounds = {k: v for k, v in asdict(cfg).items() if k != "ensemble"}  # the weights travel, not a path
+    return replace(model, origin={"ensemble": ensemble, "bounds": bounds, "system": system.describe()})
 
 
 __all__ = ["BoundsConfig", "build_uncertain_model", "known_kinds", "learned_kinds", "bounds_kind"]

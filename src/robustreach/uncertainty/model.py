@@ -80,6 +80,10 @@ class UncertainModel:
     ``input_dims``: the state dims the fields depend on (``None``: all). A grid repeats each combination
     of those dims many times (a vehicle's 51 x 51 positions for every heading and yaw rate), so
     :meth:`fields` evaluates ``fields_fn`` once per distinct combination and broadcasts.
+    ``origin``: what rebuilds exactly these fields without a table, for a model that
+    :func:`~robustreach.uncertainty.build_uncertain_model` made from an ensemble (the ensemble module, the
+    bounds config as a dict, the system's description); a neural checkpoint above 4 field dims keeps it
+    (:mod:`robustreach.neural.ensemble_fields`). Any other model (and :meth:`with_fields`) has none.
     """
 
     fields_fn: FieldFunction
@@ -88,6 +92,7 @@ class UncertainModel:
     name: str = "model"
     info: dict | None = None
     input_dims: tuple[int, ...] | None = None
+    origin: dict | None = None
 
     @property
     def state_dim(self) -> int:

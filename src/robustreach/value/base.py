@@ -81,6 +81,13 @@ class ValueFunction(ABC):
         uncertainty half-widths (names starting ``D1``/``D2``) non-negative. None by default."""
         return {}
 
+    def value_np(self, x: np.ndarray) -> np.ndarray:
+        """``V(x)`` of states ``(B, n)`` as float64 numpy ``(B,)``. This default goes through :meth:`value`;
+        the grid's override interpolates without torch."""
+        import torch
+
+        return self.value(torch.as_tensor(np.asarray(x), dtype=torch.float32)).detach().cpu().numpy().astype(np.float64)
+
     def query_np(self, x: np.ndarray) -> PointQuery:
         """Value, gradient and model fields at states ``x (B, n)`` in one call, as numpy.
 

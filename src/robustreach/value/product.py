@@ -77,7 +77,7 @@ def product_model(models: Sequence[UncertainModel], name: str | None = None) -> 
     names = sorted({m.name for m in models})
     info = {"factors": [{"name": m.name, **(m.info or {})} for m in models]}
     return ProductModel(fields, product_controls([m.controls for m in models]),
-                        product_domain([m.domain for m in models]), name or "+".join(names), info, None, models)
+                        product_domain([m.domain for m in models]), name or "+".join(names), info, None, factors=models)
 
 
 # ---- the exact product value --------------------------------------------------------------------------

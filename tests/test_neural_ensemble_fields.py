@@ -1,0 +1,116 @@
+"""Neural checkpoints above 4 field dims keep the ensemble itself (not an 11-node-a-dim table), and the
+sample-and-hold filter looks one hold ahead on a neural value where no grid can go."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from robustreach.checkpoints import load_value
+from robustreach.ensemble import EnsembleModule
+from robustreach.experiments.gym_config import DECLARATIONS
+from robustreach.filter.discrete import DiscreteSafetyFilter
+from robustreach.neural.ensemble_fields import EnsembleFields
+from robustreach.neural.fields import TabulatedFields, table_too_coarse
+from robustreach.neural.held_residual import held_step, worst_held_values
+from robustreach.neural.networks import NetworkConfig, ValueNetwork
+from robustreach.neural.value import NeuralValue
+from robustreach.systems import make_system
+from robustreach.uncertainty import BoundsConfig, build_uncertain_model
+from robustreach.data.dataset import TransitionDataset
+
+
+def _ensemble(system, seed: int = 0, input_dims=None) -> EnsembleModule:
+    """A small untrained ensemble with fitted statistics: its fields are a fixed function of the state."""
+    torch.manual_seed(seed)
+    ens = EnsembleModule(system.state_dim, system.control_dim, num_members=3, hidden=(16,), seed=seed,
+                         input_dims=input_dims)
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(system.domain.lo, system.domain.hi, (256, system.state_dim))
+    ens.fit_normalisation(TransitionDataset(x, rng.uniform(-1, 1, (256, system.control_dim)),
+                                            rng.normal(0, 3, (256, system.state_dim))))
+    return ens.eval()
+
+
+@pytest.fixture(scope="module")
+def double_pendulum():
+    """The gym study's declared double pendulum on a cart (6 states, 1 control), with an ensemble model."""
+    system = make_system(declaration=DECLARATIONS["InvertedDoublePendulum-v5"])
+    model = build_uncertain_model(system, BoundsConfig(kind="ours", ensemble=None), _ensemble(system))
+    torch.manual_seed(1)
+    net = ValueNetwork(NetworkConfig(kind="siren", hidden=(32, 32)), system.domain, horizon=0.5, scale=1.0)
+    return system, model, net
+
+
+def test_a_six_dimensional_ensemble_model_is_stored_as_its_weights_and_reloads_bit_for_bit(double_pendulum, tmp_path):
+    system, model, net = double_pendulum
+    assert table_too_coarse(model, 31)  # 2e6 ** (1/6) = 11 nodes a dim
+    value = NeuralValue.from_model(net, model, system, table_resolution=31)
+    assert isinstance(value.field_store, EnsembleFields)
+    path = value.save(tmp_path / "dp.ckpt")
+    assert path.stat().st_size < 200_000  # the ensemble's weights, not a 6-D table
+    loaded = load_value(path)
+    x = system.domain.sample(500, generator=torch.Generator().manual_seed(2))
+    f, g = model.fields(x), loaded.fields(x)
+    for k in ("f1", "f2", "D1", "D2"):
+        assert torch.equal(getattr(f, k), getattr(g, k)), k
+    assert torch.equal(loaded.value(x), value.value(x))
+    assert loaded.field_store.bounds["kind"] == "ours" and loaded.field_store.bounds["alpha"] == 3.0
+
+
+def test_models_a_table_resolves_and_kinds_without_an_origin_are_still_tabulated(double_pendulum):
+    system, _, net = double_pendulum
+    pendulum = make_system("inverted_pendulum")
+    small = build_uncertain_model(pendulum, BoundsConfig(kind="ours", ensemble=None), _ensemble(pendulum))
+    assert small.origin is not None and not table_too_coarse(small, 201)
+    pnet = ValueNetwork(NetworkConfig(kind="siren", hidden=(16,)), pendulum.domain, horizon=0.5, scale=1.0)
+    assert isinstance(NeuralValue.from_model(pnet, small, pendulum, table_resolution=21).field_store, TabulatedFields)
+    # Without an origin (fields transformed after building) a 6-D model is tabulated, coarse as it is.
+    big = build_uncertain_model(system, BoundsConfig(kind="mean", ensemble=None), _ensemble(system, 3, [1, 2, 3, 4, 5]))
+    assert big.origin is not None and big.origin["bounds"]["kind"] == "mean"
+    assert big.with_fields(big.fields_fn, "changed").origin is None
+
+
+def test_the_held_adversary_is_at_least_as_bad_as_every_constant_sign_disturbance(double_pendulum):
+    """The look-ahead's worst next value is below the value after any constant-sign disturbance of the hold,
+    to first order in dt (exact for V linear over the box), and equals the undisturbed next value without
+    bounds."""
+    system, model, net = double_pendulum
+    value = NeuralValue.from_model(net, model, system, table_resolution=31)
+    gen = torch.Generator().manual_seed(4)
+    lo, hi = system.domain.tensors()
+    x = lo * 0.3 + (hi - lo) * 0.3 * torch.rand(64, 6, generator=gen)  # well inside the box
+    u = torch.rand(64, 1, generator=gen) * 2 - 1
+    dt, T = 0.01, torch.full((64,), value.horizon)
+    hold = torch.full((64,), dt)
+    worst = worst_held_values(value.net, model, value.failure, x, u, hold, T, 2)
+    tried = []
+    for _ in range(64):
+        s1 = torch.randint(0, 2, (64, 6), generator=gen).float() * 2 - 1
+        s2 = torch.randint(0, 2, (64, 6, 1), generator=gen).float() * 2 - 1
+        tried.append(value.value(held_step(model, x, u, hold, 2, s1, s2)))
+    gap = torch.stack(tried).amin(0) - worst
+    mean = build_uncertain_model(system, BoundsConfig(kind="mean", ensemble=None), model.origin["ensemble"])
+    nominal = value.value(held_step(mean, x, u, hold, 2))
+    assert float(gap.min()) > -1e-4  # second-order terms at dt = 0.01
+    assert float((nominal - worst).max()) > 1e-3  # the bounds matter
+    torch.testing.assert_close(worst_held_values(value.net, mean, value.failure, x, u, hold, T, 2), nominal)
+
+
+def test_the_neural_sample_and_hold_filter_applies_the_nominal_control_exactly_when_its_look_ahead_passes(
+        double_pendulum, tmp_path):
+    system, model, net = double_pendulum
+    path = NeuralValue.from_model(net, model, system, table_resolution=31).save(tmp_path / "dp.ckpt")
+    filt = DiscreteSafetyFilter.from_checkpoint(path, system=system, dt=0.05, outside="safe")
+    x = system.domain.sample(300, generator=torch.Generator().manual_seed(5)).numpy()
+    u = np.random.default_rng(6).uniform(-1, 1, (300, 1))
+    d = filt.decide(x, u)
+    nominal_next = filt.next_value(x, u)
+    np.testing.assert_array_equal(d.intervened, ~(nominal_next > filt.level))
+    np.testing.assert_allclose(d.control[~d.intervened], u[~d.intervened])
+    best_u, best_w = filt.step.best(x)
+    np.testing.assert_allclose(d.control[d.intervened], best_u[d.intervened])
+    np.testing.assert_array_equal(d.certified, np.where(d.intervened, best_w, nominal_next) > filt.level)
+    assert 0 < d.intervened.mean() < 1  # both branches are exercised
+    with pytest.raises(ValueError, match="needs dt"):
+        DiscreteSafetyFilter(load_value(path))
