@@ -56,9 +56,10 @@ def _double_pendulum_profile() -> dict:
         "ensemble": EnsembleConfig(hidden=[256, 256, 256], lr=1e-3, max_epochs=60, input_dims=[1, 2, 3, 4, 5]),
         "grid_shape": [], "holds": 20, "certify_holds": 100, "controls_per_axis": 9, "steps": 100,
         "policies": ["random"], "slice_dims": [1, 2],
-        # 512 points x 5 held controls x 1 RK4 sub-step: about 6 steps a second on the 2-core CPU.
+        # 512 points x 5 held controls x 1 RK4 sub-step: about 5 steps a second on the 2-core CPU. The floor
+        # flattens the deep unsafe part (over 95% of the box), which otherwise owns the loss.
         "value": ValueTrainingConfig(steps=3000, batch_points=512, pool_size=100_000, table_resolution=18,
-                                     fields_from_table=True, hold_controls=5, hold_substeps=1),
+                                     fields_from_table=True, hold_controls=5, hold_substeps=1, value_floor=0.1),
     }
 
 

@@ -248,7 +248,8 @@ def _starts(safety_filter, count: int, rng: np.random.Generator) -> np.ndarray:
     if isinstance(safety_filter, DiscreteSafetyFilter):
         accept = lambda x: safety_filter.step.best(x)[1] > safety_filter.level  # noqa: E731
     try:
-        return inside_starts(safety_filter, count, rng, accept=accept)
+        # 2,000 tries of 800 proposals: a set of 0.1% of the box (the double pendulum's) still yields 200 starts.
+        return inside_starts(safety_filter, count, rng, tries=2000, accept=accept)
     except ConfigError:
         return np.zeros((0, safety_filter.value_function.state_dim))
 
