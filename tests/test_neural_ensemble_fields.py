@@ -11,7 +11,7 @@ from robustreach.ensemble import EnsembleModule
 from robustreach.experiments.gym_config import DECLARATIONS
 from robustreach.filter.discrete import DiscreteSafetyFilter
 from robustreach.neural.ensemble_fields import EnsembleFields
-from robustreach.neural.fields import TabulatedFields, table_too_coarse
+from robustreach.neural.fields import TabulatedFields, table_unsuitable
 from robustreach.neural.held_residual import held_step, worst_held_values
 from robustreach.neural.networks import NetworkConfig, ValueNetwork
 from robustreach.neural.value import NeuralValue
@@ -44,7 +44,7 @@ def double_pendulum():
 
 def test_a_six_dimensional_ensemble_model_is_stored_as_its_weights_and_reloads_bit_for_bit(double_pendulum, tmp_path):
     system, model, net = double_pendulum
-    assert table_too_coarse(model, 31)  # 2e6 ** (1/6) = 11 nodes a dim
+    assert table_unsuitable(model, 31)  # 2e6 ** (1/6) = 11 nodes a dim
     value = NeuralValue.from_model(net, model, system, table_resolution=31)
     assert isinstance(value.field_store, EnsembleFields)
     path = value.save(tmp_path / "dp.ckpt")
@@ -62,7 +62,7 @@ def test_models_a_table_resolves_and_kinds_without_an_origin_are_still_tabulated
     system, _, net = double_pendulum
     pendulum = make_system("inverted_pendulum")
     small = build_uncertain_model(pendulum, BoundsConfig(kind="ours", ensemble=None), _ensemble(pendulum))
-    assert small.origin is not None and not table_too_coarse(small, 201)
+    assert small.origin is not None and not table_unsuitable(small, 201)
     pnet = ValueNetwork(NetworkConfig(kind="siren", hidden=(16,)), pendulum.domain, horizon=0.5, scale=1.0)
     assert isinstance(NeuralValue.from_model(pnet, small, pendulum, table_resolution=21).field_store, TabulatedFields)
     # Without an origin (fields transformed after building) a 6-D model is tabulated, coarse as it is.

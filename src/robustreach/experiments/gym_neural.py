@@ -10,10 +10,9 @@ empirical), and filtered by the one-hold look-ahead on the neural value itself
 """
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 from pathlib import Path
-
-import time
 
 import torch
 

@@ -2,7 +2,9 @@
 
 A :class:`DiscreteSafetyFilter` wraps a grid value with a hold ``dt`` (a
 :class:`~robustreach.grid.discrete_value.DiscreteGridValue`, or a continuous-time
-:class:`~robustreach.grid.value.GridValue` with ``dt=`` for a one-step look-ahead on it). At a state
+:class:`~robustreach.grid.value.GridValue` with ``dt=`` for a one-step look-ahead on it), or a neural value
+with ``dt=`` where no grid can go (:mod:`.neural_held`: the worst next value is then estimated by the
+gradient-sign adversary, not enclosed in a box; what holds is what its level was certified for). At a state
 ``x`` it computes, for the nominal control held for ``dt``, a box holding every next state of the
 value's tabulated uncertain model (any uncertainty inside its bounds, varying in time during the hold),
 and the lowest value ``W`` over that box (``W`` at most the interpolated ``V`` anywhere in it):
@@ -95,6 +97,8 @@ class DiscreteSafetyFilter:
                  candidates: Any = None, substeps: int | None = None, interpolation: str | None = None,
                  edges: str | None = None, reserves: bool = False, model: Any = None) -> None:
         self.reserves: list = []
+        if model is not None and not _is_neural(value):
+            raise ValueError("model= is for a NeuralValue; a grid value steps the fields it tabulates")
         if isinstance(value, DiscreteGridValue):
             if any(a is not None for a in (dt, candidates, substeps, interpolation, edges)):
                 raise ValueError("a DiscreteGridValue carries its own dt, candidates and box settings; "

@@ -133,7 +133,7 @@ class ProductFields:
 FieldStore = Any  # TabulatedFields | ProductFields | EnsembleFields: fields(x), fields_np(x), to_dict(), arrays()
 
 
-def table_too_coarse(model: UncertainModel, resolution: int) -> bool:
+def table_unsuitable(model: UncertainModel, resolution: int) -> bool:
     """Whether one table of ``model``'s fields would be too coarse or too large: over more than 4 dims (a
     5-D table at 18 nodes a dim already holds 1.9 M nodes, 120 MB of fields) or with fewer than
     ``resolution`` nodes a dim under the cap. The dims are found with a generator of their own, so a table
@@ -146,11 +146,11 @@ def table_too_coarse(model: UncertainModel, resolution: int) -> bool:
 
 def tabulate_fields(model: UncertainModel, generator: torch.Generator, resolution: int) -> FieldStore:
     """Per-copy tables for a product model (what scales); the ensemble itself where one table would be too
-    coarse or too large (:func:`table_too_coarse`) and the model carries its ensemble origin; else one
+    coarse or too large (:func:`table_unsuitable`) and the model carries its ensemble origin; else one
     table over the dims the fields use."""
     if isinstance(model, ProductModel) and model.factors:
         return ProductFields.tabulate(model, generator, resolution)
-    if model.origin and table_too_coarse(model, resolution):
+    if model.origin and table_unsuitable(model, resolution):
         return EnsembleFields.from_model(model)
     return TabulatedFields.tabulate(model, generator, resolution)
 
@@ -185,5 +185,5 @@ def fields_from_dict(d: dict) -> FieldStore:
     return TabulatedFields(StateTable.from_state_dict(d["table"]), int(d["state_dim"]), int(d["control_dim"]))
 
 
-__all__ = ["TabulatedFields", "ProductFields", "EnsembleFields", "table_too_coarse", "tabulate_fields", "tabulated_model", "tabulated_for_training", "fields_from_dict", "pack_fields",
+__all__ = ["TabulatedFields", "ProductFields", "EnsembleFields", "table_unsuitable", "tabulate_fields", "tabulated_model", "tabulated_for_training", "fields_from_dict", "pack_fields",
            "unpack_fields", "unpack_fields_np"]

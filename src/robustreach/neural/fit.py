@@ -12,7 +12,7 @@ from ..systems.edges import EdgeFoldedFailure
 from ..uncertainty.model import UncertainModel
 from .config import ValueTrainingConfig
 from .data import CollocationData
-from .fields import table_too_coarse, tabulated_for_training
+from .fields import table_unsuitable, tabulated_for_training
 from .module import ValueModule
 from .value import NeuralValue, failure_function, failure_owner
 
@@ -118,5 +118,5 @@ def fit_value(model: UncertainModel, failure: Any, horizon: float, config: Value
     edges = solved.describe() if isinstance(solved, EdgeFoldedFailure) else None
     # The checkpoint keeps the table trained on, unless one table is too coarse and the ensemble itself can be
     # kept (above 4 field dims): then the stored fields are the ensemble's, as certification and filters use.
-    kept = source if source.origin and table_too_coarse(source, config.table_resolution) else model
+    kept = source if source.origin and table_unsuitable(source, config.table_resolution) else model
     return NeuralValue.from_model(net, kept, failure, system, config.table_resolution, config.seed, info, edges)
