@@ -131,11 +131,12 @@ class GymStudyConfig:
     def __post_init__(self) -> None:
         """Apply the env's :data:`PROFILES` entry to every setting still at its cart-pole default (so
         ``--env InvertedDoublePendulum-v5`` alone runs the double pendulum's study)."""
-        profile = PROFILES.get(self.env)
-        if profile is None:
+        make = PROFILES.get(self.env)
+        if make is None:
             return
+        profile = make()
         for f in fields(self):
-            value = profile().get(f.name, MISSING)
+            value = profile.get(f.name, MISSING)
             default = f.default if f.default is not MISSING else f.default_factory()  # type: ignore[misc]
             if value is not MISSING and getattr(self, f.name) == default:
                 setattr(self, f.name, value)
