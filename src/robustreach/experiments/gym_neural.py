@@ -39,7 +39,7 @@ def neural_sets(models: dict, system, cfg: GymStudyConfig, dt: float, out: Path,
     values, filters = {}, {}
     metrics["neural"] = {}
     for name, (kind, file, filter_name) in NEURAL_SETS.items():
-        started = _now()
+        started = time.perf_counter()
         neural = fit_value(models[kind], system, horizon, training, trainer_kwargs=device_arguments(cfg.trainer),
                            system=system.describe())
         filt = DiscreteSafetyFilter(neural, outside="safe", dt=dt, candidates=candidates, substeps=cfg.substeps,
@@ -49,12 +49,14 @@ def neural_sets(models: dict, system, cfg: GymStudyConfig, dt: float, out: Path,
                                        substeps=cfg.substeps, require="failure", failure=system.failure,
                                        policy=policy, seed=cfg.seed)
         neural.level = cert.level
-        neural.info["sample_and_hold"] = {"dt": dt, "certificate": cert.describe(), "certified": cert.certified}
+        # Add the certificate to what the fit recorded of the hold (dt, holds, controls, sub-steps), not replace it.
+        neural.info["sample_and_hold"] = {**neural.info.get("sample_and_hold", {}), "dt": dt,
+                                          "certificate": cert.describe(), "certified": cert.certified}
         neural.save(out / file)
         values[name], filters[filter_name] = neural, filt
         metrics["neural"][name] = {"certificate": cert.describe(), "level": cert.level, "certified": cert.certified,
                                    "levels": cert.levels, "starts_above": cert.starts_above, "refuted": cert.refuted,
-                                   "train_time_s": neural.info.get("train_time_s"), "wall_s": _now() - started,
+                                   "train_time_s": neural.info.get("train_time_s"), "wall_s": time.perf_counter() - started,
                                    "filter": "one-hold look-ahead on the neural value (gradient-sign adversary)"}
         log(f"{name}: held neural fit over {cfg.holds} holds; {cert.describe()}")
         lap(f"{name}_s", started)
@@ -64,10 +66,6 @@ def neural_sets(models: dict, system, cfg: GymStudyConfig, dt: float, out: Path,
 def share_points(system, count: int, seed: int) -> torch.Tensor:
     """Uniform states of the domain at which the sets' shares of the box are measured."""
     return system.domain.sample(count, generator=torch.Generator().manual_seed(seed + 11))
-
-
-def _now() -> float:
-    return time.perf_counter()
 
 
 __all__ = ["NEURAL_SETS", "neural_sets", "share_points"]
