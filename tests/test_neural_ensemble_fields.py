@@ -114,3 +114,46 @@ def test_the_neural_sample_and_hold_filter_applies_the_nominal_control_exactly_w
     assert 0 < d.intervened.mean() < 1  # both branches are exercised
     with pytest.raises(ValueError, match="needs dt"):
         DiscreteSafetyFilter(load_value(path))
+
+
+@pytest.mark.parametrize("kind", ["ours", "mean", "partial"])
+def test_the_ensembles_numpy_mirror_gives_the_torch_fields_and_serves_small_batches(kind, double_pendulum, tmp_path):
+    """The filter's few-state path (numpy) and the batch path (torch) are the same model: every bound kind
+    stored as weights, with the declared kinematic rows, agrees to float32 rounding."""
+    system, model, net = double_pendulum
+    ens = _ensemble(system, 7, [1, 2, 3, 4, 5])
+    kmodel = build_uncertain_model(system, BoundsConfig(kind=kind, ensemble=None), ens)
+    store = load_value(NeuralValue.from_model(net, kmodel, system, table_resolution=31).save(tmp_path / "k.ckpt")
+                       ).field_store
+    assert isinstance(store, EnsembleFields) and store.numpy_model is not None
+    x = system.domain.sample(40, generator=torch.Generator().manual_seed(8)).double().numpy()
+    small = store.fields_np(x)  # 40 <= NUMPY_MAX_STATES: the mirror
+    big = store.fields_np(np.concatenate([x] * 2))  # 80: torch
+    f = kmodel.fields(torch.as_tensor(x, dtype=torch.float32))
+    for got, other, want in zip(small, big, (f.f1, f.f2, f.D1, f.D2)):
+        assert got.dtype == np.float64
+        np.testing.assert_allclose(got, want.double().numpy(), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(got, other[:40], rtol=1e-5, atol=1e-5)
+    kin = system.kinematic_rows()
+    assert kin and all(np.array_equal(small[0][:, i], x[:, j]) for i, j in kin.items())
+    assert all(np.all(small[2][:, i] == 0) for i in kin)
+
+
+@pytest.mark.parametrize("activation", ["relu", "tanh", "softplus", "silu", "elu"])
+def test_the_numpy_mirror_follows_each_activation_and_refuses_one_it_lacks(activation):
+    from robustreach.ensemble.numpy_mirror import NumpyEnsemble
+
+    pendulum = make_system("inverted_pendulum")
+    torch.manual_seed(0)
+    ens = EnsembleModule(2, 1, num_members=3, hidden=(8, 8), activation=activation, std_ddof=1,
+                         periodic_inputs=[0])
+    rng = np.random.default_rng(2)
+    ens.fit_normalisation(TransitionDataset(rng.normal(0, 2, (64, 2)), rng.uniform(-3, 3, (64, 1)),
+                                            rng.normal(1, 5, (64, 2))))
+    x = pendulum.domain.sample(16, generator=torch.Generator().manual_seed(1))
+    mirror = NumpyEnsemble.from_module(ens)
+    with torch.no_grad():
+        want = ens.moments(x)
+    for got, w in zip(mirror.moments(x.double().numpy()), want):
+        np.testing.assert_allclose(got, w.double().numpy(), rtol=1e-5, atol=1e-6)
+    assert NumpyEnsemble.from_module(EnsembleModule(2, 1, num_members=2, activation="gelu")) is None

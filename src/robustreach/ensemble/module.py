@@ -26,9 +26,11 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import lightning.pytorch as pl
+import numpy as np
 import torch
 from torch import Tensor
 
+from ..arrays import is_tensor, namespace
 from ..data.dataset import TransitionDataset
 from ..trusted_load import CheckpointReadError, check_finite, load_trusted
 from .vectorised import ControlAffineEnsembleNet
@@ -39,6 +41,30 @@ CHECKPOINT_KIND = "robustreach-ensemble-v1"
 def _safe_scale(scale: Tensor) -> Tensor:
     # A constant feature or label (std 0) gets scale 1: standardising it would divide by zero.
     return torch.where(scale > 1e-8, scale, torch.ones_like(scale))
+
+
+def raw_features(x: Any, input_dims: Sequence[int], periodic_inputs: Sequence[int]) -> Any:
+    """``phi(x) (B, d)`` of a torch or numpy batch: the chosen dims in order, a periodic dim as ``sin, cos``."""
+    xp = namespace(x)
+    cols = []
+    for i in input_dims:
+        cols += [xp.sin(x[:, i]), xp.cos(x[:, i])] if i in periodic_inputs else [x[:, i]]
+    return xp.stack(cols, -1)
+
+
+def physical_units(g1: Any, g2: Any, label_mean: Any, label_std: Any, control_scale: Any) -> tuple[Any, Any]:
+    """Members' standardised outputs in physical units (module docstring): ``f1 (K, B, n)``, ``f2 (K, B, n, m)``."""
+    return label_mean + label_std * g1, label_std[:, None] * g2 / control_scale
+
+
+def member_moments(f1: Any, f2: Any, ddof: int) -> tuple[Any, Any, Any, Any]:
+    """``(f1bar, f2bar, sigma1, sigma2)`` over the members (axis 0) of torch or numpy arrays."""
+    if is_tensor(f1):
+        return f1.mean(0), f2.mean(0), f1.std(0, correction=ddof), f2.std(0, correction=ddof)
+    # By hand: numpy's std costs ~10 us of Python a call, the filter's whole budget for a tiny batch.
+    m1, m2 = f1.mean(0), f2.mean(0)
+    d1, d2, k = f1 - m1, f2 - m2, f1.shape[0] - ddof
+    return m1, m2, np.sqrt((d1 * d1).sum(0) / k), np.sqrt((d2 * d2).sum(0) / k)
 
 
 class EnsembleModule(pl.LightningModule):
@@ -120,13 +146,7 @@ class EnsembleModule(pl.LightningModule):
     # ---------------------------------------------------------------- normalisation
     def features(self, x: Tensor) -> Tensor:
         """Raw features ``phi(x) (B, d)``: chosen dims in order, a periodic dim as ``sin, cos``."""
-        cols = []
-        for i in self.input_dims:
-            if i in self.periodic_inputs:
-                cols += [torch.sin(x[:, i]), torch.cos(x[:, i])]
-            else:
-                cols.append(x[:, i])
-        return torch.stack(cols, dim=-1)
+        return raw_features(x, self.input_dims, self.periodic_inputs)
 
     @torch.no_grad()
     def fit_normalisation(self, data: TransitionDataset) -> None:
@@ -184,10 +204,7 @@ class EnsembleModule(pl.LightningModule):
         """Every member's ``f1 (K, B, n)`` and ``f2 (K, B, n, m)`` in physical units."""
         self._check_fitted()
         g1, g2 = self.standardised_members(self._as_input(x))
-        s_y = self.label_std
-        f1 = self.label_mean + s_y * g1
-        f2 = s_y[:, None] * g2 / self.control_scale
-        return f1, f2
+        return physical_units(g1, g2, self.label_mean, self.label_std, self.control_scale)
 
     def nominal(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """The ensemble mean ``f1bar (B, n)``, ``f2bar (B, n, m)``."""
@@ -202,9 +219,7 @@ class EnsembleModule(pl.LightningModule):
 
     def moments(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """``(f1bar, f2bar, sigma1, sigma2)`` from one pass over the members (nominal + std in one)."""
-        f1, f2 = self.members(x)
-        ddof = self.hparams.std_ddof
-        return f1.mean(0), f2.mean(0), f1.std(0, correction=ddof), f2.std(0, correction=ddof)
+        return member_moments(*self.members(x), self.hparams.std_ddof)
 
     def predict(self, x: Tensor, u: Tensor) -> Tensor:
         """The nominal model's ``xdot = f1bar + f2bar u``, shape ``(B, n)``."""

@@ -16,8 +16,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..ensemble.numpy_mirror import NumpyEnsemble
 from ..uncertainty.model import ModelFields, UncertainModel
 
+# Batches up to this size take the numpy mirror: beyond it torch's vectorised matmuls win.
+NUMPY_MAX_STATES = 64
 NumpyFields = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
@@ -33,8 +36,11 @@ class EnsembleFields:
 
         self.hparams, self.state_dict, self.bounds, self.system = dict(hparams), dict(state_dict), dict(bounds), system
         ensemble = ensemble_from_payload(self.hparams, self.state_dict, "the neural checkpoint's ensemble")
-        self.model: UncertainModel = build_uncertain_model(rebuild_system(system),
-                                                           BoundsConfig(**{**self.bounds, "ensemble": None}), ensemble)
+        plant, cfg = rebuild_system(system), BoundsConfig(**{**self.bounds, "ensemble": None})
+        self.model: UncertainModel = build_uncertain_model(plant, cfg, ensemble)
+        # The same builders on the ensemble's numpy mirror: the filter's few-state queries skip torch.
+        mirror = NumpyEnsemble.from_module(ensemble)
+        self.numpy_model = None if mirror is None else build_uncertain_model(plant, cfg, mirror)
         self.state_dim, self.control_dim = self.model.state_dim, self.model.control_dim
 
     @classmethod
@@ -52,7 +58,13 @@ class EnsembleFields:
         return self.model.fields(torch.as_tensor(x, dtype=torch.float32))
 
     def fields_np(self, x: np.ndarray) -> NumpyFields:
-        f = self.fields(torch.as_tensor(np.asarray(x), dtype=torch.float32))
+        """Float64 fields at ``x`` ``(B, n)``: up to :data:`NUMPY_MAX_STATES` states through the numpy mirror
+        (float64), larger batches through torch (float32); the two agree to float32 rounding."""
+        x = np.asarray(x, dtype=np.float64)
+        if self.numpy_model is not None and x.shape[0] <= NUMPY_MAX_STATES:
+            f = self.numpy_model.fields_fn(x)
+            return f.f1, f.f2, f.D1, f.D2
+        f = self.fields(torch.as_tensor(x, dtype=torch.float32))
         return tuple(t.double().numpy() for t in (f.f1, f.f2, f.D1, f.D2))  # type: ignore[return-value]
 
     def to_dict(self) -> dict:

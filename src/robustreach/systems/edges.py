@@ -68,13 +68,16 @@ def axis_ramps(points: Tensor, box: Box, scale: float, band: float = EDGE_BAND) 
 def axis_ramps_np(x: np.ndarray, axes: list[tuple[int, float, float]], scale: float,
                   band: float) -> tuple[np.ndarray, np.ndarray]:
     """:func:`axis_ramps` ``(B, A)`` for a float64 batch and their gradients ``(B, A, n)`` (closed form)."""
-    values, grads = np.zeros((len(x), len(axes))), np.zeros((len(x), len(axes), x.shape[1]))
-    for j, (i, lo, hi) in enumerate(axes):
-        k = scale / (band * (hi - lo))
-        low = x[:, i] - lo <= hi - x[:, i]
-        values[:, j] = k * np.where(low, x[:, i] - lo, hi - x[:, i])
-        grads[:, j, i] = np.where(low, k, -k)
-    return values, grads
+    grads = np.zeros((len(x), len(axes), x.shape[1]))
+    if not axes:
+        return np.zeros((len(x), 0)), grads
+    # All axes at once (a filter call on one state pays per numpy call, not per flop).
+    idx, lo, hi = (np.array(c) for c in zip(*axes))
+    k = scale / (band * (hi - lo))
+    below, above = x[:, idx] - lo, hi - x[:, idx]
+    low = below <= above
+    grads[:, np.arange(len(axes)), idx] = np.where(low, k, -k)
+    return k * np.where(low, below, above), grads
 
 
 def edge_margin(points: Tensor, box: Box, scale: float, band: float = EDGE_BAND) -> Tensor | None:

@@ -7,9 +7,11 @@ from __future__ import annotations
 import math
 from typing import Protocol
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from ..arrays import is_tensor, namespace
 from ..errors import ConfigError
 from ..systems.base import ControlAffineSystem, ControlBox, StateDomain
 from .model import ModelFields, UncertainModel
@@ -54,7 +56,8 @@ def mean_dynamics(ensemble: EnsembleLike, controls: ControlBox, domain: StateDom
     """Baseline 1: the ensemble mean with no uncertainty."""
     def fields(x: Tensor) -> ModelFields:
         f1, f2 = ensemble.nominal(x)
-        return ModelFields(f1, f2, torch.zeros_like(f1), torch.zeros_like(f2))
+        xp = namespace(f1)  # torch, or numpy for a numpy ensemble (EnsembleFields' one-state path)
+        return ModelFields(f1, f2, xp.zeros_like(f1), xp.zeros_like(f2))
 
     return UncertainModel(fields, controls, domain, "mean", {}, _input_dims(ensemble))
 
@@ -104,11 +107,13 @@ def partial_game(model: UncertainModel) -> UncertainModel:
 
     That is the full game with ``D1 + D3`` and ``D2 = 0``; it is never less conservative than ``model``.
     """
-    lo, hi = model.controls.tensors()
-    reach = torch.maximum(lo.abs(), hi.abs())
+    reach_np = np.maximum(np.abs(model.controls.lo), np.abs(model.controls.hi))
+    reach = torch.as_tensor(reach_np)
 
     def fields(x: Tensor) -> ModelFields:
         f = model.fields_fn(x)
+        if not is_tensor(f.D2):  # a numpy model's fields (EnsembleFields' one-state path)
+            return ModelFields(f.f1, f.f2, f.D1 + (f.D2 * reach_np).sum(-1), np.zeros_like(f.D2))
         D3 = (f.D2 * reach.to(f.D2)).sum(-1)
         return ModelFields(f.f1, f.f2, f.D1 + D3, torch.zeros_like(f.D2))
 

@@ -11,6 +11,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from ..arrays import is_tensor
 from .model import ModelFields, UncertainModel
 
 
@@ -46,10 +47,16 @@ def with_kinematic_rows(model: UncertainModel, system: Any) -> UncertainModel:
 
     def fields(x: Tensor) -> ModelFields:
         f = inner(x)
-        f1, f2, D1, D2 = f.f1.clone(), f.f2.clone(), f.D1.clone(), f.D2.clone()
-        f1[:, rows_i.to(x.device)] = x[:, rows_j.to(x.device)].to(f1)
+        if not is_tensor(f.f1):  # a numpy model's fields (EnsembleFields' one-state path)
+            i, j = list(rows), list(rows.values())
+            f1, f2, D1, D2 = f.f1.copy(), f.f2.copy(), f.D1.copy(), f.D2.copy()
+            f1[:, i] = x[:, j]
+        else:
+            i, j = rows_i.to(x.device), rows_j.to(x.device)
+            f1, f2, D1, D2 = f.f1.clone(), f.f2.clone(), f.D1.clone(), f.D2.clone()
+            f1[:, i] = x[:, j].to(f1)
         for t in (f2, D1, D2):
-            t[:, rows_i.to(x.device)] = 0
+            t[:, i] = 0
         return ModelFields(f1, f2, D1, D2)
 
     dims = model.input_dims
