@@ -1,7 +1,7 @@
 """Latency and throughput of SafetyFilter.filter for a grid and a neural checkpoint.
 
 Targets (issue 5, this 2-core CPU): one call on one state <= 50 us (grid) and <= 500 us (neural);
->= 1,000,000 states/s on a batch of 100,000 (grid). Each figure is the median of many
+>= 1,000,000 states/s on a batch of 100,000 (grid). A neural checkpoint above 4 dims: <= 1 ms (issue 13). Each figure is the median of many
 ``time.perf_counter`` measurements. Without a shipped checkpoint the script builds a stand-in of the
 same kind (a solved true-pendulum grid; an untrained value network of the default architecture, whose
 latency does not depend on its weights) and says so.
@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 GRID_CKPT = ROOT / "checkpoints" / "pendulum" / "robust_grid.npz"
 NEURAL_CKPT = ROOT / "checkpoints" / "pendulum" / "robust_neural.ckpt"
 TARGETS = {"grid": 50e-6, "neural": 500e-6}
+HIGH_DIM_NEURAL_TARGET = 1e-3  # issue 13: a neural checkpoint above 4 dims (e.g. the 6-D double pendulum's)
 BATCH_TARGET = 1e6
 
 
@@ -81,6 +82,8 @@ def bench(label: str, path: Path, kind: str, repeats: int, batch: int) -> list[t
     u = np.zeros(m)
     xt, ut = torch.tensor(x_in), torch.zeros(m)
     target = TARGETS[kind]
+    if kind == "neural" and f.value_function.state_dim > 4:
+        target = HIGH_DIM_NEURAL_TARGET
     for name, fn in [
         ("filter, 1 state, passes nominal (numpy)", lambda: f.filter(x_in, u)),
         ("filter, 1 state, intervenes (numpy)", lambda: f.filter(x_out, u)),

@@ -3,8 +3,8 @@
 A neural checkpoint that keeps the ensemble itself (:mod:`robustreach.neural.ensemble_fields`) evaluates
 it on every filter call. At one state the members' forward pass is a handful of matrix-vector products,
 and through torch its cost is mostly dispatch around them: for 5 members of 3 x 256 on the 6-D double
-pendulum the torch fields took about 3x this mirror's time (``scripts/bench_filter.py``). The mirror
-shares the module's feature map, unit conversion and member moments (:func:`~.module.raw_features`,
+pendulum the torch fields took 550-620 us against this mirror's 250-280 us. The mirror shares the
+module's feature map, unit conversion and member moments (:func:`~.module.raw_features`,
 :func:`~.module.physical_units`, :func:`~.module.member_moments`); only the stacked matmuls are its own.
 Like torch it runs the members in float32 (the units and moments in float64), so the two agree to
 float32 rounding. :meth:`NumpyEnsemble.from_module` returns ``None`` for an activation it does not mirror.
@@ -67,7 +67,8 @@ class NumpyEnsemble:
         if x.ndim != 2 or x.shape[-1] != self.state_dim:
             raise ValueError(f"states must have shape (B, {self.state_dim}), got {x.shape}")
         z = (raw_features(x, self.input_dims, self.periodic_inputs) - self.feature_mean) / self.feature_std
-        h = np.broadcast_to(z.astype(np.float32), (len(self.layers[0][0]), *z.shape))  # (2K, B, d): NN1 and NN2 of each member
+        # (2K, B, d): the NN1 and NN2 nets of every member see the same features.
+        h = np.broadcast_to(z.astype(np.float32), (len(self.layers[0][0]), *z.shape))
         for w, b in self.layers:
             h = self._act(np.matmul(h, w) + b)
         K = self.num_members

@@ -58,8 +58,8 @@ class EnsembleFields:
         return self.model.fields(torch.as_tensor(x, dtype=torch.float32))
 
     def fields_np(self, x: np.ndarray) -> NumpyFields:
-        """Float64 fields at ``x`` ``(B, n)``: up to :data:`NUMPY_MAX_STATES` states through the numpy mirror
-        (float64), larger batches through torch (float32); the two agree to float32 rounding."""
+        """Float64 fields at ``x`` ``(B, n)``: up to :data:`NUMPY_MAX_STATES` states through the ensemble's
+        numpy mirror, larger batches through torch; both run the members in float32 and agree to its rounding."""
         x = np.asarray(x, dtype=np.float64)
         if self.numpy_model is not None and x.shape[0] <= NUMPY_MAX_STATES:
             f = self.numpy_model.fields_fn(x)
