@@ -10,7 +10,7 @@ from robustreach.checkpoints import load_value
 from robustreach.ensemble import EnsembleModule
 from robustreach.experiments.gym_config import DECLARATIONS
 from robustreach.filter.discrete import DiscreteSafetyFilter
-from robustreach.neural.ensemble_fields import EnsembleFields
+from robustreach.neural.ensemble_fields import NUMPY_MAX_STATES, EnsembleFields
 from robustreach.neural.fields import TabulatedFields, table_unsuitable
 from robustreach.neural.held_residual import held_step, worst_held_values
 from robustreach.neural.networks import NetworkConfig, ValueNetwork
@@ -126,14 +126,17 @@ def test_the_ensembles_numpy_mirror_gives_the_torch_fields_and_serves_small_batc
     store = load_value(NeuralValue.from_model(net, kmodel, system, table_resolution=31).save(tmp_path / "k.ckpt")
                        ).field_store
     assert isinstance(store, EnsembleFields) and store.numpy_model is not None
-    x = system.domain.sample(40, generator=torch.Generator().manual_seed(8)).double().numpy()
-    small = store.fields_np(x)  # 40 <= NUMPY_MAX_STATES: the mirror
-    big = store.fields_np(np.concatenate([x] * 2))  # 80: torch
+    x = system.domain.sample(NUMPY_MAX_STATES, generator=torch.Generator().manual_seed(8)).double().numpy()
+    small = store.fields_np(x)  # the mirror
+    big = store.fields_np(np.concatenate([x] * 2))  # torch
     f = kmodel.fields(torch.as_tensor(x, dtype=torch.float32))
-    for got, other, want in zip(small, big, (f.f1, f.f2, f.D1, f.D2)):
+    mirrored = store.numpy_model.fields_fn(x)
+    for got, other, want, m in zip(small, big, (f.f1, f.f2, f.D1, f.D2), (mirrored.f1, mirrored.f2, mirrored.D1,
+                                                                           mirrored.D2)):
+        np.testing.assert_array_equal(got, m)  # the few-state path is the mirror's
         assert got.dtype == np.float64
         np.testing.assert_allclose(got, want.double().numpy(), rtol=1e-5, atol=1e-5)
-        np.testing.assert_allclose(got, other[:40], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(got, other[:len(x)], rtol=1e-5, atol=1e-5)
     kin = system.kinematic_rows()
     assert kin and all(np.array_equal(small[0][:, i], x[:, j]) for i, j in kin.items())
     assert all(np.all(small[2][:, i] == 0) for i in kin)

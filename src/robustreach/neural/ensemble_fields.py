@@ -19,8 +19,9 @@ from torch import Tensor
 from ..ensemble.numpy_mirror import NumpyEnsemble
 from ..uncertainty.model import ModelFields, UncertainModel
 
-# Batches up to this size take the numpy mirror: beyond it torch's vectorised matmuls win.
-NUMPY_MAX_STATES = 64
+# Batches up to this size take the numpy mirror; torch wins from about 64 states (measured on the 6-D
+# double pendulum: 260 against 670 us at 1 state, 1.1 against 1.7 ms at 16, 6.4 against 4.1 ms at 64).
+NUMPY_MAX_STATES = 16
 NumpyFields = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
