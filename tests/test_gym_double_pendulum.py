@@ -54,6 +54,8 @@ def test_metrics_json_has_the_cart_poles_layout_with_the_neural_rows(study):
     for name in ("ours_neural", "mean_neural"):
         cert = on_disk["neural"][name]
         assert isinstance(cert["certified"], bool) and "4 holds" in cert["certificate"]
+        # The certificate's starts are states of the fitted set (V > 0), so every one counts for level 0.
+        assert cert["starts_above"][0] == cert["certify_starts"] <= 64 and cert["certify_proposals"] > 0
         assert 0.0 <= on_disk["safe_share"][name] <= 1.0
     for name, rate in row["failure_rate"].items():  # None only where the set had no start
         assert (rate is None) == (name != "unfiltered" and on_disk["starts"][name] == 0)
@@ -72,3 +74,26 @@ def test_the_checkpoints_carry_the_ensemble_the_certified_level_and_a_working_fi
         x = system.domain.sample(16).numpy()
         u, acted = filt.filter(x, np.zeros((16, 1)))
         assert u.shape == (16, 1) and np.all(np.abs(u) <= 1.0) and acted.dtype == bool
+
+
+def test_certification_starts_are_uniform_states_of_the_set_however_small():
+    """A set of about 0.1% of the box still yields its count of starts, all inside, spread over the set."""
+    from robustreach.experiments.gym_neural import starts_in_set
+
+    class Corner:  # V > 0 where every x_i < -edge: at edge 0.8 a corner of 0.1% of [-1, 1]^3, at 1 nowhere
+        level = 0.0
+
+        def __init__(self, edge: float) -> None:
+            self.edge = edge
+
+        def solved_box(self):
+            return np.full(3, -1.0), np.full(3, 1.0)
+
+        def value(self, x):
+            return (-self.edge - x).amin(-1)
+
+    x, drawn = starts_in_set(Corner(0.8), 500, seed=0, batch=10_000)
+    assert x.shape == (500, 3) and bool((x < -0.8).all()) and drawn >= 300_000  # about 500 / 0.001
+    assert float(x.min()) < -0.99 and float(x.max()) > -0.81  # spread over the whole corner, not one spot
+    none, drawn = starts_in_set(Corner(1.0), 10, seed=0, batch=1_000, max_proposals=5_000)
+    assert none.shape == (0, 3) and drawn == 5_000

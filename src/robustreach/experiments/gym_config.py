@@ -87,7 +87,8 @@ class GymStudyConfig:
             measured: no fewer failures, larger checkpoints, so off by default).
         continuous_horizon, accuracy: the continuous-time grid solve shown for comparison.
         neural: also solve ours with the neural solver (certified for the hold); value: its training.
-        certify_samples: starts of the neural value's sample-and-hold certification and of its margin.
+        certify_samples: starts of the neural value's sample-and-hold certification and of its margin (the
+            no-grid study draws them uniform in the fitted set ``V > 0``, the cart-pole's from the box).
         certify_holds: holds each certification rollout lasts (0: ``holds``; the double pendulum: its 5 s episode).
         slice_dims: the two states of the sets' slice figure (the others at 0).
         episodes, steps: closed loop per policy and filter (the env's own dt per step).

@@ -4,7 +4,7 @@ Each set is a held neural fit of the discrete-time robust value (``ValueTraining
 plant holds each action for ``dt``), its level raised until worst-case held-control rollouts on the
 learned model, under the filter's own best held control, avoid the failure set for ``certify_holds`` holds
 from every tested start above it (:func:`~robustreach.grid.discrete_certify.certify_sample_and_hold`,
-empirical), and filtered by the one-hold look-ahead on the neural value itself
+empirical; the starts are uniform in the fitted set, :func:`starts_in_set`), and filtered by the one-hold look-ahead on the neural value itself
 (:class:`~robustreach.filter.neural_held.NeuralHeldStep`). The checkpoints keep the ensemble's own weights
 (:mod:`robustreach.neural.ensemble_fields`), not a table.
 """
@@ -45,7 +45,8 @@ def neural_sets(models: dict, system, cfg: GymStudyConfig, dt: float, out: Path,
         filt = DiscreteSafetyFilter(neural, outside="safe", dt=dt, candidates=candidates, substeps=cfg.substeps,
                                     model=models[kind])
         policy = lambda x, s=filt.step: torch.as_tensor(s.best(x.double().numpy())[0])  # noqa: E731
-        cert = certify_sample_and_hold(neural, models[kind], dt, cfg.certify_samples, steps=cfg.certify_holds or cfg.holds,
+        starts, proposals = starts_in_set(neural, cfg.certify_samples, cfg.seed)
+        cert = certify_sample_and_hold(neural, models[kind], dt, starts, steps=cfg.certify_holds or cfg.holds,
                                        substeps=cfg.substeps, require="failure", failure=system.failure,
                                        policy=policy, seed=cfg.seed)
         neural.level = cert.level
@@ -56,6 +57,7 @@ def neural_sets(models: dict, system, cfg: GymStudyConfig, dt: float, out: Path,
         values[name], filters[filter_name] = neural, filt
         metrics["neural"][name] = {"certificate": cert.describe(), "level": cert.level, "certified": cert.certified,
                                    "levels": cert.levels, "starts_above": cert.starts_above, "refuted": cert.refuted,
+                                   "certify_starts": int(starts.shape[0]), "certify_proposals": proposals,
                                    "train_time_s": neural.info.get("train_time_s"), "wall_s": time.perf_counter() - started,
                                    "filter": "one-hold look-ahead on the neural value (gradient-sign adversary)"}
         log(f"{name}: held neural fit over {cfg.holds} holds; {cert.describe()}")
@@ -69,3 +71,24 @@ def share_points(system, count: int, seed: int) -> torch.Tensor:
 
 
 __all__ = ["NEURAL_SETS", "neural_sets", "share_points"]
+
+
+def starts_in_set(value, count: int, seed: int, batch: int = 100_000,
+                  max_proposals: int = 20_000_000) -> tuple[torch.Tensor, int]:
+    """Up to ``count`` states uniform in ``{V > value.level}`` (uniform box proposals, kept where inside) and
+    the number of proposals drawn.
+
+    A set of 0.1-0.3% of the box (the double pendulum's) leaves 2-6 of 2,000 uniform box states inside,
+    too few for the certificate to say anything; uniform states of the set itself are a uniform sample of
+    what the level has to certify. Stops at ``max_proposals`` with what it found (possibly none).
+    """
+    gen = torch.Generator().manual_seed(seed + 29)
+    lo, hi = (torch.as_tensor(b, dtype=torch.float64) for b in value.solved_box())
+    found, drawn, kept = [], 0, 0
+    while kept < count and drawn < max_proposals:
+        x = lo + (hi - lo) * torch.rand(batch, len(lo), generator=gen, dtype=torch.float64)
+        inside = x[value.value(x.float()).double() > value.level]
+        found.append(inside)
+        drawn, kept = drawn + batch, kept + inside.shape[0]
+    return torch.cat(found)[:count], drawn
+
