@@ -28,7 +28,8 @@ def test_checkpoint_round_trips_through_load_value_and_both_filters(tmp_path):
     u = np.random.default_rng(1).uniform(-2, 2, (64, 1))
     a, b = DiscreteSafetyFilter(value).decide(x, u), DiscreteSafetyFilter.from_checkpoint(path).decide(x, u)
     assert np.array_equal(a.control, b.control) and np.array_equal(a.next_value, b.next_value)
-    q = SafetyFilter.from_checkpoint(path).value(x)
+    with pytest.warns(UserWarning, match="does not check held steps"):  # allowed, with a pointer to load_filter
+        q = SafetyFilter.from_checkpoint(path).value(x)
     assert np.allclose(q, value.value_np(x))
     payload = dict(np.load(path))
     for key, bad in (("dt", np.array(-0.1)), ("dt", np.array(np.nan)), ("candidates", np.array([[9.0]]))):

@@ -2,7 +2,22 @@
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 from typing import Any
+
+
+def import_module(module_name: str):
+    """Import a module; if it is not found, look in the current folder too (console scripts omit it from
+    ``sys.path``, so ``robustreach ... my_robots:RailCart`` would otherwise not find ``./my_robots.py``)."""
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        here = os.getcwd()
+        if err.name != module_name.split(".")[0] or here in sys.path or "" in sys.path:
+            raise
+        sys.path.append(here)
+        return importlib.import_module(module_name)
 
 
 def resolve(path: str, what: str, error: type[Exception]) -> Any:
@@ -14,7 +29,7 @@ def resolve(path: str, what: str, error: type[Exception]) -> Any:
     if not sep or not module_name or not attr:
         raise error(f"{what} {path!r} is not an import path of the form package.module:name")
     try:
-        obj: Any = importlib.import_module(module_name)
+        obj: Any = import_module(module_name)
         for part in attr.split("."):
             obj = getattr(obj, part)
     except Exception as err:  # noqa: BLE001  (a user module may raise anything at import)
@@ -22,4 +37,4 @@ def resolve(path: str, what: str, error: type[Exception]) -> Any:
     return obj
 
 
-__all__ = ["resolve"]
+__all__ = ["import_module", "resolve"]

@@ -12,6 +12,7 @@ from typing import Callable, Literal
 import torch
 from torch import Tensor
 
+from .integrators import rk4_step
 from .systems import rebuild_system
 from .systems.base import StateDomain
 from .value import ValueFunction
@@ -71,16 +72,6 @@ def num_steps(horizon: float, dt: float) -> int:
     if not (dt > 0 and horizon >= 0 and math.isfinite(dt) and math.isfinite(horizon)):
         raise ValueError(f"need dt > 0 and a finite horizon >= 0, got dt={dt}, horizon={horizon}")
     return max(0, math.ceil(horizon / dt - 1e-9))
-
-
-def rk4_step(f: Callable[[Tensor], Tensor], x: Tensor, dt: float | Tensor) -> Tensor:
-    """Classical fourth-order Runge-Kutta step of ``x' = f(x)`` (``dt`` a number, or a tensor that broadcasts
-    against ``x``: one step length a row)."""
-    k1 = f(x)
-    k2 = f(x + 0.5 * dt * k1)
-    k3 = f(x + 0.5 * dt * k2)
-    k4 = f(x + dt * k3)
-    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 def simulate(advance: Callable[[Tensor, float], tuple[Tensor, Tensor, Tensor | None]], x: Tensor, m: int, dt: float,

@@ -18,7 +18,8 @@ from .registry import command
           "episodes": (int, 20, "episodes with and without the filter (the same starts)"),
           "steps": (int, 200, "steps an episode"),
           "start": (str, "inside", "inside (random states of the safe set, set in the plant) or env (its own resets)"),
-          "dt": (Optional[float], None, "step of a built-in plant without gym [s] (default 0.01; a gym env has its own)"),
+          "dt": (Optional[float], None, "step of a built-in plant without gym [s] (default 0.01, or a discrete-time "
+                                        "checkpoint's hold; a gym env has its own)"),
           "threshold": (float, 0.0, "the filter acts when V(x) <= level + threshold"),
           "mode": (str, "switch", "filter mode: switch or smooth"),
           "seed": (int, 0, "seeds starts, policies and the env"),
@@ -29,11 +30,12 @@ def evaluate_command(gym: GymEnvConfig, checkpoint: str, policy: str, episodes: 
 
     from ..evaluate.closed_loop import SystemPlant, compare_filtered, plot_closed_loop
     from ..files import write_json
-    from ..filter import SafetyFilter
+    from ..filter.loading import check_hold, filter_hold, load_filter
     from ..systems import rebuild_system
 
     options = {"threshold": threshold, "mode": mode, "outside": "safe"}
-    safety_filter = SafetyFilter.from_checkpoint(checkpoint, **options)
+    safety_filter = load_filter(checkpoint, **options)  # a discrete-time checkpoint: the sample-and-hold filter
+    hold = filter_hold(safety_filter)
     system = rebuild_system(safety_filter.value_function.system)
     if gym.env:
         from ..gym.env import EnvState, GymPlant, make_env
@@ -44,8 +46,9 @@ def evaluate_command(gym: GymEnvConfig, checkpoint: str, policy: str, episodes: 
         plant = GymPlant(env, EnvState(env, gym.state, system.state_dim))
         where = f"gym {gym.env}"
     else:
-        plant = SystemPlant(system, 0.01 if dt is None else dt)
+        plant = SystemPlant(system, dt if dt is not None else hold if hold is not None else 0.01)
         where = f"{system.name} (own dynamics)"
+    check_hold(safety_filter, plant.dt, where)
     metrics = compare_filtered(plant, safety_filter, lambda x: system.failure_np(x)[0], policy, episodes, steps,
                                start, seed)
     metrics.update(checkpoint=str(checkpoint), plant=where, system=system.name, config=resolved_config)

@@ -26,6 +26,13 @@ class GridConfig:
         save_times: evenly spaced snapshots ``V(x, tau)`` to keep in the checkpoint (null: none).
         device: ``cpu`` or ``cuda``.
         progress: show a progress bar.
+        hold: seconds a control is held (sample and hold: a gymnasium env's ``dt``). Set, the discrete-time
+            robust recursion is solved (:func:`robustreach.grid.discrete.solve_discrete`) over ``horizon /
+            hold`` holds (rounded; null horizon: to convergence), and the checkpoint carries ``hold`` as its
+            ``dt``: ``DiscreteSafetyFilter`` and ``evaluate`` then check every held step on the model's
+            worst-case box. Null: continuous time (``solver.*`` applies; the ``hold_*`` keys do not).
+        hold_substeps: sub-steps of the box integration over one hold (more: tighter boxes, larger set).
+        hold_controls: candidate held values per control component (the bounds, 0 and an even grid).
     """
 
     shape: list[int] = field(default_factory=lambda: [201, 201])
@@ -34,6 +41,9 @@ class GridConfig:
     save_times: int | None = None
     device: str = "cpu"
     progress: bool = True
+    hold: float | None = None
+    hold_substeps: int = 4
+    hold_controls: int = 3
 
 
 def resolve_accuracy(solver: SolverSettings, accuracy: str | None) -> SolverSettings:
@@ -61,6 +71,8 @@ def solve_grid(system: SystemConfig, model: BoundsConfig, grid: GridConfig, solv
     plant = system.build()
     uncertain = build_uncertain_model(plant, model)
     g = Grid.from_domain(plant.domain, grid.shape)
+    if grid.hold is not None:
+        return solve_held_grid(plant, uncertain, g, grid, out, resolved_config)
     solution = solve_brt(uncertain, plant.failure, g, settings, grid.horizon, save_times=grid.save_times,
                          device=grid.device, progress=grid.progress)
     # The checkpoint records the settings in effect and how the solve went (edges, monotonicity, settling).
@@ -77,4 +89,52 @@ def solve_grid(system: SystemConfig, model: BoundsConfig, grid: GridConfig, solv
               + ("; a longer horizon would shrink it further" if solution.late_change > 0.01 else ""))
     print(f"monotone in the horizon: largest rise of V between steps {solution.max_increase:.3g}")
     for note in solution.caveats:
+        warnings.warn(f"solve-grid: {note} (recorded in the checkpoint's config)")
+
+
+def hold_count(horizon: float | None, hold: float) -> int | None:
+    """Holds covering ``horizon`` seconds (rounded to the nearest whole hold; None: to convergence)."""
+    if not hold > 0:
+        raise ValueError(f"grid.hold must be a positive number of seconds, got {hold}")
+    if horizon is None:
+        return None
+    count = round(horizon / hold)
+    if count < 1 or abs(count * hold - horizon) > 1e-6 * max(1.0, horizon):
+        raise ValueError(f"grid.horizon={horizon} s is not a whole number of holds of grid.hold={hold} s "
+                         f"(nearest: {max(count, 1)} holds = {max(count, 1) * hold:g} s)")
+    return count
+
+
+def solve_held_grid(plant, uncertain, g, grid: GridConfig, out: str, resolved_config: dict) -> None:
+    """The sample-and-hold branch of ``solve-grid``: a :class:`~robustreach.grid.discrete_value.DiscreteGridValue`."""
+    import warnings
+
+    from ..grid.discrete import DiscreteSettings, solve_discrete
+    from ..grid.discrete_value import DiscreteGridValue
+
+    steps = hold_count(grid.horizon, grid.hold)
+    settings = DiscreteSettings(dt=grid.hold, substeps=grid.hold_substeps, controls_per_axis=grid.hold_controls)
+    save_every = None if not grid.save_times else max(1, -(-(steps or settings.max_steps) // grid.save_times))
+    solution = solve_discrete(uncertain, plant.failure, g, settings, steps, save_every=save_every,
+                              device=grid.device, progress=grid.progress)
+    config = {**resolved_config, "solve": solution.diagnostics()}
+    value = DiscreteGridValue.from_solution(solution, g, plant.describe(), plant.controls, plant.domain, config)
+    path = value.save(out)
+    if solution.converged:
+        stop = "converged: the set holds for ever"
+    elif steps is None:
+        stop = (f"did NOT converge within {settings.max_steps} holds: last change {solution.changes[-1]:.3g} > "
+                f"tolerance {settings.tolerance:g}; the value covers {solution.steps * grid.hold:g} s")
+    else:
+        stop = "horizon reached"
+    print(f"{uncertain.name}: {solution.steps} holds of {grid.hold:g} s ({stop}), boxes {solution.box_time:.2f} s, "
+          f"iteration {solution.wall_time:.2f} s; safe share {(solution.value > 0).float().mean():.1%}; wrote {path}")
+    if solution.late_change is not None:
+        print(f"settling: the safe set changed by {solution.late_change:.2%} of its size over the last 20% of the "
+              f"holds (time-to-go {solution.late_from:.3f} -> {solution.steps * grid.hold:.3f} s)"
+              + ("; more holds would shrink it further" if solution.late_change > 0.01 else ""))
+    if solution.info.get("unenclosed_share"):
+        print(f"note: {solution.info['unenclosed_share']:.2%} of (node, control) holds had no verified enclosure "
+              "and count as failure (a finer grid or a shorter hold helps)")
+    for note in solution.settings.caveats():
         warnings.warn(f"solve-grid: {note} (recorded in the checkpoint's config)")

@@ -33,7 +33,9 @@ class Plant(Protocol):
 
 
 class SystemPlant:
-    """A system with known dynamics as a plant: ``system.step`` (its own simulator) every ``dt``.
+    """A system with known dynamics as a plant sampled every ``dt``: each control held for ``dt``
+    (:meth:`~robustreach.systems.ControlAffineSystem.hold`: RK4 sub-steps of at most 0.01 s, or the system's
+    own simulator sub-stepped).
 
     ``reset(None, seed)`` draws a uniform random state of the domain (seeded: the same start each time).
     """
@@ -59,7 +61,7 @@ class SystemPlant:
 
     def step(self, u: np.ndarray) -> tuple[np.ndarray, bool, bool]:
         u_t = torch.as_tensor(np.asarray(u, np.float64))[None]
-        self._x = self.system.step(self._x, u_t, self.dt, self._gen)
+        self._x = self.system.hold(self._x, u_t, self.dt, self._gen)  # zero-order hold, sub-stepped
         return self._x[0].numpy().copy(), False, False
 
 

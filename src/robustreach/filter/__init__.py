@@ -3,6 +3,8 @@
 The smooth mode's projection lives beside the Hamiltonian (:mod:`robustreach.projection`); loading and
 system checks live in :mod:`robustreach.checkpoints`; both are re-exported here for convenience.
 
+``load_filter(path)`` gives a checkpoint the filter its guarantee is stated for (:mod:`.loading`).
+
 Names load on first use (PEP 562): ``from robustreach.filter import SafetyFilter`` imports the grid
 filter's path only, not the discrete or time-varying filters (which need torch).
 """
@@ -22,8 +24,9 @@ _WHERE = {
     "closest_feasible_control": "..projection",
     "TimeVaryingSafetyController": ".time_varying",
     "DiscreteSafetyFilter": ".discrete",
+    "load_filter": ".loading",
 }
-_SUBMODULES = ("inputs", "safety_filter", "time_varying", "discrete", "hold_margin")
+_SUBMODULES = ("inputs", "safety_filter", "time_varying", "discrete", "hold_margin", "loading")
 
 
 def __getattr__(name: str) -> Any:
@@ -42,4 +45,4 @@ def __dir__() -> list[str]:
 
 __all__ = ["SafetyFilter", "FilterDecision", "FilterInputError", "CheckpointError", "InputChecker",
            "closest_feasible_control", "check_system", "TimeVaryingSafetyController",
-           "DiscreteSafetyFilter"]
+           "DiscreteSafetyFilter", "load_filter"]

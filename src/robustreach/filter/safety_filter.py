@@ -33,6 +33,7 @@ from ..projection import closest_feasible_control
 from ..value import PointQuery, ValueFunction
 from .inputs import FilterInputError, InputChecker, InputKind
 
+DISCRETE_FORMAT = "robustreach-discrete-grid-v1"  # a sample-and-hold grid value (not imported here: torch)
 Margin = Union[float, Callable[[np.ndarray], np.ndarray]]
 
 
@@ -104,6 +105,11 @@ class SafetyFilter:
         value = load_value(path)
         if system is not None:
             check_system(value, system, str(path))
+        if getattr(value, "format", None) == DISCRETE_FORMAT:
+            import warnings
+            warnings.warn(f"{path} is a discrete-time value (holds of {value.dt:g} s); this continuous-time filter "
+                          "does not check held steps. robustreach.filter.load_filter gives it the DiscreteSafetyFilter "
+                          "its guarantee is stated for", stacklevel=2)
         return cls(value, **kwargs)
 
     # ------------------------------------------------------------------ public API

@@ -54,6 +54,7 @@ from ..uncertainty.model import ModelFields, UncertainModel
 from .discrete_boxes import FieldTable, candidate_controls, hold_boxes, hold_matrices
 from .discrete_minimum import MODES, PaddedGrid, block_minimum, cell_span, index_boxes
 from .grid import Grid
+from .settings import LATE_SHARE, late_set_change
 
 EDGES = ("conservative", "clip")
 # Outward widening (cells) of the boxes when stored in float32 index coordinates.
@@ -121,7 +122,9 @@ class DiscreteSolution:
     last change was at most the tolerance. box_time: seconds to compute the held-step boxes; wall_time:
     seconds of iterating; values, times: optional snapshots ``V_k`` at ``k dt`` (time-to-go). info:
     ``unenclosed_share`` (pairs whose hold had no verified enclosure at all: charged as failure) and ``window``
-    (the local Lipschitz bounds' half-widths in cells; None with global ones).
+    (the local Lipschitz bounds' half-widths in cells; None with global ones). late_from, late_change: for a
+    fixed number of holds, the share of the safe set at time-to-go ``late_from`` (the first hold past 80% of
+    them) that changed by the last hold, as :class:`~robustreach.grid.solver.GridSolution` reports it.
     """
 
     value: Tensor
@@ -141,6 +144,8 @@ class DiscreteSolution:
     values: Tensor | None = None
     times: Tensor | None = None
     info: dict = field(default_factory=dict)
+    late_from: float | None = None
+    late_change: float | None = None
 
     @property
     def dt(self) -> float:
@@ -154,6 +159,13 @@ class DiscreteSolution:
     @property
     def time_per_step(self) -> float:
         return self.wall_time / max(self.steps, 1)
+
+    def diagnostics(self) -> dict:
+        """A JSON-ready record of how the solve ran (for a checkpoint's config)."""
+        return {"dt": self.dt, "steps": self.steps, "converged": self.converged,
+                "final_change": self.changes[-1] if self.changes else None, "max_increase": self.max_increase,
+                "leaving_share": self.leaving_share, "unenclosed_share": self.info.get("unenclosed_share"),
+                "late_from": self.late_from, "late_change": self.late_change, "caveats": self.settings.caveats()}
 
 
 class HeldPairs:
@@ -293,12 +305,17 @@ def solve_discrete(model: UncertainModel | ModelFields, failure: Callable[[Tenso
     pairs = HeldPairs(grid, table, candidates, settings, edge_value, device)
     box_time = time.perf_counter() - t0
 
+    from tqdm.auto import tqdm
+
     v = l_values.clone()
     changes: list[float] = []
     max_increase = float("-inf")
     saved: list[tuple[float, Tensor]] = [(0.0, v.clone())] if save_every else []
     limit = steps if steps is not None else settings.max_steps
+    late_at = None if steps is None else max(1, int(round((1 - LATE_SHARE) * steps)))
+    late_before: Tensor | None = None
     converged = False
+    bar = tqdm(total=limit, unit="hold", desc="held-step solve", disable=not progress, leave=False, mininterval=0.5)
     t1 = time.perf_counter()
     k = 0
     for k in range(1, limit + 1):
@@ -309,13 +326,16 @@ def solve_discrete(model: UncertainModel | ModelFields, failure: Callable[[Tenso
         change = float((v - new).max())
         changes.append(change)
         v = new
+        if k == late_at:
+            late_before = v > 0
         if save_every and (k % save_every == 0 or k == limit):
             saved.append((k * settings.dt, v.clone()))
-        if progress:
-            print(f"step {k}/{limit}: max change {change:.3g}", flush=True)
+        bar.update(1)
+        bar.set_postfix_str(f"max change {change:.3g}", refresh=False)
         if change == 0.0 or (steps is None and change <= settings.tolerance):
             converged = True
             break
+    bar.close()
     wall = time.perf_counter() - t1
     if save_every and saved[-1][0] != k * settings.dt:
         saved.append((k * settings.dt, v.clone()))
@@ -327,7 +347,9 @@ def solve_discrete(model: UncertainModel | ModelFields, failure: Callable[[Tenso
                             candidates=candidates, settings=settings, steps=k, converged=converged, changes=changes,
                             max_increase=max_increase, edge_value=edge_value, box_time=box_time, wall_time=wall,
                             leaving_share=pairs.leaving_share, span=pairs.span, values=values, times=times,
-                            info={"unenclosed_share": pairs.unenclosed_share, "window": pairs.window})
+                            info={"unenclosed_share": pairs.unenclosed_share, "window": pairs.window},
+                            late_from=None if late_before is None else late_at * settings.dt,
+                            late_change=None if late_before is None else late_set_change(late_before, v > 0))
 
 
 __all__ = ["DiscreteSettings", "DiscreteSolution", "HeldPairs", "solve_discrete", "EDGES"]

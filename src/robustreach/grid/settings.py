@@ -14,6 +14,15 @@ Integrator = Literal["tvd_rk1", "tvd_rk2", "tvd_rk3"]
 Accuracy = Literal["low", "medium", "high", "very_high"]
 CompileFlag = Union[bool, Literal["auto", "fused"]]
 
+LATE_SHARE = 0.2  # a fixed-horizon solve reports how much its safe set changed over this last share
+
+
+def late_set_change(before: Any, after: Any) -> float:
+    """The share of the safe set ``before`` (a boolean array or tensor of nodes) that differs in ``after``:
+    the settling figure a fixed-horizon solve reports (near 0: the horizon was long enough)."""
+    return float((before != after).sum()) / max(int(before.sum()), 1)
+
+
 UPWIND_NAMES = ("first_order", "eno2", "eno3", "weno3", "weno5")
 INTEGRATOR_NAMES = ("tvd_rk1", "tvd_rk2", "tvd_rk3")
 DISSIPATION_NAMES = ("node", "local", "global")

@@ -32,11 +32,10 @@ from ..uncertainty.model import ModelFields, UncertainModel
 from .derivatives import upwind_gradients
 from .dissipation import cfl_time_step, lax_friedrichs
 from .grid import Grid
-from .settings import SolverSettings
+from .settings import LATE_SHARE, SolverSettings, late_set_change
 from .steppers import make_stepper
 from .time_integration import Euler, euler_step
 
-LATE_SHARE = 0.2  # a fixed-horizon solve reports how much its safe set changed over this last share
 
 
 @dataclass
@@ -212,8 +211,7 @@ def solve_brt(model: UncertainModel, failure: Callable[[Tensor], Tensor], grid: 
     late_from = late_change = None
     if late is not None:
         late_from, before = late
-        after = v > 0
-        late_change = float((before != after).sum()) / max(int(before.sum()), 1)
+        late_change = late_set_change(before, v > 0)
     return GridSolution(value=v, failure=l_values, fields=fields, steps=steps, stop_time=tau, horizon=horizon,
                         converged=converged, final_change=change, dt=dt_max, wall_time=wall - stepper.compile_time,
                         compile_time=stepper.compile_time, compiled=stepper.backend != "eager", values=values,

@@ -7,8 +7,9 @@ from typing import Any
 
 import numpy as np
 
-from ..filter import SafetyFilter
-from .env import EnvState, _gymnasium, check_action_space
+from ..filter import DiscreteSafetyFilter, SafetyFilter
+from ..filter.loading import check_hold, load_filter
+from .env import EnvState, _gymnasium, check_action_space, env_dt
 
 gymnasium = _gymnasium()
 
@@ -20,7 +21,9 @@ def _filter_accepts(name: str) -> bool:
 class SafetyFilterWrapper(gymnasium.ActionWrapper):
     """Filter every action through a :class:`~robustreach.filter.SafetyFilter` before the env applies it.
 
-    checkpoint: a value-function checkpoint path (grid ``.npz``, neural ``.ckpt``) or a ``SafetyFilter``.
+    checkpoint: a value-function checkpoint path (grid ``.npz``, neural ``.ckpt``; loaded with its own filter by
+    :func:`~robustreach.filter.load_filter`: a discrete-time value gets the sample-and-hold filter, whose hold must
+    be the env's ``dt``) or a built ``SafetyFilter`` / ``DiscreteSafetyFilter``.
     state: how to read the env's state (see :class:`~robustreach.gym.env.EnvState`; MuJoCo envs:
     ``concatenate(qpos, qvel)``). filter_options: :class:`SafetyFilter` arguments (``threshold``,
     ``mode``, ...); ``outside`` defaults to ``"safe"``: a state beyond the solved box gets the safety
@@ -35,7 +38,7 @@ class SafetyFilterWrapper(gymnasium.ActionWrapper):
                  **filter_options: Any) -> None:
         super().__init__(env)
         check_action_space(env)
-        if isinstance(checkpoint, SafetyFilter):
+        if isinstance(checkpoint, (SafetyFilter, DiscreteSafetyFilter)):
             if filter_options:
                 raise TypeError(f"filter options {sorted(filter_options)} apply only when the checkpoint is a path; "
                                 "this SafetyFilter is already built")
@@ -43,7 +46,8 @@ class SafetyFilterWrapper(gymnasium.ActionWrapper):
         else:
             if _filter_accepts("outside"):
                 filter_options.setdefault("outside", "safe")
-            self.safety_filter = SafetyFilter.from_checkpoint(checkpoint, **filter_options)
+            self.safety_filter = load_filter(checkpoint, **filter_options)
+        check_hold(self.safety_filter, env_dt(env), "this env")
         box = self.safety_filter.value_function.controls
         self._lo, self._hi = np.asarray(box.lo, np.float64), np.asarray(box.hi, np.float64)
         if env.action_space.shape != self._lo.shape:

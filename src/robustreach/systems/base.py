@@ -2,13 +2,17 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from ..integrators import rk4_step
 from .failure import FailureSet
+
+HOLD_SUBSTEP = 0.01  # s: the longest sub-step of ControlAffineSystem.hold (the authors' simulator step)
 
 if TYPE_CHECKING:
     import torch
@@ -208,6 +212,23 @@ class ControlAffineSystem(ABC):
     def step(self, x: Tensor, u: Tensor, dt: float, generator: torch.Generator | None = None) -> Tensor:
         """One simulator step (forward Euler, as the authors' data collection); periodic dims wrapped."""
         return self.domain.wrap(x + dt * self.dynamics(x, u))
+
+    def hold(self, x: Tensor, u: Tensor, dt: float, generator: torch.Generator | None = None,
+             max_step: float = HOLD_SUBSTEP) -> Tensor:
+        """The state after holding ``u`` for ``dt`` (zero-order hold: a plant sampled every ``dt``).
+
+        RK4 sub-steps of at most ``max_step`` on :meth:`dynamics`. A system with its own simulator (one that
+        overrides :meth:`step`: process noise, a lag) is held with sub-steps of that simulator instead. Not
+        :meth:`step` itself at ``dt``: forward Euler over a whole hold of 0.05-0.1 s is a different plant.
+        """
+        if not (dt > 0 and max_step > 0):
+            raise ValueError(f"need dt > 0 and max_step > 0, got dt={dt}, max_step={max_step}")
+        count = max(1, math.ceil(dt / max_step - 1e-9))
+        h = dt / count
+        own = type(self).step is not ControlAffineSystem.step
+        for _ in range(count):
+            x = self.step(x, u, h, generator) if own else self.domain.wrap(rk4_step(lambda z: self.dynamics(z, u), x, h))
+        return x
 
     def describe(self) -> dict:
         """A JSON-able identity of the system, stored in checkpoints to catch mismatches and to rebuild it

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .base import ControlAffineSystem, ControlBox, StateDomain
+from .base import HOLD_SUBSTEP, ControlAffineSystem, ControlBox, StateDomain
 from .registry import rebuild_system
 
 IMPORT_PATH = "robustreach.systems.product:ProductSystem"
@@ -155,6 +155,12 @@ class ProductSystem(ControlAffineSystem):
     def step(self, x: Tensor, u: Tensor, dt: float, generator: torch.Generator | None = None) -> Tensor:
         """Each copy's own simulator step (its own noise, lag or payload effects) on its own block."""
         return torch.cat([f.step(xb, u[..., c], dt, generator)
+                          for f, xb, c in zip(self.factors, self.blocks(x), self.control_slices)], dim=-1)
+
+    def hold(self, x: Tensor, u: Tensor, dt: float, generator: torch.Generator | None = None,
+             max_step: float = HOLD_SUBSTEP) -> Tensor:
+        """Each copy's own zero-order hold on its own block (its RK4 or its own simulator, as it would be alone)."""
+        return torch.cat([f.hold(xb, u[..., c], dt, generator, max_step)
                           for f, xb, c in zip(self.factors, self.blocks(x), self.control_slices)], dim=-1)
 
     def params(self) -> dict:

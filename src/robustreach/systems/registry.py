@@ -12,13 +12,11 @@ for declared systems.
 """
 from __future__ import annotations
 
-import importlib
-import os
-import sys
 from pathlib import Path
 from typing import Any, Mapping
 
 from ..errors import ConfigError
+from ..import_path import import_module
 from .base import ControlAffineSystem
 from .declared import DECLARATION_KEYS, DeclaredSystem
 
@@ -42,7 +40,7 @@ def import_system_class(path: str) -> type[ControlAffineSystem]:
     if not module_name or not attr:
         raise ConfigError(f"system import path {path!r} must look like 'package.module:ClassName'")
     try:
-        module = _import(module_name)
+        module = import_module(module_name)
     except Exception as err:  # noqa: BLE001  (a user module may raise anything at import)
         raise ConfigError(f"system {path!r}: cannot import module {module_name!r} "
                           f"({type(err).__name__}: {err})") from err
@@ -54,18 +52,6 @@ def import_system_class(path: str) -> type[ControlAffineSystem]:
     if not (isinstance(obj, type) and issubclass(obj, ControlAffineSystem)):
         raise ConfigError(f"system {path!r} is {type(obj).__name__} {obj!r}, not a ControlAffineSystem subclass")
     return obj
-
-
-def _import(module_name: str):
-    """Import a module; if it is not found, look in the current folder too (console scripts omit it)."""
-    try:
-        return importlib.import_module(module_name)
-    except ModuleNotFoundError as err:
-        here = os.getcwd()
-        if err.name != module_name.split(".")[0] or here in sys.path or "" in sys.path:
-            raise
-        sys.path.append(here)
-        return importlib.import_module(module_name)
 
 
 def make_system(name: str | None = None, /, *, declaration: Mapping | None = None, **params: Any) -> ControlAffineSystem:

@@ -1,0 +1,57 @@
+"""``load_filter``: a checkpoint's own filter, the one its guarantee is stated for.
+
+A continuous-time value (grid or neural) gets a :class:`~robustreach.filter.SafetyFilter`; a discrete-time
+(sample-and-hold) grid value gets a :class:`~robustreach.filter.DiscreteSafetyFilter`, which checks each
+held step on the model's worst-case box with the value's own ``dt`` and candidates. ``evaluate`` and the
+gymnasium wrapper load checkpoints through it.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Union
+
+from ..checkpoints import check_system, load_value
+from ..grid.discrete_value import DiscreteGridValue
+from .discrete import DiscreteSafetyFilter
+from .safety_filter import SafetyFilter
+
+AnyFilter = Union[SafetyFilter, DiscreteSafetyFilter]
+
+
+def filter_for(value: Any, **options: Any) -> AnyFilter:
+    """The filter of ``value``'s guarantee with ``options`` (its constructor's arguments).
+
+    A discrete-time value's filter is the one-hold look-ahead: ``mode="switch"`` is accepted (it is what
+    that filter does), ``mode="smooth"`` and ``margin`` are refused, naming why.
+    """
+    if isinstance(value, DiscreteGridValue):
+        mode = options.pop("mode", "switch")
+        if mode != "switch" or "margin" in options:
+            raise ValueError(f"this checkpoint is a discrete-time value (holds of {value.dt:g} s): its filter checks "
+                             "each held step (switch only); mode='smooth' and margin apply to continuous-time values")
+        return DiscreteSafetyFilter(value, **options)
+    return SafetyFilter(value, **options)
+
+
+def load_filter(path: str | Path, system: Any = None, **options: Any) -> AnyFilter:
+    """:func:`filter_for` the checkpoint at ``path``; ``system`` as in :meth:`SafetyFilter.from_checkpoint`."""
+    value = load_value(path)
+    if system is not None:
+        check_system(value, system, str(path))
+    return filter_for(value, **options)
+
+
+def filter_hold(safety_filter: Any) -> float | None:
+    """The hold ``dt`` a filter's decisions assume (None: continuous time)."""
+    return float(safety_filter.dt) if isinstance(safety_filter, DiscreteSafetyFilter) else None
+
+
+def check_hold(safety_filter: Any, plant_dt: float, where: str) -> None:
+    """Refuse a sample-and-hold filter on a plant that holds its actions for another time."""
+    hold = filter_hold(safety_filter)
+    if hold is not None and abs(hold - float(plant_dt)) > 1e-9 * max(1.0, hold):
+        raise ValueError(f"the checkpoint was solved for holds of {hold:g} s, but {where} holds each action for "
+                         f"{plant_dt:g} s; its guarantee is for its own hold only (solve again with grid.hold={plant_dt:g})")
+
+
+__all__ = ["AnyFilter", "check_hold", "filter_for", "filter_hold", "load_filter"]

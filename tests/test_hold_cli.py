@@ -1,0 +1,103 @@
+"""Sample and hold from the command line: ``solve-grid --grid.hold`` solves the discrete-time recursion, and
+every loader that hands a checkpoint to a plant (``load_filter``, ``evaluate``, the gym wrapper) gives a
+discrete-time value the filter its guarantee is stated for, with its own hold."""
+from __future__ import annotations
+
+import json
+import sys
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from robustreach.checkpoints import load_value
+from robustreach.cli import main
+from robustreach.commands.solve_grid import hold_count
+from robustreach.filter import DiscreteSafetyFilter, SafetyFilter, load_filter
+from robustreach.grid import Grid
+from robustreach.grid.discrete import DiscreteSettings, solve_discrete
+from robustreach.grid.discrete_value import DiscreteGridValue
+from robustreach.import_path import resolve
+from robustreach.systems import make_system
+from robustreach.uncertainty.model import system_model
+
+SHAPE, HORIZON, HOLD = (41, 41), 1.0, 0.1
+
+
+@pytest.fixture(scope="module")
+def held_checkpoint(tmp_path_factory):
+    out = tmp_path_factory.mktemp("hold") / "held.npz"
+    main(["--threads", "1", "solve-grid", "--system.name=double_integrator", "--model.kind=truth",
+          f"--grid.shape={list(SHAPE)}", f"--grid.horizon={HORIZON}", f"--grid.hold={HOLD}", "--grid.progress=false",
+          f"--out={out}"])
+    return out
+
+
+def test_cli_hold_solve_is_the_library_recursion_and_lies_in_the_continuous_safe_set(held_checkpoint):
+    value = load_value(held_checkpoint)
+    assert isinstance(value, DiscreteGridValue)
+    assert value.dt == pytest.approx(HOLD) and value.steps == 10 and value.horizon == pytest.approx(HORIZON)
+    system = make_system("double_integrator")
+    grid = Grid.from_domain(system.domain, SHAPE)
+    direct = solve_discrete(system_model(system), system.failure, grid, DiscreteSettings(dt=HOLD), 10)
+    np.testing.assert_array_equal(value.value_grid, direct.value.numpy())
+    # Holding the control only restricts the controller: the held safe set lies inside the continuous-time one
+    # over the same horizon. Braking at a = 1 for s = min(|x2|, T) reaches x1 + x2 s - sign(x2) s^2 / 2, the
+    # farthest point within T; safe iff |that| <= 1 (up to a cell of the grid).
+    x = grid.points(torch.device("cpu"), torch.float64).numpy()
+    safe = direct.value.reshape(-1).numpy() > 0
+    s = np.minimum(np.abs(x[:, 1]), HORIZON)
+    stop = x[:, 0] + x[:, 1] * s - np.sign(x[:, 1]) * s ** 2 / 2
+    cell = max(grid.spacing)
+    assert safe.any() and (np.abs(stop[safe]) <= 1 + 2 * cell).all()
+    solve = value.config["solve"]
+    assert solve["dt"] == pytest.approx(HOLD) and solve["steps"] == 10 and 0 <= solve["late_change"] <= 1
+    assert solve["late_from"] == pytest.approx(0.8) and solve["max_increase"] <= 1e-6
+
+
+def test_hold_count_needs_a_whole_number_of_holds():
+    assert hold_count(1.0, 0.1) == 10 and hold_count(None, 0.05) is None and hold_count(3.0, 0.04) == 75
+    with pytest.raises(ValueError, match="not a whole number of holds"):
+        hold_count(1.0, 0.3)
+    with pytest.raises(ValueError, match="positive"):
+        hold_count(1.0, 0.0)
+
+
+def test_load_filter_gives_a_discrete_value_its_sample_and_hold_filter(held_checkpoint):
+    f = load_filter(held_checkpoint, threshold=0.01, mode="switch", outside="safe")
+    assert isinstance(f, DiscreteSafetyFilter) and f.dt == pytest.approx(HOLD) and f.threshold == 0.01
+    with pytest.raises(ValueError, match="discrete-time value"):
+        load_filter(held_checkpoint, mode="smooth")
+    with pytest.warns(UserWarning, match="discrete-time value"):
+        SafetyFilter.from_checkpoint(held_checkpoint)
+    continuous = load_filter("checkpoints/pendulum/robust_grid.npz")
+    assert type(continuous) is SafetyFilter
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        SafetyFilter.from_checkpoint("checkpoints/pendulum/robust_grid.npz")  # no warning for continuous time
+
+
+def test_evaluate_steps_a_discrete_checkpoint_at_its_own_hold(held_checkpoint, tmp_path, capsys):
+    out = tmp_path / "m.json"
+    main(["evaluate", f"--checkpoint={held_checkpoint}", "--policy=push", "--episodes=8", "--steps=10",
+          f"--out={out}"])
+    m = json.loads(out.read_text())
+    assert m["settings"]["dt"] == pytest.approx(HOLD)  # the hold, not the 0.01 s default
+    # Within the value's horizon (10 holds) every certified chain stays safe on the exact plant it was solved for.
+    assert m["filtered"]["failures"] == 0 and m["unfiltered"]["failures"] > 0
+    with pytest.raises(SystemExit) as info:
+        main(["evaluate", f"--checkpoint={held_checkpoint}", "--dt=0.05", "--episodes=1", "--steps=2",
+              f"--out={tmp_path / 'bad.json'}"])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and "holds of 0.1 s" in err and "0.05" in err
+
+
+def test_a_user_module_in_the_current_folder_resolves(tmp_path, monkeypatch):
+    """Console scripts leave the current folder off sys.path; state maps and policies are found there anyway."""
+    (tmp_path / "my_state_map_mod.py").write_text("def state(obs, env):\n    return obs\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
+    assert callable(resolve("my_state_map_mod:state", "state map", ValueError))
+    with pytest.raises(ValueError, match="does not import"):
+        resolve("no_such_module_here:state", "state map", ValueError)
