@@ -101,3 +101,26 @@ def test_a_user_module_in_the_current_folder_resolves(tmp_path, monkeypatch):
     assert callable(resolve("my_state_map_mod:state", "state map", ValueError))
     with pytest.raises(ValueError, match="does not import"):
         resolve("no_such_module_here:state", "state map", ValueError)
+
+
+def test_a_plant_holds_its_control_by_rk4_not_one_euler_step():
+    """Zero-order hold of the double integrator is exact under RK4: x1 + x2 dt + u dt^2 / 2, x2 + u dt."""
+    system = make_system("double_integrator")
+    x, u = torch.tensor([[0.427, 0.918]], dtype=torch.float64), torch.tensor([[-1.0]], dtype=torch.float64)
+    held = system.hold(x, u, 0.1)
+    np.testing.assert_allclose(held.numpy(), [[0.427 + 0.0918 - 0.005, 0.818]], rtol=0, atol=1e-12)
+    assert abs(float(system.step(x, u, 0.1)[0, 0]) - float(held[0, 0])) > 4e-3  # one Euler step misses u dt^2 / 2
+    pendulum = make_system("inverted_pendulum")
+    xs = torch.tensor([[0.3, -1.0], [-0.5, 2.0]], dtype=torch.float64)
+    us = torch.tensor([[1.0], [-2.0]], dtype=torch.float64)
+    fine = pendulum.hold(xs, us, 0.1, max_step=1e-4)
+    assert torch.allclose(pendulum.hold(xs, us, 0.1), fine, atol=1e-8)  # 10 RK4 sub-steps: converged
+
+
+def test_the_gym_wrapper_refuses_a_filter_solved_for_another_hold(held_checkpoint):
+    gymnasium = pytest.importorskip("gymnasium")
+    from robustreach.gym import SafetyFilterWrapper
+
+    # The checkpoint holds each control for 0.1 s; Pendulum-v1 holds its actions for 0.05 s (checked first).
+    with pytest.raises(ValueError, match="holds of 0.1 s"):
+        SafetyFilterWrapper(gymnasium.make("Pendulum-v1"), held_checkpoint, state="observation")
