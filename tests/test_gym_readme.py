@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robustreach.filter import SafetyFilter
+from robustreach.filter import DiscreteSafetyFilter, SafetyFilter, load_filter
 from robustreach.systems import DeclaredSystem, rebuild_system
 from test_tutorial import run_commands, snippets, write_files
 
@@ -31,7 +31,7 @@ def small(args: list[str]) -> list[str]:
     if args[0] == "fit-ensemble":
         return ["--model.hidden=[32, 32]", "--model.max_epochs=5", "--logger.kind=none", "--trainer.progress_bar=false"]
     if args[0] == "solve-grid" and any("cartpole.yaml" in a for a in args):
-        return ["--grid.shape=[7, 9, 7, 9]", "--grid.horizon=0.1", "--grid.accuracy=low", *quick]
+        return ["--grid.shape=[7, 9, 7, 9]", "--grid.horizon=0.08", "--grid.accuracy=low", *quick]  # 2 holds
     if args[0] == "solve-grid":
         return ["--grid.shape=[41, 41]", "--grid.accuracy=medium", *quick]
     if args[0] == "evaluate" and any("--gym.env" in a for a in args):
@@ -55,7 +55,8 @@ def test_the_readme_section_runs_as_written(tmp_path, monkeypatch):
         exec(compile(snippet, "README.md", "exec"), namespace)
     assert set(namespace["safety"]) == {"value", "intervened", "outside"}
     # The declared cart-pole came back from the checkpoint alone.
-    f = SafetyFilter.from_checkpoint(tmp_path / "results/cartpole/robust_grid.npz")
+    f = load_filter(tmp_path / "results/cartpole/robust_grid.npz")  # solved for the env's hold: its own filter
+    assert isinstance(f, DiscreteSafetyFilter) and f.dt == 0.04
     cartpole = rebuild_system(f.value_function.system)
     assert isinstance(cartpole, DeclaredSystem) and cartpole.kinematic_rows() == {0: 2, 1: 3}
     for name in ("cartpole", "rail"):
