@@ -153,3 +153,26 @@ def test_the_shipped_checkpoints_are_the_full_run_that_their_metrics_describe():
     assert len(starts) == metrics["starts"]["ours_grid_filter"] and (np.asarray(ours.value(starts)) > 0).all()
     for row in metrics["policies"].values():  # every rate is failures over the episodes that ran
         assert row["failure_rate"]["ours_grid_filter"] * len(starts) == pytest.approx(row["failures"]["ours_grid_filter"])
+
+
+def test_a_declaration_file_is_a_study_system_and_misfits_stop_before_any_data(tmp_path):
+    """``--study.system cartpole.yaml`` reads the file; a grid of the wrong dimension, or an env whose state
+    cannot be set (the study starts episodes through set_state), is refused before collection starts."""
+    import yaml
+
+    from robustreach.experiments.gym_config import DECLARATIONS
+
+    path = tmp_path / "cart.yaml"
+    path.write_text(yaml.safe_dump(DECLARATIONS["InvertedPendulum-v5"]))
+    cfg = GymStudyConfig(system=str(path))
+    from_file = make_system(declaration=cfg.declaration()).describe()
+    assert from_file == make_system(declaration=DECLARATIONS["InvertedPendulum-v5"]).describe() | {"name": from_file["name"]}
+    with pytest.raises(ValueError, match="has 2 dimensions; the system .* has 4 states"):
+        run_gym_study(replace(cfg, grid_shape=[11, 11]), tmp_path / "out")
+    pendulum = {"states": [{"name": "theta", "lo": -3.14159, "hi": 3.14159, "periodic": True},
+                           {"name": "thetadot", "lo": -8.0, "hi": 8.0, "derivative_of": "theta"}],
+                "controls": {"lo": [-2.0], "hi": [2.0]}, "keep_in": [{"state": "theta", "abs_le": 1.0}]}
+    with pytest.raises(ValueError, match="set_state"):
+        run_gym_study(GymStudyConfig(env="Pendulum-v1", system=pendulum, grid_shape=[11, 11],
+                                     collection=GymCollectConfig(state="observation")), tmp_path / "out2")
+    assert not (tmp_path / "out" / "metrics.json").exists()

@@ -73,7 +73,8 @@ class GymStudyConfig:
 
     Args:
         env: gymnasium id; its declaration comes from ``system`` or :data:`DECLARATIONS`.
-        system: a declaration (states, controls, keep_in/keep_out) overriding the built-in one.
+        system: a declaration (states, controls, keep_in/keep_out), or the path of a YAML/JSON file holding
+            one (as ``--system.name`` takes it elsewhere), overriding the built-in one.
         collection: exploration through the gymnasium adapter (``set_state`` resets over the box).
         calibration_samples: held-out transitions for the calibrated bounds (another seed).
         ensemble: the control-affine ensemble; alpha, gamma: our bounds' multiples of its spread.
@@ -102,7 +103,7 @@ class GymStudyConfig:
     """
 
     env: str = "InvertedPendulum-v5"
-    system: dict | None = None
+    system: dict | str | None = None
     collection: GymCollectConfig = field(default_factory=lambda: GymCollectConfig(samples=5000, hold=2, run_steps=20,
                                                                                   labels="central"))
     calibration_samples: int = 2000
@@ -143,6 +144,10 @@ class GymStudyConfig:
                 setattr(self, f.name, value)
 
     def declaration(self) -> dict:
+        if isinstance(self.system, str):
+            from ..systems.registry import declaration_from_file
+
+            return dict(declaration_from_file(self.system).declaration)
         if self.system is not None:
             return dict(self.system)
         if self.env not in DECLARATIONS:

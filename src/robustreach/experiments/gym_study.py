@@ -38,7 +38,7 @@ from ..grid.discrete_boxes import candidate_controls
 from ..grid.discrete_value import DiscreteGridValue
 from ..gym import GymPlant
 from ..gym.collect import collect_transitions
-from ..gym.env import EnvState, env_dt, make_env
+from ..gym.env import EnvState, env_dt, is_mujoco, make_env
 from ..systems import make_system
 from ..uncertainty import BoundsConfig, build_uncertain_model
 from ..uncertainty.calibrated import calibrated_bounds
@@ -77,6 +77,7 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     t = time.perf_counter()
     system = make_system(declaration=cfg.declaration())
     collection = replace(cfg.collection, env=cfg.env, seed=cfg.seed)
+    _check_fits(cfg, system, collection)
     data = collect_transitions(system, collection)
     calibration = collect_transitions(system, replace(collection, samples=cfg.calibration_samples, seed=cfg.seed + 1))
     heldout = collect_transitions(system, replace(collection, samples=2000, seed=cfg.seed + 2))
@@ -209,6 +210,21 @@ def _grid_sets(models: dict, system, grid: Grid, cfg: GymStudyConfig, dt: float,
         t = lap("neural_s", t)
 
     return values, filters
+
+
+def _check_fits(cfg: GymStudyConfig, system, collection) -> None:
+    """Refuse, before any data is collected, a study this env or system cannot run."""
+    if cfg.grid_shape and len(cfg.grid_shape) != system.state_dim:
+        raise ValueError(f"study.grid_shape {list(cfg.grid_shape)} has {len(cfg.grid_shape)} dimensions; the system "
+                         f"{system.name!r} has {system.state_dim} states (give e.g. --study.grid_shape "
+                         f"'{[101] * system.state_dim if system.state_dim <= 2 else [31] * system.state_dim}', or [] "
+                         "for the neural sets)")
+    env = make_env(cfg.env, collection.kwargs)
+    if not is_mujoco(env):
+        raise ValueError(f"the study starts every episode inside each set through MuJoCo's set_state, and {cfg.env} "
+                         "cannot be set to a state; on such an env use the commands instead (collect, fit-ensemble, "
+                         "solve-grid --grid.hold, evaluate --start env)")
+    env.close()
 
 
 _REUSABLE = ("ensemble.ckpt", "robust_grid.npz", "mean_grid.npz", "calibrated_grid.npz", "continuous_grid.npz")
