@@ -128,7 +128,7 @@ def test_backup_uses_the_floored_failure_function_of_a_floored_network():
     assert torch.allclose(one, torch.tensor([0.05, -0.3], dtype=torch.float64))
 
 
-def test_tiny_held_fit_of_the_double_integrator_matches_the_discrete_time_grid_solve():
+def test_tiny_held_fit_of_the_double_integrator_matches_the_discrete_time_grid_solve(tmp_path):
     # Holds of 0.4 s: braking starts up to a hold late, so the discrete-time set (the grid recursion, the
     # reference) is smaller than the continuous-time one; the held fit must find the former.
     dt, holds = 0.4, 5
@@ -152,6 +152,11 @@ def test_tiny_held_fit_of_the_double_integrator_matches_the_discrete_time_grid_s
 
     assert iou(safe, reference) >= 0.93
     assert iou(safe, reference) > iou(safe, continuous) + 0.02
+    # Loaded by path, a held fit gets the one-hold look-ahead filter at its own hold.
+    from robustreach.filter import DiscreteSafetyFilter, load_filter
+
+    f = load_filter(value.save(tmp_path / "held.ckpt"), outside="safe")
+    assert isinstance(f, DiscreteSafetyFilter) and f.dt == dt
     # The averaged target copy runs too (a short fit: it lags, so only a looser agreement is asked).
     averaged = fit_value(model, system, dt * holds, ValueTrainingConfig(**{**cfg.to_dict(), "hold_target_decay": 0.99}))
     assert iou(averaged.value(points).numpy() > 0, reference) >= 0.85

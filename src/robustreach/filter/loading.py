@@ -1,9 +1,9 @@
 """``load_filter``: a checkpoint's own filter, the one its guarantee is stated for.
 
 A continuous-time value (grid or neural) gets a :class:`~robustreach.filter.SafetyFilter`; a discrete-time
-(sample-and-hold) grid value gets a :class:`~robustreach.filter.DiscreteSafetyFilter`, which checks each
-held step on the model's worst-case box with the value's own ``dt`` and candidates. ``evaluate`` and the
-gymnasium wrapper load checkpoints through it.
+(sample-and-hold) value, grid or neural, gets a :class:`~robustreach.filter.DiscreteSafetyFilter`, which looks
+one held step ahead with the value's own ``dt`` (a grid value: on the model's worst-case box, with its own
+candidates). ``evaluate`` and the gymnasium wrapper load checkpoints through it.
 """
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from typing import Any, Union
 from ..checkpoints import check_system, load_value
 from ..grid.discrete_value import DiscreteGridValue
 from .discrete import DiscreteSafetyFilter
-from .safety_filter import SafetyFilter
+from .safety_filter import SafetyFilter, held_dt
 
 AnyFilter = Union[SafetyFilter, DiscreteSafetyFilter]
 
@@ -21,16 +21,21 @@ AnyFilter = Union[SafetyFilter, DiscreteSafetyFilter]
 def filter_for(value: Any, **options: Any) -> AnyFilter:
     """The filter of ``value``'s guarantee with ``options`` (its constructor's arguments).
 
-    A discrete-time value's filter is the one-hold look-ahead: ``mode="switch"`` is accepted (it is what
-    that filter does), ``mode="smooth"`` and ``margin`` are refused, naming why.
+    A value solved for a hold (:func:`held_dt`) gets the one-hold look-ahead :class:`DiscreteSafetyFilter`: a
+    grid value with its own candidates and boxes; a neural one with ``dt`` its hold and the filter's defaults
+    (an estimate of the worst next value, not an enclosure). ``mode="switch"`` is accepted (it is what that filter
+    does); ``mode="smooth"`` and ``margin`` are refused, naming why.
     """
+    dt = held_dt(value)
+    if dt is None:
+        return SafetyFilter(value, **options)
+    mode = options.pop("mode", "switch")
+    if mode != "switch" or "margin" in options:
+        raise ValueError(f"this checkpoint is a discrete-time value (holds of {dt:g} s): its filter checks each held "
+                         "step (switch only); mode='smooth' and margin apply to continuous-time values")
     if isinstance(value, DiscreteGridValue):
-        mode = options.pop("mode", "switch")
-        if mode != "switch" or "margin" in options:
-            raise ValueError(f"this checkpoint is a discrete-time value (holds of {value.dt:g} s): its filter checks "
-                             "each held step (switch only); mode='smooth' and margin apply to continuous-time values")
         return DiscreteSafetyFilter(value, **options)
-    return SafetyFilter(value, **options)
+    return DiscreteSafetyFilter(value, dt=dt, **options)
 
 
 def load_filter(path: str | Path, system: Any = None, **options: Any) -> AnyFilter:
@@ -54,4 +59,4 @@ def check_hold(safety_filter: Any, plant_dt: float, where: str) -> None:
                          f"{plant_dt:g} s; its guarantee is for its own hold only (solve again with grid.hold={plant_dt:g})")
 
 
-__all__ = ["AnyFilter", "check_hold", "filter_for", "filter_hold", "load_filter"]
+__all__ = ["AnyFilter", "check_hold", "filter_for", "filter_hold", "held_dt", "load_filter"]

@@ -37,6 +37,15 @@ DISCRETE_FORMAT = "robustreach-discrete-grid-v1"  # a sample-and-hold grid value
 Margin = Union[float, Callable[[np.ndarray], np.ndarray]]
 
 
+def held_dt(value: Any) -> float | None:
+    """The hold a value was solved for: a discrete-time grid value's ``dt``, or a neural fit of the discrete-time
+    recursion (``ValueTrainingConfig.hold``, recorded as ``info["sample_and_hold"]``); None: continuous time."""
+    if getattr(value, "format", None) == DISCRETE_FORMAT:
+        return float(value.dt)
+    held = (getattr(value, "info", None) or {}).get("sample_and_hold") if type(value).__name__ == "NeuralValue" else None
+    return float(held["dt"]) if held else None
+
+
 class FilterDecision(NamedTuple):
     """The full answer of :meth:`SafetyFilter.decide` (same kind as the input state).
 
@@ -105,9 +114,10 @@ class SafetyFilter:
         value = load_value(path)
         if system is not None:
             check_system(value, system, str(path))
-        if getattr(value, "format", None) == DISCRETE_FORMAT:
+        hold = held_dt(value)
+        if hold is not None:
             import warnings
-            warnings.warn(f"{path} is a discrete-time value (holds of {value.dt:g} s); this continuous-time filter "
+            warnings.warn(f"{path} is a discrete-time value (holds of {hold:g} s); this continuous-time filter "
                           "does not check held steps. robustreach.filter.load_filter gives it the DiscreteSafetyFilter "
                           "its guarantee is stated for", stacklevel=2)
         return cls(value, **kwargs)
