@@ -53,7 +53,7 @@ def test_the_readme_section_runs_as_written(tmp_path, monkeypatch):
     namespace: dict = {}
     for snippet in snippets(text):
         exec(compile(snippet, "README.md", "exec"), namespace)
-    assert set(namespace["safety"]) == {"value", "intervened", "outside"}
+    assert set(namespace["safety"]) == {"value", "intervened", "outside", "certified"}  # a held checkpoint
     # The declared cart-pole came back from the checkpoint alone.
     f = load_filter(tmp_path / "results/cartpole/robust_grid.npz")  # solved for the env's hold: its own filter
     assert isinstance(f, DiscreteSafetyFilter) and f.dt == 0.04

@@ -31,7 +31,8 @@ class SafetyFilterWrapper(gymnasium.ActionWrapper):
 
     The agent's action is first clipped to the filter's control box (as the env would clip it to its
     action space). Every step's ``info["safety"]`` is ``{"value": V(x), "intervened": bool,
-    "outside": bool}`` for the state the action was chosen at.
+    "outside": bool}`` for the state the action was chosen at, plus ``"certified": bool`` with a sample-and-hold
+    filter (the applied action keeps every next state of the model in the set).
     """
 
     def __init__(self, env: Any, checkpoint: str | Path | SafetyFilter, state: str = "auto",
@@ -68,6 +69,8 @@ class SafetyFilterWrapper(gymnasium.ActionWrapper):
         d = self.safety_filter.decide(self.state.read(self._obs), nominal)
         self._safety = {"value": float(d.value), "intervened": bool(d.intervened),
                         "outside": bool(getattr(d, "outside", False))}
+        if hasattr(d, "certified"):  # a sample-and-hold filter: every next state of the model stays in the set
+            self._safety["certified"] = bool(d.certified)
         return np.asarray(d.control, dtype=self.env.action_space.dtype)
 
     def step(self, action: Any):
