@@ -113,6 +113,9 @@ def solve_held_grid(plant, uncertain, g, grid: GridConfig, out: str, resolved_co
     from ..grid.discrete_value import DiscreteGridValue
 
     steps = hold_count(grid.horizon, grid.hold)
+    if grid.hold_controls < 2 or grid.hold_substeps < 1:
+        raise ValueError(f"grid.hold_controls must be >= 2 (the bounds at least) and grid.hold_substeps >= 1, got "
+                         f"{grid.hold_controls} and {grid.hold_substeps}")
     settings = DiscreteSettings(dt=grid.hold, substeps=grid.hold_substeps, controls_per_axis=grid.hold_controls)
     save_every = None if not grid.save_times else max(1, -(-(steps or settings.max_steps) // grid.save_times))
     solution = solve_discrete(uncertain, plant.failure, g, settings, steps, save_every=save_every,
