@@ -124,3 +124,15 @@ def test_the_gym_wrapper_refuses_a_filter_solved_for_another_hold(held_checkpoin
     # The checkpoint holds each control for 0.1 s; Pendulum-v1 holds its actions for 0.05 s (checked first).
     with pytest.raises(ValueError, match="holds of 0.1 s"):
         SafetyFilterWrapper(gymnasium.make("Pendulum-v1"), held_checkpoint, state="observation")
+
+
+def test_the_settling_figure_is_the_share_of_the_late_set_that_the_last_holds_removed():
+    system = make_system("double_integrator")
+    grid = Grid.from_domain(system.domain, SHAPE)
+    sol = solve_discrete(system_model(system), system.failure, grid, DiscreteSettings(dt=HOLD), 10, save_every=1)
+    before, after = sol.values[8] > 0, sol.values[10] > 0  # snapshots at 0.8 s (hold 8) and 1 s
+    assert sol.late_from == pytest.approx(0.8) and bool((after <= before).all())
+    expected = float((before & ~after).sum()) / float(before.sum())
+    assert expected > 0 and sol.late_change == pytest.approx(expected)
+    converged = solve_discrete(system_model(system), system.failure, grid, DiscreteSettings(dt=HOLD), None)
+    assert converged.converged and converged.late_change is None and converged.horizon is None

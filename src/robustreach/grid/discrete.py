@@ -74,7 +74,9 @@ class DiscreteSettings:
     the field bounds of the boxes, ``local`` (over a window of cells around each sub-step, the global ones
     where that does not verify; :mod:`.discrete_lipschitz`) or ``global`` (one constant per field, component
     and axis: a sharp feature anywhere widens every box, and may leave no enclosure). tolerance: the
-    largest change that ends a convergence run. max_steps: cap of a convergence run. dtype: of ``V``
+    largest change that ends a convergence run. The conservative boxes keep lowering ``V`` slightly after the set has
+    settled (the double integrator, 41^2, holds of 0.1 s: about 1.05e-6 a hold after 40 holds, in float32 and float64
+    alike), so a tolerance below that never ends a run. max_steps: cap of a convergence run. dtype: of ``V``
     during the iteration (float32: its own round-off, about 1e-7 of ``|V|``, is not covered outward). memory: bytes one chunk of the iteration may use (boxes are stored beside it:
     about ``4 (2 n + 3)`` bytes per node and candidate).
     """
@@ -85,7 +87,7 @@ class DiscreteSettings:
     interpolation: Literal["separable", "multilinear", "nodes"] = "separable"
     edges: Literal["conservative", "clip"] = "conservative"
     lipschitz: Literal["local", "global"] = "local"
-    tolerance: float = 1e-6
+    tolerance: float = 1e-5
     max_steps: int = 2000
     dtype: Literal["float32", "float64"] = "float32"
     memory: int = 256 * 2 ** 20
