@@ -78,7 +78,7 @@ def test_the_checkpoints_carry_the_ensemble_the_certified_level_and_a_working_fi
 
 def test_certification_starts_are_uniform_states_of_the_set_however_small():
     """A set of about 0.1% of the box still yields its count of starts, all inside, spread over the set."""
-    from robustreach.experiments.gym_neural import starts_in_set
+    from robustreach.filter.neural_hold_level import starts_in_set
 
     class Corner:  # V > 0 where every x_i < -edge: at edge 0.8 a corner of 0.1% of [-1, 1]^3, at 1 nowhere
         level = 0.0

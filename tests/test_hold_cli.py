@@ -136,3 +136,18 @@ def test_the_settling_figure_is_the_share_of_the_late_set_that_the_last_holds_re
     assert expected > 0 and sol.late_change == pytest.approx(expected)
     converged = solve_discrete(system_model(system), system.failure, grid, DiscreteSettings(dt=HOLD), None)
     assert converged.converged and converged.late_change is None and converged.horizon is None
+
+
+def test_fit_value_with_a_hold_is_levelled_for_its_hold_and_loads_with_the_held_filter(tmp_path):
+    out = tmp_path / "held.ckpt"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a 200-step fit may well not certify; the record is what is checked
+        main(["--threads", "1", "fit-value", "--system.name=double_integrator", "--model.kind=truth", "--horizon=0.4",
+              "--value.hold=0.1", "--value.steps=200", "--value.batch_points=256", "--value.hidden=[16, 16]",
+              "--value.network=mlp", "--certify=50", "--logger.kind=none", "--trainer.progress_bar=false",
+              f"--out={out}"])
+    f = load_filter(out)
+    held = f.value_function.info["sample_and_hold"]
+    assert isinstance(f, DiscreteSafetyFilter) and f.dt == pytest.approx(0.1)
+    assert "4 holds of 0.1 s" in held["certificate"] and isinstance(held["certified"], bool)
+    assert f"level {f.level:.4g}" in held["certificate"]  # the stored level is the certificate's

@@ -22,7 +22,8 @@ def _value_config_type():
                                         "validation metrics"),
           "out": (str, "results/pendulum/robust_neural.ckpt", "value-function checkpoint to write"),
           "resume": (str | None, None, "Lightning training checkpoint to resume from (checked, read weights-only)"),
-          "certify": (int, 0, "after training, certify with this many sampled safe states (0: skip)")})
+          "certify": (int, 0, "after training, certify with this many sampled safe states (0: skip); a fit with "
+                              "value.hold: worst-case held-control rollouts under its one-hold filter")})
 def fit_value_command(system: SystemConfig, model: BoundsConfig, value, trainer: TrainerConfig,
                       logger: LoggerConfig, horizon: float, reference: str | None, out: str, resume: str | None,
                       certify: int, resolved_config: dict) -> None:
@@ -49,7 +50,16 @@ def fit_value_command(system: SystemConfig, model: BoundsConfig, value, trainer:
         dirpath=Path(trainer.default_root_dir) / "checkpoints", save_last=True, **when)])
     neural = fit_value(uncertain, plant, horizon, value, reference=ref_value, trainer_kwargs=kwargs,
                        ckpt_path=resume, system=plant.describe())
-    if certify:
+    if certify and value.hold > 0:  # a fit of the discrete-time recursion: certified for its hold
+        from ..filter.neural_hold_level import certify_held_neural
+
+        cert, _, _ = certify_held_neural(neural, uncertain, value.hold, plant.failure, certify,
+                                         max(1, round(horizon / value.hold)), seed=value.seed)
+        print(cert.describe())
+        if not cert.certified:
+            warnings.warn("fit-value: no tested level survived the held-control rollouts; the stored level is the "
+                          "highest tested, NOT certified (train longer, or solve on a grid where one fits)")
+    elif certify:
         from ..neural.certify import CertificationConfig, certify as certify_value
         result = certify_value(neural, plant=plant if model.kind != "truth" else None,
                                config=CertificationConfig(samples=certify, tune_samples=certify))

@@ -1,0 +1,75 @@
+"""The sample-and-hold level of a neural value: starts uniform in its set, rollouts under its own held filter.
+
+Where no grid can go, a neural value of the discrete-time recursion (``ValueTrainingConfig.hold``) has no
+enclosure behind it; its level is raised until worst-case held-control rollouts on the learned model, under the
+one-hold look-ahead filter's own best control, avoid failure from every tested start above it
+(:func:`~robustreach.grid.discrete_certify.certify_sample_and_hold`; empirical, stated as such). The starts are
+uniform states of the fitted set (:func:`starts_in_set`). ``fit-value --value.hold DT --certify N`` and the no-grid
+gymnasium study both level their values here.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..grid.discrete_boxes import candidate_controls
+from ..grid.discrete_certify import HoldCertificate, certify_sample_and_hold
+from ..uncertainty.model import UncertainModel
+from .discrete import DiscreteSafetyFilter
+
+
+def starts_in_set(value: Any, count: int, seed: int, batch: int = 100_000,
+                  max_proposals: int = 20_000_000) -> tuple[Tensor, int]:
+    """Up to ``count`` states uniform in ``{V > value.level}`` (uniform box proposals, kept where inside) and
+    the number of proposals drawn.
+
+    A set of 0.1-0.3% of the box (the double pendulum's) leaves 2-6 of 2,000 uniform box states inside,
+    too few for the certificate to say anything; uniform states of the set itself are a uniform sample of
+    what the level has to certify. Stops at ``max_proposals`` with what it found (possibly none).
+    """
+    gen = torch.Generator().manual_seed(seed + 29)
+    lo, hi = (torch.as_tensor(b, dtype=torch.float64) for b in value.solved_box())
+    found, drawn, kept = [], 0, 0
+    while kept < count and drawn < max_proposals:
+        x = lo + (hi - lo) * torch.rand(batch, len(lo), generator=gen, dtype=torch.float64)
+        inside = x[value.value(x.float()).double() > value.level]
+        found.append(inside)
+        drawn, kept = drawn + batch, kept + inside.shape[0]
+    return torch.cat(found)[:count], drawn
+
+
+def held_filter(value: Any, model: UncertainModel | None, dt: float, controls_per_axis: int = 9,
+                substeps: int = 4) -> DiscreteSafetyFilter:
+    """The one-hold look-ahead filter on a neural value (``model``: the uncertain model it steps)."""
+    candidates = candidate_controls(value.controls, controls_per_axis).numpy()
+    return DiscreteSafetyFilter(value, outside="safe", dt=dt, candidates=candidates, substeps=substeps, model=model)
+
+
+def certify_held_neural(value: Any, model: UncertainModel | None, dt: float, failure: Callable[[Tensor], Tensor],
+                        starts: int, holds: int, seed: int = 0, controls_per_axis: int = 9,
+                        substeps: int = 4) -> tuple[HoldCertificate, DiscreteSafetyFilter, dict]:
+    """``(certificate, filter, record)``: the level at which ``holds`` worst-case held-control rollouts on
+    ``model`` under the filter's best control avoid ``failure`` from ``starts`` states uniform in the set.
+
+    Sets ``value.level`` to the certificate's level and adds the certificate to ``value.info["sample_and_hold"]``
+    (kept beside what the fit recorded of the hold). ``record``: the certificate's figures for a report.
+    """
+    filt = held_filter(value, model, dt, controls_per_axis, substeps)
+    policy = lambda x, s=filt.step: torch.as_tensor(s.best(x.double().numpy())[0])  # noqa: E731
+    xs, proposals = starts_in_set(value, starts, seed)
+    cert = certify_sample_and_hold(value, model, dt, xs, steps=holds, substeps=substeps, require="failure",
+                                   failure=failure, policy=policy, seed=seed)
+    value.level = cert.level
+    value.info["sample_and_hold"] = {**value.info.get("sample_and_hold", {}), "dt": dt,
+                                     "certificate": cert.describe(), "certified": cert.certified}
+    record = {"certificate": cert.describe(), "level": cert.level, "certified": cert.certified,
+              "levels": cert.levels, "starts_above": cert.starts_above, "refuted": cert.refuted,
+              "certify_starts": int(xs.shape[0]), "certify_proposals": proposals, "holds": holds,
+              "controls": int(np.asarray(filt.step.candidates).shape[0])}
+    return cert, filt, record
+
+
+__all__ = ["certify_held_neural", "held_filter", "starts_in_set"]
