@@ -30,8 +30,10 @@ def small(args: list[str]) -> list[str]:
         return ["--gym.samples=600"]
     if args[0] == "fit-ensemble":
         return ["--model.hidden=[32, 32]", "--model.max_epochs=5", "--logger.kind=none", "--trainer.progress_bar=false"]
+    if args[0] == "solve-grid" and any("--grid.hold" in a for a in args):  # the held solve: no solver.* keys
+        return ["--grid.shape=[7, 9, 7, 9]", "--grid.horizon=0.2", "--grid.progress=false"]  # 5 holds
     if args[0] == "solve-grid" and any("cartpole.yaml" in a for a in args):
-        return ["--grid.shape=[7, 9, 7, 9]", "--grid.horizon=0.08", "--grid.accuracy=low", *quick]  # 2 holds
+        return ["--grid.shape=[7, 9, 7, 9]", "--grid.horizon=0.1", "--grid.accuracy=low", *quick]
     if args[0] == "solve-grid":
         return ["--grid.shape=[41, 41]", "--grid.accuracy=medium", *quick]
     if args[0] == "evaluate" and any("--gym.env" in a for a in args):

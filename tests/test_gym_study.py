@@ -155,7 +155,7 @@ def test_the_shipped_checkpoints_are_the_full_run_that_their_metrics_describe():
         assert row["failure_rate"]["ours_grid_filter"] * len(starts) == pytest.approx(row["failures"]["ours_grid_filter"])
 
 
-def test_a_declaration_file_is_a_study_system_and_misfits_stop_before_any_data(tmp_path):
+def test_a_declaration_file_is_a_study_system_and_misfits_stop_before_any_data(tmp_path, monkeypatch):
     """``--study.system cartpole.yaml`` reads the file; a grid of the wrong dimension, or an env whose state
     cannot be set (the study starts episodes through set_state), is refused before collection starts."""
     import yaml
@@ -165,6 +165,12 @@ def test_a_declaration_file_is_a_study_system_and_misfits_stop_before_any_data(t
     path = tmp_path / "cart.yaml"
     path.write_text(yaml.safe_dump(DECLARATIONS["InvertedPendulum-v5"]))
     cfg = GymStudyConfig(system=str(path))
+    import robustreach.experiments.gym_study as study_module
+
+    def no_collection(*args, **kwargs):
+        raise AssertionError("data was collected before the checks")
+
+    monkeypatch.setattr(study_module, "collect_transitions", no_collection)
     from_file = make_system(declaration=cfg.declaration()).describe()
     assert from_file == make_system(declaration=DECLARATIONS["InvertedPendulum-v5"]).describe() | {"name": from_file["name"]}
     with pytest.raises(ValueError, match="has 2 dimensions; the system .* has 4 states"):
@@ -175,4 +181,4 @@ def test_a_declaration_file_is_a_study_system_and_misfits_stop_before_any_data(t
     with pytest.raises(ValueError, match="set_state"):
         run_gym_study(GymStudyConfig(env="Pendulum-v1", system=pendulum, grid_shape=[11, 11],
                                      collection=GymCollectConfig(state="observation")), tmp_path / "out2")
-    assert not (tmp_path / "out" / "metrics.json").exists()
+    assert not (tmp_path / "out" / "study_config.json").exists()

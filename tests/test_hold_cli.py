@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,16 +14,16 @@ import torch
 
 from robustreach.checkpoints import load_value
 from robustreach.cli import main
-from robustreach.commands.solve_grid import hold_count
 from robustreach.filter import DiscreteSafetyFilter, SafetyFilter, load_filter
 from robustreach.grid import Grid
-from robustreach.grid.discrete import DiscreteSettings, solve_discrete
+from robustreach.grid.discrete import DiscreteSettings, hold_count, solve_discrete
 from robustreach.grid.discrete_value import DiscreteGridValue
 from robustreach.import_path import resolve
 from robustreach.systems import make_system
 from robustreach.uncertainty.model import system_model
 
 SHAPE, HORIZON, HOLD = (41, 41), 1.0, 0.1
+PENDULUM_GRID = Path(__file__).resolve().parents[1] / "checkpoints" / "pendulum" / "robust_grid.npz"
 
 
 @pytest.fixture(scope="module")
@@ -60,8 +61,9 @@ def test_hold_count_needs_a_whole_number_of_holds():
     assert hold_count(1.0, 0.1) == 10 and hold_count(None, 0.05) is None and hold_count(3.0, 0.04) == 75
     with pytest.raises(ValueError, match="not a whole number of holds"):
         hold_count(1.0, 0.3)
-    with pytest.raises(ValueError, match="positive"):
-        hold_count(1.0, 0.0)
+    for horizon, hold in ((1.0, 0.0), (1.0, float("inf")), (float("inf"), 0.1), (float("nan"), 0.1)):
+        with pytest.raises(ValueError, match="finite positive"):
+            hold_count(horizon, hold)
 
 
 def test_load_filter_gives_a_discrete_value_its_sample_and_hold_filter(held_checkpoint):
@@ -71,11 +73,11 @@ def test_load_filter_gives_a_discrete_value_its_sample_and_hold_filter(held_chec
         load_filter(held_checkpoint, mode="smooth")
     with pytest.warns(UserWarning, match="discrete-time value"):
         SafetyFilter.from_checkpoint(held_checkpoint)
-    continuous = load_filter("checkpoints/pendulum/robust_grid.npz")
+    continuous = load_filter(PENDULUM_GRID)
     assert type(continuous) is SafetyFilter
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        SafetyFilter.from_checkpoint("checkpoints/pendulum/robust_grid.npz")  # no warning for continuous time
+        SafetyFilter.from_checkpoint(PENDULUM_GRID)  # no warning for continuous time
 
 
 def test_evaluate_steps_a_discrete_checkpoint_at_its_own_hold(held_checkpoint, tmp_path, capsys):
@@ -117,13 +119,36 @@ def test_a_plant_holds_its_control_by_rk4_not_one_euler_step():
     assert torch.allclose(pendulum.hold(xs, us, 0.1), fine, atol=1e-8)  # 10 RK4 sub-steps: converged
 
 
-def test_the_gym_wrapper_refuses_a_filter_solved_for_another_hold(held_checkpoint):
+def test_the_gym_wrapper_checks_the_hold_of_a_held_filter_only(held_checkpoint):
     gymnasium = pytest.importorskip("gymnasium")
     from robustreach.gym import SafetyFilterWrapper
 
     # The checkpoint holds each control for 0.1 s; Pendulum-v1 holds its actions for 0.05 s (checked first).
     with pytest.raises(ValueError, match="holds of 0.1 s"):
         SafetyFilterWrapper(gymnasium.make("Pendulum-v1"), held_checkpoint, state="observation")
+
+    class NoDt(gymnasium.Env):  # a Box-action env without a dt attribute, resting at the origin
+        observation_space = gymnasium.spaces.Box(-5.0, 5.0, (2,))
+        action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,))
+
+        def reset(self, seed=None, options=None):
+            return np.zeros(2, np.float32), {}
+
+        def step(self, action):
+            return np.zeros(2, np.float32), 0.0, False, False, {}
+
+    class WithDt(NoDt):
+        dt = HOLD
+
+    held = SafetyFilterWrapper(WithDt(), held_checkpoint, state="observation")  # its own hold: accepted
+    held.reset()
+    info = held.step(np.array([1.0], np.float32))[4]
+    assert isinstance(held.safety_filter, DiscreteSafetyFilter) and info["safety"]["certified"]
+    with pytest.raises(Exception, match="dt"):
+        SafetyFilterWrapper(NoDt(), held_checkpoint, state="observation")
+    plain = SafetyFilterWrapper(NoDt(), PENDULUM_GRID, state="observation")  # continuous time: no dt needed
+    plain.reset()
+    assert set(plain.step(np.array([1.0], np.float32))[4]["safety"]) == {"value", "intervened", "outside"}
 
 
 def test_the_settling_figure_is_the_share_of_the_late_set_that_the_last_holds_removed():
@@ -134,8 +159,11 @@ def test_the_settling_figure_is_the_share_of_the_late_set_that_the_last_holds_re
     assert sol.late_from == pytest.approx(0.8) and bool((after <= before).all())
     expected = float((before & ~after).sum()) / float(before.sum())
     assert expected > 0 and sol.late_change == pytest.approx(expected)
-    converged = solve_discrete(system_model(system), system.failure, grid, DiscreteSettings(dt=HOLD), None)
-    assert converged.converged and converged.late_change is None and converged.horizon is None
+    # A convergence run that settles within the tolerance is not a fixed point: it still covers K holds only.
+    settled = solve_discrete(system_model(system), system.failure, grid, DiscreteSettings(dt=HOLD), None)
+    assert settled.settled and not settled.converged and settled.late_change is None
+    assert settled.horizon == pytest.approx(settled.steps * HOLD) and settled.changes[-1] <= 1e-5
+    assert solve_discrete(system_model(system), system.failure, grid, DiscreteSettings(dt=HOLD), 4).late_change is None
 
 
 def test_fit_value_with_a_hold_is_levelled_for_its_hold_and_loads_with_the_held_filter(tmp_path):

@@ -52,9 +52,10 @@ def fit_value_command(system: SystemConfig, model: BoundsConfig, value, trainer:
                        ckpt_path=resume, system=plant.describe())
     if certify and value.hold > 0:  # a fit of the discrete-time recursion: certified for its hold
         from ..filter.neural_hold_level import certify_held_neural
+        from ..grid.discrete import hold_count
 
         cert, _, _ = certify_held_neural(neural, uncertain, value.hold, plant.failure, certify,
-                                         max(1, round(horizon / value.hold)), seed=value.seed)
+                                         hold_count(horizon, value.hold), seed=value.seed)
         print(cert.describe())
         if not cert.certified:
             warnings.warn("fit-value: no tested level survived the held-control rollouts; the stored level is the "

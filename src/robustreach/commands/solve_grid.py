@@ -28,9 +28,11 @@ class GridConfig:
         progress: show a progress bar.
         hold: seconds a control is held (sample and hold: a gymnasium env's ``dt``). Set, the discrete-time
             robust recursion is solved (:func:`robustreach.grid.discrete.solve_discrete`) over ``horizon /
-            hold`` holds (rounded; null horizon: to convergence), and the checkpoint carries ``hold`` as its
-            ``dt``: ``DiscreteSafetyFilter`` and ``evaluate`` then check every held step on the model's
-            worst-case box. Null: continuous time (``solver.*`` applies; the ``hold_*`` keys do not).
+            hold`` holds (the horizon must be a whole number of holds; null: until the largest change a hold
+            is at most ``DiscreteSettings.tolerance``, 1e-5, or a fixed point), and the checkpoint carries
+            ``hold`` as its ``dt``: ``load_filter``, ``evaluate`` and the gym wrapper then check every held step
+            on the model's worst-case box. Null: continuous time. ``solver.*`` and ``accuracy`` apply to
+            continuous time only, the ``hold_*`` keys to a hold only (set otherwise, they warn).
         hold_substeps: sub-steps of the box integration over one hold (more: tighter boxes, larger set).
         hold_controls: candidate held values per control component (the bounds, 0 and an even grid).
     """
@@ -72,7 +74,12 @@ def solve_grid(system: SystemConfig, model: BoundsConfig, grid: GridConfig, solv
     uncertain = build_uncertain_model(plant, model)
     g = Grid.from_domain(plant.domain, grid.shape)
     if grid.hold is not None:
+        if solver != SolverSettings() or grid.accuracy is not None:
+            warnings.warn("solve-grid: solver.* and grid.accuracy apply to continuous time; with grid.hold they are "
+                          "not used")
         return solve_held_grid(plant, uncertain, g, grid, out, resolved_config)
+    if (grid.hold_substeps, grid.hold_controls) != (GridConfig.hold_substeps, GridConfig.hold_controls):
+        warnings.warn("solve-grid: grid.hold_substeps and grid.hold_controls apply with grid.hold only; not used")
     solution = solve_brt(uncertain, plant.failure, g, settings, grid.horizon, save_times=grid.save_times,
                          device=grid.device, progress=grid.progress)
     # The checkpoint records the settings in effect and how the solve went (edges, monotonicity, settling).
@@ -92,24 +99,11 @@ def solve_grid(system: SystemConfig, model: BoundsConfig, grid: GridConfig, solv
         warnings.warn(f"solve-grid: {note} (recorded in the checkpoint's config)")
 
 
-def hold_count(horizon: float | None, hold: float) -> int | None:
-    """Holds covering ``horizon`` seconds (rounded to the nearest whole hold; None: to convergence)."""
-    if not hold > 0:
-        raise ValueError(f"grid.hold must be a positive number of seconds, got {hold}")
-    if horizon is None:
-        return None
-    count = round(horizon / hold)
-    if count < 1 or abs(count * hold - horizon) > 1e-6 * max(1.0, horizon):
-        raise ValueError(f"grid.horizon={horizon} s is not a whole number of holds of grid.hold={hold} s "
-                         f"(nearest: {max(count, 1)} holds = {max(count, 1) * hold:g} s)")
-    return count
-
-
 def solve_held_grid(plant, uncertain, g, grid: GridConfig, out: str, resolved_config: dict) -> None:
     """The sample-and-hold branch of ``solve-grid``: a :class:`~robustreach.grid.discrete_value.DiscreteGridValue`."""
     import warnings
 
-    from ..grid.discrete import DiscreteSettings, solve_discrete
+    from ..grid.discrete import DiscreteSettings, hold_count, solve_discrete
     from ..grid.discrete_value import DiscreteGridValue
 
     steps = hold_count(grid.horizon, grid.hold)
@@ -120,11 +114,15 @@ def solve_held_grid(plant, uncertain, g, grid: GridConfig, out: str, resolved_co
     save_every = None if not grid.save_times else max(1, -(-(steps or settings.max_steps) // grid.save_times))
     solution = solve_discrete(uncertain, plant.failure, g, settings, steps, save_every=save_every,
                               device=grid.device, progress=grid.progress)
-    config = {**resolved_config, "solve": solution.diagnostics()}
+    used = {k: v for k, v in resolved_config.items() if k != "solver"}  # solver.* is continuous time's
+    config = {**used, "solve": solution.diagnostics()}
     value = DiscreteGridValue.from_solution(solution, g, plant.describe(), plant.controls, plant.domain, config)
     path = value.save(out)
     if solution.converged:
-        stop = "converged: the set holds for ever"
+        stop = "a fixed point: the set holds for ever"
+    elif solution.settled:
+        stop = (f"settled: the last change {solution.changes[-1]:.3g} <= tolerance {settings.tolerance:g}, not a fixed "
+                f"point; the value covers {solution.steps * grid.hold:g} s")
     elif steps is None:
         stop = (f"did NOT converge within {settings.max_steps} holds: last change {solution.changes[-1]:.3g} > "
                 f"tolerance {settings.tolerance:g}; the value covers {solution.steps * grid.hold:g} s")

@@ -10,7 +10,8 @@ from typing import Callable, Sequence, Union
 import torch
 from torch import Tensor
 
-from ..simulation import Integrator, RolloutResult, check_states, num_steps, rk4_step, simulate, worst_case_rollout
+from ..integrators import rk4_step
+from ..simulation import Integrator, RolloutResult, check_states, num_steps, simulate, worst_case_rollout
 from ..systems.base import ControlAffineSystem
 
 Policy = Callable[[Tensor], Tensor]

@@ -68,6 +68,9 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     started, times = time.perf_counter(), {}
+    system = make_system(declaration=cfg.declaration())
+    collection = replace(cfg.collection, env=cfg.env, seed=cfg.seed)
+    _check_fits(cfg, system, collection)
     reused = _check_reuse(cfg, out)
 
     def lap(name: str, since: float) -> float:
@@ -75,9 +78,6 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
         return time.perf_counter()
 
     t = time.perf_counter()
-    system = make_system(declaration=cfg.declaration())
-    collection = replace(cfg.collection, env=cfg.env, seed=cfg.seed)
-    _check_fits(cfg, system, collection)
     data = collect_transitions(system, collection)
     calibration = collect_transitions(system, replace(collection, samples=cfg.calibration_samples, seed=cfg.seed + 1))
     heldout = collect_transitions(system, replace(collection, samples=2000, seed=cfg.seed + 2))
@@ -220,11 +220,13 @@ def _check_fits(cfg: GymStudyConfig, system, collection) -> None:
                          f"'{[101] * system.state_dim if system.state_dim <= 2 else [31] * system.state_dim}', or [] "
                          "for the neural sets)")
     env = make_env(cfg.env, collection.kwargs)
-    if not is_mujoco(env):
-        raise ValueError(f"the study starts every episode inside each set through MuJoCo's set_state, and {cfg.env} "
-                         "cannot be set to a state; on such an env use the commands instead (collect, fit-ensemble, "
-                         "solve-grid --grid.hold, evaluate --start env)")
-    env.close()
+    try:
+        if not is_mujoco(env):
+            raise ValueError(f"the study starts every episode inside each set through MuJoCo's set_state, and "
+                             f"{cfg.env} cannot be set to a state; on such an env use the commands instead (collect, "
+                             "fit-ensemble, solve-grid --grid.hold, evaluate --start env)")
+    finally:
+        env.close()
 
 
 _REUSABLE = ("ensemble.ckpt", "robust_grid.npz", "mean_grid.npz", "calibrated_grid.npz", "continuous_grid.npz")
@@ -239,6 +241,8 @@ def _check_reuse(cfg: GymStudyConfig, out: Path) -> set[str]:
     there, made with the same settings of everything they depend on (:data:`_REUSE_KEYS`), that this run
     loads instead of computing."""
     settings = {k: v for k, v in plain_config(cfg).items() if k not in ("neural", "reuse")}
+    if isinstance(cfg.system, str):  # a declaration file: what counts is what it declares, not its path
+        settings["system"] = cfg.declaration()
     path = out / "study_config.json"
     found: set[str] = set()
     if cfg.reuse and path.exists():

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..simulation import rk4_step
+from ..integrators import rk4_step
 from ..uncertainty.model import UncertainModel
 from ..value import ValueFunction
 

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any, Union
 
 from ..checkpoints import check_system, load_value
+from ..grid.discrete_boxes import candidate_controls
 from ..grid.discrete_value import DiscreteGridValue
 from .discrete import DiscreteSafetyFilter
 from .safety_filter import SafetyFilter, held_dt
@@ -22,8 +23,9 @@ def filter_for(value: Any, **options: Any) -> AnyFilter:
     """The filter of ``value``'s guarantee with ``options`` (its constructor's arguments).
 
     A value solved for a hold (:func:`held_dt`) gets the one-hold look-ahead :class:`DiscreteSafetyFilter`: a
-    grid value with its own candidates and boxes; a neural one with ``dt`` its hold and the filter's defaults
-    (an estimate of the worst next value, not an enclosure). ``mode="switch"`` is accepted (it is what that filter
+    grid value with its own candidates and boxes; a neural one with ``dt`` its hold and the candidates and sub-steps
+    its level was certified under (recorded by :func:`~robustreach.filter.neural_hold_level.certify_held_neural`;
+    the filter's defaults otherwise): an estimate of the worst next value, not an enclosure. ``mode="switch"`` is accepted (it is what that filter
     does); ``mode="smooth"`` and ``margin`` are refused, naming why.
     """
     dt = held_dt(value)
@@ -35,6 +37,11 @@ def filter_for(value: Any, **options: Any) -> AnyFilter:
                          "step (switch only); mode='smooth' and margin apply to continuous-time values")
     if isinstance(value, DiscreteGridValue):
         return DiscreteSafetyFilter(value, **options)
+    held = value.info["sample_and_hold"]  # the filter its level was certified under, where recorded
+    if "filter_controls_per_axis" in held and "candidates" not in options:
+        options["candidates"] = candidate_controls(value.controls, int(held["filter_controls_per_axis"])).numpy()
+    if "filter_substeps" in held:
+        options.setdefault("substeps", int(held["filter_substeps"]))
     return DiscreteSafetyFilter(value, dt=dt, **options)
 
 
@@ -56,7 +63,8 @@ def check_hold(safety_filter: Any, plant_dt: float, where: str) -> None:
     hold = filter_hold(safety_filter)
     if hold is not None and abs(hold - float(plant_dt)) > 1e-9 * max(1.0, hold):
         raise ValueError(f"the checkpoint was solved for holds of {hold:g} s, but {where} holds each action for "
-                         f"{plant_dt:g} s; its guarantee is for its own hold only (solve again with grid.hold={plant_dt:g})")
+                         f"{plant_dt:g} s; its guarantee is for its own hold only (solve again for {plant_dt:g} s: "
+                         "solve-grid --grid.hold, or fit-value --value.hold)")
 
 
 __all__ = ["AnyFilter", "check_hold", "filter_for", "filter_hold", "held_dt", "load_filter"]

@@ -54,8 +54,9 @@ def certify_held_neural(value: Any, model: UncertainModel | None, dt: float, fai
     """``(certificate, filter, record)``: the level at which ``holds`` worst-case held-control rollouts on
     ``model`` under the filter's best control avoid ``failure`` from ``starts`` states uniform in the set.
 
-    Sets ``value.level`` to the certificate's level and adds the certificate to ``value.info["sample_and_hold"]``
-    (kept beside what the fit recorded of the hold). ``record``: the certificate's figures for a report.
+    Sets ``value.level`` to the certificate's level and adds the certificate, with the filter it was checked under
+    (``filter_controls_per_axis``, ``filter_substeps``: what :func:`~robustreach.filter.load_filter` rebuilds), to
+    ``value.info["sample_and_hold"]`` (kept beside what the fit recorded of the hold). ``record``: the certificate's figures for a report.
     """
     filt = held_filter(value, model, dt, controls_per_axis, substeps)
     policy = lambda x, s=filt.step: torch.as_tensor(s.best(x.double().numpy())[0])  # noqa: E731
@@ -64,7 +65,8 @@ def certify_held_neural(value: Any, model: UncertainModel | None, dt: float, fai
                                    failure=failure, policy=policy, seed=seed)
     value.level = cert.level
     value.info["sample_and_hold"] = {**value.info.get("sample_and_hold", {}), "dt": dt,
-                                     "certificate": cert.describe(), "certified": cert.certified}
+                                     "certificate": cert.describe(), "certified": cert.certified,
+                                     "filter_controls_per_axis": controls_per_axis, "filter_substeps": substeps}
     record = {"certificate": cert.describe(), "level": cert.level, "certified": cert.certified,
               "levels": cert.levels, "starts_above": cert.starts_above, "refuted": cert.refuted,
               "certify_starts": int(xs.shape[0]), "certify_proposals": proposals, "holds": holds,

@@ -43,6 +43,7 @@ below it, and ``{V_K > 0}`` lies inside the exact ``K``-step safe set (``tests/t
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Literal, Sequence
@@ -93,7 +94,7 @@ class DiscreteSettings:
     memory: int = 256 * 2 ** 20
 
     def __post_init__(self) -> None:
-        if not (self.dt > 0 and self.substeps >= 1):
+        if not (math.isfinite(self.dt) and self.dt > 0 and self.substeps >= 1):
             raise ValueError(f"need dt > 0 and substeps >= 1, got dt={self.dt}, substeps={self.substeps}")
         if self.interpolation not in MODES:
             raise ValueError(f"interpolation must be one of {MODES}, got {self.interpolation!r}")
@@ -120,8 +121,10 @@ class DiscreteSolution:
     """The result of :func:`solve_discrete` (tensors on the solve device).
 
     value: ``V_K`` (grid shape) after ``steps`` iterations of ``dt``. changes: ``max |V_{k+1} - V_k|`` per
-    iteration; max_increase: the largest ``V_{k+1} - V_k`` seen (0 or below: monotone). converged: the
-    last change was at most the tolerance. box_time: seconds to compute the held-step boxes; wall_time:
+    iteration; max_increase: the largest ``V_{k+1} - V_k`` seen (0 or below: monotone). converged: a fixed
+    point (the last hold changed nothing: the set holds for ever, ``horizon`` None). settled: a convergence run
+    ended with a change at most the tolerance (or at a fixed point); short of a fixed point the value still
+    covers ``steps * dt`` seconds only. box_time: seconds to compute the held-step boxes; wall_time:
     seconds of iterating; values, times: optional snapshots ``V_k`` at ``k dt`` (time-to-go). info:
     ``unenclosed_share`` (pairs whose hold had no verified enclosure at all: charged as failure) and ``window``
     (the local Lipschitz bounds' half-widths in cells; None with global ones). late_from, late_change: for a
@@ -146,6 +149,7 @@ class DiscreteSolution:
     values: Tensor | None = None
     times: Tensor | None = None
     info: dict = field(default_factory=dict)
+    settled: bool = False
     late_from: float | None = None
     late_change: float | None = None
 
@@ -164,7 +168,7 @@ class DiscreteSolution:
 
     def diagnostics(self) -> dict:
         """A JSON-ready record of how the solve ran (for a checkpoint's config)."""
-        return {"dt": self.dt, "steps": self.steps, "converged": self.converged,
+        return {"dt": self.dt, "steps": self.steps, "converged": self.converged, "settled": self.settled,
                 "final_change": self.changes[-1] if self.changes else None, "max_increase": self.max_increase,
                 "leaving_share": self.leaving_share, "unenclosed_share": self.info.get("unenclosed_share"),
                 "late_from": self.late_from, "late_change": self.late_change, "caveats": self.settings.caveats()}
@@ -261,6 +265,22 @@ class HeldPairs:
         return vals.reshape(-1, self.num_candidates)
 
 
+def hold_count(horizon: float | None, dt: float) -> int | None:
+    """Holds of ``dt`` covering ``horizon`` seconds (None: to convergence); refuses a horizon that is not a whole
+    number of holds, naming the nearest."""
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"the hold must be a finite positive number of seconds, got {dt}")
+    if horizon is None:
+        return None
+    if not (math.isfinite(horizon) and horizon > 0):
+        raise ValueError(f"the horizon must be a finite positive number of seconds (or null), got {horizon}")
+    count = round(horizon / dt)
+    if count < 1 or abs(count * dt - horizon) > 1e-6 * max(1.0, horizon):
+        raise ValueError(f"horizon {horizon} s is not a whole number of holds of {dt} s "
+                         f"(nearest: {max(count, 1)} holds = {max(count, 1) * dt:g} s)")
+    return count
+
+
 def _resolve_device(device: str | torch.device | None) -> torch.device:
     if device is None:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -314,9 +334,10 @@ def solve_discrete(model: UncertainModel | ModelFields, failure: Callable[[Tenso
     max_increase = float("-inf")
     saved: list[tuple[float, Tensor]] = [(0.0, v.clone())] if save_every else []
     limit = steps if steps is not None else settings.max_steps
-    late_at = None if steps is None else max(1, int(round((1 - LATE_SHARE) * steps)))
+    late_at = None if steps is None else math.ceil((1 - LATE_SHARE) * steps - 1e-9)  # the first hold past 80%
+    late_at = None if late_at is None or late_at >= steps else late_at  # 1-4 holds: no late share to report
     late_before: Tensor | None = None
-    converged = False
+    converged = settled = False
     bar = tqdm(total=limit, unit="hold", desc="held-step solve", disable=not progress, leave=False, mininterval=0.5)
     t1 = time.perf_counter()
     k = 0
@@ -334,8 +355,11 @@ def solve_discrete(model: UncertainModel | ModelFields, failure: Callable[[Tenso
             saved.append((k * settings.dt, v.clone()))
         bar.update(1)
         bar.set_postfix_str(f"max change {change:.3g}", refresh=False)
-        if change == 0.0 or (steps is None and change <= settings.tolerance):
+        if change == 0.0:  # a fixed point: the set holds for ever
             converged = True
+            break
+        if steps is None and change <= settings.tolerance:  # settled, not a fixed point: the horizon is K dt
+            settled = True
             break
     bar.close()
     wall = time.perf_counter() - t1
@@ -350,8 +374,9 @@ def solve_discrete(model: UncertainModel | ModelFields, failure: Callable[[Tenso
                             max_increase=max_increase, edge_value=edge_value, box_time=box_time, wall_time=wall,
                             leaving_share=pairs.leaving_share, span=pairs.span, values=values, times=times,
                             info={"unenclosed_share": pairs.unenclosed_share, "window": pairs.window},
+                            settled=settled or converged,
                             late_from=None if late_before is None else late_at * settings.dt,
                             late_change=None if late_before is None else late_set_change(late_before, v > 0))
 
 
-__all__ = ["DiscreteSettings", "DiscreteSolution", "HeldPairs", "solve_discrete", "EDGES"]
+__all__ = ["DiscreteSettings", "DiscreteSolution", "HeldPairs", "solve_discrete", "hold_count", "EDGES"]

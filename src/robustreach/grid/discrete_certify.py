@@ -23,7 +23,7 @@ from typing import Callable, Literal, Sequence
 import torch
 from torch import Tensor
 
-from ..simulation import rk4_step
+from ..integrators import rk4_step
 from ..systems import rebuild_system
 from ..uncertainty.model import UncertainModel
 from ..value import ValueFunction

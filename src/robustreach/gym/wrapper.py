@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from ..filter import DiscreteSafetyFilter, SafetyFilter
-from ..filter.loading import check_hold, load_filter
+from ..filter.loading import check_hold, filter_hold, load_filter
 from .env import EnvState, _gymnasium, check_action_space, env_dt
 
 gymnasium = _gymnasium()
@@ -35,7 +35,7 @@ class SafetyFilterWrapper(gymnasium.ActionWrapper):
     filter (the applied action keeps every next state of the model in the set).
     """
 
-    def __init__(self, env: Any, checkpoint: str | Path | SafetyFilter, state: str = "auto",
+    def __init__(self, env: Any, checkpoint: str | Path | SafetyFilter | DiscreteSafetyFilter, state: str = "auto",
                  **filter_options: Any) -> None:
         super().__init__(env)
         check_action_space(env)
@@ -48,7 +48,8 @@ class SafetyFilterWrapper(gymnasium.ActionWrapper):
             if _filter_accepts("outside"):
                 filter_options.setdefault("outside", "safe")
             self.safety_filter = load_filter(checkpoint, **filter_options)
-        check_hold(self.safety_filter, env_dt(env), "this env")
+        if filter_hold(self.safety_filter) is not None:  # envs without a dt still take continuous-time filters
+            check_hold(self.safety_filter, env_dt(env), "this env")
         box = self.safety_filter.value_function.controls
         self._lo, self._hi = np.asarray(box.lo, np.float64), np.asarray(box.hi, np.float64)
         if env.action_space.shape != self._lo.shape:

@@ -30,7 +30,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from ..simulation import rk4_step
+from ..integrators import rk4_step
 from ..uncertainty.model import UncertainModel
 from .networks import ValueNetwork, failure_with_gradient, floored
 from .sampling import PointBatch

@@ -14,7 +14,8 @@ import math
 import torch
 from torch import Tensor
 
-from ..simulation import RolloutResult, check_states, num_steps, rk4_step, simulate
+from ..integrators import rk4_step
+from ..simulation import RolloutResult, check_states, num_steps, simulate
 from ..systems.base import ControlAffineSystem, StateDomain
 from ..uncertainty.model import UncertainModel
 from .value import NeuralValue
