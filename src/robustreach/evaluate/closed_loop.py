@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError
+from ..filter.discrete import DiscreteSafetyFilter
 from ..import_path import resolve
 from ..systems.base import ControlAffineSystem
 
@@ -95,7 +96,15 @@ def make_policy(spec: str, safety_filter: Any, rng: np.random.Generator) -> Poli
 def inside_starts(safety_filter: Any, count: int, rng: np.random.Generator, tries: int = 200,
                   accept: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
     """``count`` uniform random states of the domain inside the filter's safe set ``{V > level}`` (and, with
-    ``accept``, where it returns True for them: a further condition on states already inside)."""
+    ``accept``, where it returns True for them: a further condition on states already inside).
+
+    A sample-and-hold filter's set is the recursion evaluated at the state itself: ``V > level`` and some
+    candidate held for ``dt`` keeps the model's worst-case next box above the level (the default ``accept``
+    for it). Between the nodes the interpolated ``V`` alone can be positive where no held control is certified,
+    and a start there may fail at once (measured on the cart-pole's push policy).
+    """
+    if accept is None and isinstance(safety_filter, DiscreteSafetyFilter):
+        accept = lambda x: safety_filter.step.best(x)[1] > safety_filter.level  # noqa: E731
     dom = safety_filter.value_function.domain
     lo, hi = np.asarray(dom.lo), np.asarray(dom.hi)
     found: list[np.ndarray] = []

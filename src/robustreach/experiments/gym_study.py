@@ -257,19 +257,11 @@ def _check_reuse(cfg: GymStudyConfig, out: Path) -> set[str]:
 
 
 def _starts(safety_filter, count: int, rng: np.random.Generator) -> np.ndarray:
-    """Uniform random states inside the filter's set, or none if the set is (nearly) empty.
-
-    A sample-and-hold filter's set is the recursion evaluated at the state itself: ``V > level`` and some
-    candidate held for ``dt`` keeps the model's worst-case next box above the level. Between the nodes the
-    interpolated ``V`` alone can be positive where no held control is certified (a start there may fail
-    at once: measured on the cart-pole's push policy); a continuous-time filter's set is ``V > level``.
-    """
-    accept = None
-    if isinstance(safety_filter, DiscreteSafetyFilter):
-        accept = lambda x: safety_filter.step.best(x)[1] > safety_filter.level  # noqa: E731
+    """Uniform random states inside the filter's set (:func:`inside_starts`: for a sample-and-hold filter, where
+    some held candidate is certified), or none if the set is (nearly) empty."""
     try:
         # 2,000 tries of 800 proposals: a set of 0.1% of the box (the double pendulum's) still yields 200 starts.
-        return inside_starts(safety_filter, count, rng, tries=2000, accept=accept)
+        return inside_starts(safety_filter, count, rng, tries=2000)
     except ConfigError:
         return np.zeros((0, safety_filter.value_function.state_dim))
 
