@@ -193,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     if head is None:
         _fail("robustreach", "choose a command (robustreach --help lists them)")
     name, args = _resolve(head, rest)
+    if hasattr(sys.stdout, "reconfigure") and not sys.stdout.isatty():
+        sys.stdout.reconfigure(line_buffering=True)  # a long study's stage lines reach a log file as they happen
     try:
         run(name, args, top.threads)
     except Exception as exc:

@@ -54,6 +54,10 @@ def _double_pendulum_profile() -> dict:
         # The slider's position does not enter the dynamics (the rail ends lie beyond the failure set), so
         # the nets do not see it: the fields tabulate over 5 dims (18 nodes a dim) for training.
         "ensemble": EnsembleConfig(hidden=[256, 256, 256], lr=1e-3, max_epochs=60, input_dims=[1, 2, 3, 4, 5]),
+        # Every certification start is rolled out under the neural look-ahead filter (9 held candidates, 4 RK4
+        # sub-steps, 3 adversaries, 100 holds): about 15 ms a start and hold on one shared thread, 4.6 s a
+        # start. The starts are uniform in the set, so 200 of them test it; 2,000 would take hours.
+        "certify_samples": 200,
         "grid_shape": [], "holds": 20, "certify_holds": 100, "controls_per_axis": 9, "steps": 100,
         "policies": ["random"], "slice_dims": [1, 2],
         # 512 points x 5 held controls x 1 RK4 sub-step: about 5 steps a second on the 2-core CPU. The floor
@@ -158,7 +162,9 @@ class GymStudyConfig:
     def quick(self) -> "GymStudyConfig":
         """The reduced run (``--quick``): a coarser grid, a shorter neural fit, 50 episodes a policy."""
         v = self.value
-        return replace(self, grid_shape=[21] * len(self.grid_shape), episodes=50, certify_samples=500,
+        # The no-grid study's certificate rolls out every start (see its profile): 100 starts there.
+        return replace(self, grid_shape=[21] * len(self.grid_shape), episodes=50,
+                       certify_samples=min(self.certify_samples, 500 if self.grid_shape else 100),
                        ensemble=replace(self.ensemble, max_epochs=30),
                        value=replace(v, steps=min(v.steps, 1500), batch_points=min(v.batch_points, 4096),
                                      pool_size=min(v.pool_size, 50_000), validation_interval=500,
