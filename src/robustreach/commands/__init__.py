@@ -19,7 +19,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "fit-ensemble": ("Train the control-affine ensemble on a dataset and write a Lightning checkpoint.",
                      "fit_ensemble"),
     "coverage": ("Report how often the realised model error lies inside the uncertainty bounds.", "coverage"),
-    "solve-grid": ("Solve the robust reachability problem on a grid and write a value-function .npz.",
+    "solve-grid": ("Solve the robust reachability problem on a grid (continuous time, or sample and hold with "
+                   "--grid.hold) and write a value-function .npz.",
                    "solve_grid"),
     "fit-value": ("Train the DeepReach-style neural value function and write a .ckpt checkpoint.", "fit_value"),
     "evaluate": ("Closed-loop evaluation: filtered and unfiltered episodes -> a metrics JSON and a figure.",

@@ -59,7 +59,8 @@ def resolve_accuracy(solver: SolverSettings, accuracy: str | None) -> SolverSett
     return solver.replace(accuracy=accuracy)
 
 
-@command("solve-grid", "Solve the robust reachability problem on a grid and write a value-function .npz.",
+@command("solve-grid", "Solve the robust reachability problem on a grid (continuous time, or sample and hold with "
+                       "--grid.hold) and write a value-function .npz.",
          {"system": SystemConfig, "model": BoundsConfig, "grid": GridConfig, "solver": SolverSettings},
          {"out": (str, "results/pendulum/truth_grid.npz", "value-function checkpoint to write (.npz)")})
 def solve_grid(system: SystemConfig, model: BoundsConfig, grid: GridConfig, solver: SolverSettings, out: str,
