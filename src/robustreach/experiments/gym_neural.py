@@ -5,8 +5,8 @@ plant holds each action for ``dt``), its level raised until worst-case held-cont
 learned model, under the filter's own best held control, avoid the failure set for ``certify_holds`` holds
 from every tested start above it (:func:`~robustreach.grid.discrete_certify.certify_sample_and_hold`,
 empirical; the starts are uniform in the fitted set: :mod:`robustreach.filter.neural_hold_level`), and
-filtered by the one-hold look-ahead on the neural value itself (:class:`~robustreach.filter.neural_held.NeuralHeldStep`). The checkpoints keep the ensemble's own weights
-(:mod:`robustreach.neural.ensemble_fields`), not a table.
+filtered by the one-hold look-ahead on the neural value itself (:class:`~robustreach.filter.neural_held.NeuralHeldStep`).
+The checkpoints keep the ensemble's own weights (:mod:`robustreach.neural.ensemble_fields`), not a table.
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from ..filter.neural_hold_level import certify_held_neural, starts_in_set
+from ..filter.neural_hold_level import certify_held_neural
 from .common import device_arguments
 from .gym_config import GymStudyConfig
 
@@ -57,4 +57,4 @@ def share_points(system, count: int, seed: int) -> torch.Tensor:
     return system.domain.sample(count, generator=torch.Generator().manual_seed(seed + 11))
 
 
-__all__ = ["NEURAL_SETS", "neural_sets", "share_points", "starts_in_set"]
+__all__ = ["NEURAL_SETS", "neural_sets", "share_points"]

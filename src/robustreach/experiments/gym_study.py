@@ -70,7 +70,8 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     started, times = time.perf_counter(), {}
     system = make_system(declaration=cfg.declaration())
     collection = replace(cfg.collection, env=cfg.env, seed=cfg.seed)
-    _check_fits(cfg, system, collection)
+    env = make_env(cfg.env, collection.kwargs)  # the closed loop's env, checked before anything is collected
+    _check_fits(cfg, system, env)
     reused = _check_reuse(cfg, out)
 
     def lap(name: str, since: float) -> float:
@@ -82,7 +83,6 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     calibration = collect_transitions(system, replace(collection, samples=cfg.calibration_samples, seed=cfg.seed + 1))
     heldout = collect_transitions(system, replace(collection, samples=2000, seed=cfg.seed + 2))
     off = collect_transitions(system, replace(collection, samples=2000, seed=cfg.seed + 3, reset="env", run_steps=200))
-    env = make_env(cfg.env, collection.kwargs)
     dt = env_dt(env)
     log(f"data: {len(data)} transitions of {cfg.env} (hold dt = {dt} s)")
     t = lap("data_s", t)
@@ -212,21 +212,17 @@ def _grid_sets(models: dict, system, grid: Grid, cfg: GymStudyConfig, dt: float,
     return values, filters
 
 
-def _check_fits(cfg: GymStudyConfig, system, collection) -> None:
+def _check_fits(cfg: GymStudyConfig, system, env) -> None:
     """Refuse, before any data is collected, a study this env or system cannot run."""
     if cfg.grid_shape and len(cfg.grid_shape) != system.state_dim:
         raise ValueError(f"study.grid_shape {list(cfg.grid_shape)} has {len(cfg.grid_shape)} dimensions; the system "
                          f"{system.name!r} has {system.state_dim} states (give e.g. --study.grid_shape "
                          f"'{[101] * system.state_dim if system.state_dim <= 2 else [31] * system.state_dim}', or [] "
                          "for the neural sets)")
-    env = make_env(cfg.env, collection.kwargs)
-    try:
-        if not is_mujoco(env):
-            raise ValueError(f"the study starts every episode inside each set through MuJoCo's set_state, and "
-                             f"{cfg.env} cannot be set to a state; on such an env use the commands instead (collect, "
-                             "fit-ensemble, solve-grid --grid.hold, evaluate --start env)")
-    finally:
-        env.close()
+    if not is_mujoco(env):
+        raise ValueError(f"the study starts every episode inside each set through MuJoCo's set_state, and {cfg.env} "
+                         "cannot be set to a state; on such an env use the commands instead (collect, fit-ensemble, "
+                         "solve-grid --grid.hold, evaluate --start env)")
 
 
 _REUSABLE = ("ensemble.ckpt", "robust_grid.npz", "mean_grid.npz", "calibrated_grid.npz", "continuous_grid.npz")

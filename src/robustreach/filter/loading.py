@@ -25,8 +25,8 @@ def filter_for(value: Any, **options: Any) -> AnyFilter:
     A value solved for a hold (:func:`held_dt`) gets the one-hold look-ahead :class:`DiscreteSafetyFilter`: a
     grid value with its own candidates and boxes; a neural one with ``dt`` its hold and the candidates and sub-steps
     its level was certified under (recorded by :func:`~robustreach.filter.neural_hold_level.certify_held_neural`;
-    the filter's defaults otherwise): an estimate of the worst next value, not an enclosure. ``mode="switch"`` is accepted (it is what that filter
-    does); ``mode="smooth"`` and ``margin`` are refused, naming why.
+    the filter's defaults otherwise): an estimate of the worst next value, not an enclosure. ``mode="switch"`` is
+    accepted (it is what that filter does); ``mode="smooth"`` and ``margin`` are refused, naming why.
     """
     dt = held_dt(value)
     if dt is None:

@@ -56,7 +56,8 @@ def certify_held_neural(value: Any, model: UncertainModel | None, dt: float, fai
 
     Sets ``value.level`` to the certificate's level and adds the certificate, with the filter it was checked under
     (``filter_controls_per_axis``, ``filter_substeps``: what :func:`~robustreach.filter.load_filter` rebuilds), to
-    ``value.info["sample_and_hold"]`` (kept beside what the fit recorded of the hold). ``record``: the certificate's figures for a report.
+    ``value.info["sample_and_hold"]`` (kept beside what the fit recorded of the hold). ``record``: the
+    certificate's figures for a report.
     """
     filt = held_filter(value, model, dt, controls_per_axis, substeps)
     policy = lambda x, s=filt.step: torch.as_tensor(s.best(x.double().numpy())[0])  # noqa: E731
