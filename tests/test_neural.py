@@ -177,6 +177,32 @@ def test_checkpoint_round_trip_is_exact_and_self_contained(tmp_path):
     assert (loaded.value(x) <= system.failure(x) + 1e-7).all()
 
 
+def test_safe_state_sampler_equals_plain_rejection_and_draws_until_a_tiny_set_is_sampled(tmp_path):
+    """The certificate's sampler skips the network where ``l <= level`` (``V <= l``); that must not change
+    which states it returns (the same draws give the same states as plain rejection on ``V``), and a set of
+    a small share of the box must get the requested count, not what a fixed number of draws finds."""
+    from robustreach.neural.certify import _value_ceiling, sample_safe_states
+
+    value, _, system = _tiny_value(tmp_path)
+    floored = NeuralValue(ValueNetwork(value.net.config, system.domain, 0.7, floor=0.3), value.failure_spec,
+                          value.field_store, value.controls, value.domain, value.system)
+    x = system.domain.sample(20_000, generator=torch.Generator().manual_seed(1))
+    for v in (value, floored):
+        assert (v.value(x) <= _value_ceiling(v, x) + 1e-7).all()
+    v_all = value.value(x)
+    level = float(torch.quantile(v_all, 0.5))
+    got, got_v = sample_safe_states(value, 300, level, torch.Generator().manual_seed(2), batch=1000)
+    plain_x = system.domain.sample(1000, generator=torch.Generator().manual_seed(2))
+    plain = plain_x[value.value(plain_x) > level][:300]
+    assert plain.shape[0] == 300  # one batch of 1000 draws holds about 500 states above the median
+    assert torch.equal(got, plain) and (got_v > level).all()
+    # A set of about 0.05% of the box: 50 states need about 10^5 draws, 100 batches of 1000 find ~25.
+    tiny = float(torch.quantile(v_all, 0.9995))
+    few, _ = sample_safe_states(value, 50, tiny, torch.Generator().manual_seed(3), batch=1000, max_drawn=50_000)
+    full, full_v = sample_safe_states(value, 50, tiny, torch.Generator().manual_seed(3), batch=1000)
+    assert few.shape[0] < 50 and full.shape[0] == 50 and (full_v > tiny).all()
+
+
 def test_loading_a_bad_file_names_it(tmp_path):
     value, _, _ = _tiny_value(tmp_path)
     good = value.save(tmp_path / "good.ckpt")

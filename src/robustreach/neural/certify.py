@@ -45,6 +45,7 @@ class CertificationConfig:
     dt: float = 0.005
     time_varying: bool = True   # controller uses grad V(x, T - t) (finite horizon) instead of grad V(x, T)
     batch: int = 20_000
+    max_drawn: int = 250_000_000  # box states drawn at most for one sample (20,000 from a set of 0.008% of its box)
     seed: int = 0
 
 
@@ -77,19 +78,39 @@ def violation_bound(samples: int, failures: int, beta: float) -> float:
     return float(stats.beta.ppf(beta, failures + 1, samples - failures))
 
 
+@torch.no_grad()
+def _value_ceiling(value: NeuralValue, x: Tensor) -> Tensor:
+    """An upper bound on ``V`` that needs no network: the clamp ``V <= min_k l_k`` (floored, if the
+    network has a value floor), ``(B,)``."""
+    l = value.failure_values(x)
+    l = l.amin(-1) if l.ndim == 2 else l
+    floor = value.net.floor
+    return l if floor is None else l.clamp(min=-floor)
+
+
 def sample_safe_states(value: NeuralValue, count: int, level: float, generator: torch.Generator,
-                       batch: int = 20_000, max_draws: int = 200, upper: float = float("inf")) -> tuple[Tensor, Tensor]:
-    """``count`` uniform states with ``level < V < upper`` (rejection sampling) and their values."""
-    xs, vs, have = [], [], 0
-    for _ in range(max_draws):
+                       batch: int = 20_000, max_drawn: int = 250_000_000, upper: float = float("inf")) -> tuple[Tensor, Tensor]:
+    """``count`` uniform states with ``level < V < upper`` (rejection sampling) and their values.
+
+    ``V <= l`` (the value is clamped by its failure function), so box states with ``l <= level`` are
+    rejected before the network is evaluated (:func:`_value_ceiling`); rejection on ``V`` after that is
+    still uniform over ``{V > level}``, and the same draws give the same states as without the shortcut.
+    Draws go on until ``count`` states are found or ``max_drawn`` box states were drawn: a 6-D set of
+    0.01% of its box needs 2 * 10^8 draws for 20,000 states (the former cap of 4 * 10^6 draws left such a
+    certificate with a few hundred, and a bound about 50 times weaker).
+    """
+    xs, vs, have, drawn = [], [], 0, 0
+    while have < count and drawn < max_drawn:
         x = value.domain.sample(batch, generator=generator)
+        drawn += batch
+        x = x[_value_ceiling(value, x) > level]
+        if not x.shape[0]:
+            continue
         v = value.value(x)
         keep = (v > level) & (v < upper)
         xs.append(x[keep])
         vs.append(v[keep])
         have += int(keep.sum())
-        if have >= count:
-            break
     if have == 0:
         return value.domain.sample(0, generator=generator), torch.zeros(0)
     return torch.cat(xs)[:count], torch.cat(vs)[:count]
@@ -120,8 +141,9 @@ def certify(value: NeuralValue, model: UncertainModel | None = None, plant: Cont
     delta = float(value.level)
     # Tuning may sample as it likes (it is not part of the bound): half near the boundary, where
     # the failures are, half uniform over the safe set.
-    xs, vs = sample_safe_states(value, cfg.tune_samples - cfg.tune_samples // 2, delta, gen, cfg.batch)
-    xb, vb = sample_safe_states(value, cfg.tune_samples // 2, delta, gen, cfg.batch, upper=delta + cfg.tune_band)
+    xs, vs = sample_safe_states(value, cfg.tune_samples - cfg.tune_samples // 2, delta, gen, cfg.batch, cfg.max_drawn)
+    xb, vb = sample_safe_states(value, cfg.tune_samples // 2, delta, gen, cfg.batch, cfg.max_drawn,
+                                upper=delta + cfg.tune_band)
     x, v = torch.cat([xs, xb]), torch.cat([vs, vb])
     failed, _ = fails(x)
     tune_failures = int(failed.sum())
@@ -131,7 +153,7 @@ def certify(value: NeuralValue, model: UncertainModel | None = None, plant: Cont
     rounds = 0
     while True:
         rounds += 1
-        x, v = sample_safe_states(value, cfg.samples, delta, gen, cfg.batch)
+        x, v = sample_safe_states(value, cfg.samples, delta, gen, cfg.batch, cfg.max_drawn)
         failed, left = fails(x)
         n, k, left_count = x.shape[0], int(failed.sum()), int(left.sum())
         if k <= cfg.max_failures or rounds >= cfg.max_rounds:
