@@ -71,7 +71,11 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     system = make_system(declaration=cfg.declaration())
     collection = replace(cfg.collection, env=cfg.env, seed=cfg.seed)
     env = make_env(cfg.env, collection.kwargs)  # the closed loop's env, checked before anything is collected
-    _check_fits(cfg, system, env)
+    try:
+        _check_fits(cfg, system, env)
+    except Exception:
+        env.close()
+        raise
     reused = _check_reuse(cfg, out)
 
     def lap(name: str, since: float) -> float:
