@@ -1,6 +1,8 @@
 """Product systems and their exact reference ``V = min_i V_i``: structure, grid agreement, checkpoints, filter."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -84,6 +86,29 @@ def test_product_model_is_block_diagonal_and_its_hamiltonian_separates():
     ha = hamiltonian_value(p[:, :2], fa.f1, fa.f2, fa.D1, fa.D2, lo[:1], hi[:1])
     hb = hamiltonian_value(p[:, 2:], fb.f1, fb.f2, fb.D1, fb.D2, lo[1:], hi[1:])
     assert torch.allclose(h, ha + hb, atol=1e-5)
+
+
+def test_product_fields_evaluate_each_copy_once_per_distinct_state_and_equal_the_rowwise_fields():
+    a, b = _copies()
+    ma, mb = _models(a, b)
+    seen = []
+
+    def counting(m):
+        inner = m.fields_fn
+        return dataclasses.replace(m, fields_fn=lambda z: (seen.append(z.shape[0]), inner(z))[1])
+
+    pm = product_model([counting(ma), counting(mb)])
+    g = torch.Generator().manual_seed(5)
+    xa, xb = ma.domain.sample(7, g), mb.domain.sample(9, g)
+    grid = torch.cat([xa.repeat_interleave(9, 0), xb.repeat(7, 1)], 1)  # a 7 x 9 product of the copies' states
+    f = pm.fields(grid)
+    assert seen == [7, 9]  # not 63 each
+    rowwise = [pm.fields(grid[i:i + 1]) for i in range(grid.shape[0])]
+    for key in ("f1", "f2", "D1", "D2"):
+        assert torch.equal(getattr(f, key), torch.cat([getattr(r, key) for r in rowwise]))
+    seen.clear()
+    pm.fields(pm.domain.sample(50, g))  # distinct states: evaluated as they are
+    assert seen == [50, 50]
 
 
 def _grid_value(system, model, nodes: int, horizon: float) -> GridValue:

@@ -81,6 +81,14 @@ class ValueTrainingConfig:
     learned pendulum (1,500 steps) 0.52 against 0.90, scored against the backup's own fixed point. An estimate of
     the grid solver's recursion, certified afterwards by rollouts. In low dimensions,
     :func:`~robustreach.neural.held_fixed_point.held_fixed_point` gives what the fit aims at, on a grid.
+    Rollout targets: ``rollout_weight > 0`` (0 = off) adds ``rollout_weight`` times the mean error (``loss``'s
+    norm) of ``V`` against the outcomes of the network's own saddle rollouts
+    (:mod:`robustreach.neural.rollout_targets`): every ``rollout_every`` steps, ``rollout_starts`` states
+    (random ones with ``V(x, tau_max) > -rollout_band`` among 8 times as many candidates, half of them
+    adaptive points once there are any) are rolled out over the curriculum's ``tau_max`` with RK4 steps of
+    about ``rollout_dt``, and each step draws ``rollout_batch`` points: half start states, half any point passed;
+    ``rollout_from``: the share of the steps trained on the residual alone first (the strategies of an
+    early network are poor, and so are its rollouts' outcomes).
     """
 
     network: str = "siren"
@@ -125,6 +133,13 @@ class ValueTrainingConfig:
     hold_substeps: int = 2
     hold_controls: int = 9
     hold_target_decay: float = 0.0
+    rollout_weight: float = 0.0
+    rollout_starts: int = 512
+    rollout_every: int = 200
+    rollout_batch: int = 1024
+    rollout_dt: float = 0.01
+    rollout_from: float = 0.0
+    rollout_band: float = 0.15
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -159,6 +174,15 @@ class ValueTrainingConfig:
         if self.hold > 0 and (self.heads != "single" or self.sampling == "residual"):
             raise ValueError("a sample-and-hold fit (hold > 0) takes heads='single' and a sampling other than "
                              "'residual' (its residual is the discrete-time backup, not the HJI residual)")
+        if not self.rollout_weight >= 0 or self.rollout_weight == float("inf"):
+            raise ValueError(f"rollout_weight must be a finite number >= 0 (0 = off), got {self.rollout_weight}")
+        if min(self.rollout_starts, self.rollout_every, self.rollout_batch) < 1 or not self.rollout_dt > 0:
+            raise ValueError("rollout_starts, rollout_every and rollout_batch must be positive and rollout_dt > 0")
+        if not 0.0 <= self.rollout_from < 1.0:
+            raise ValueError(f"rollout_from must lie in [0, 1), got {self.rollout_from}")
+        if self.rollout_weight and self.hold > 0:
+            raise ValueError("rollout targets (rollout_weight > 0) are continuous-time saddle rollouts; a "
+                             "sample-and-hold fit (hold > 0) does not take them")
         if not 0.0 <= self.curriculum_fraction <= 1.0:
             raise ValueError(f"curriculum_fraction must be in [0, 1], got {self.curriculum_fraction}")
         self.network_config()  # validate the architecture early

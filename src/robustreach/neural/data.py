@@ -102,6 +102,15 @@ class CollocationData(L.LightningDataModule):
                               cfg.candidate_time_min)
         self.scans += 1
 
+    def rollout_starts(self, count: int) -> Tensor:
+        """``count`` start states for rollout targets: half adaptive points (once there are any), the rest pool states."""
+        assert self.pool is not None and self.generator is not None
+        n_adaptive = count // 2 if self.adaptive.ready else 0
+        x = self.pool.x[self.pool.random_indices(count - n_adaptive)]
+        if n_adaptive:
+            x = torch.cat([x, self.adaptive.draw(n_adaptive, self.generator).x])
+        return x
+
     def resample_pool(self) -> None:
         assert self.pool is not None
         self.pool.resample()

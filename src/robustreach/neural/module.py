@@ -30,6 +30,7 @@ from .config import ValueTrainingConfig
 from .networks import ValueNetwork, smallest_part
 from .held_residual import held_residual
 from .residual import hji_residual
+from .rollout_targets import RolloutTargets, saddle_rollout_targets
 from .sampling import PointBatch
 from .validation import Reference, as_references, safe_set_metrics, zero_level_figure
 
@@ -79,6 +80,8 @@ class ValueModule(L.LightningModule):
         # so neither the checkpoint nor the optimiser sees it); made in on_fit_start, from the weights the
         # fit starts with (a resumed fit's restored ones), on their device and dtype.
         self._target: list[ValueNetwork | None] = [None]
+        self._rollouts: RolloutTargets | None = None  # the last refresh's rollout targets (not checkpointed)
+        self._rollout_generator = torch.Generator().manual_seed(config.seed + 104729)
         compiled = config.compile and self._held is None
         self._loss_fn = torch.compile(self.residual_loss) if compiled else self.residual_loss
 
@@ -165,9 +168,37 @@ class ValueModule(L.LightningModule):
         lo, hi = self.model.controls.tensors(self.device)
         tau_max = self.tau_max()
         loss = self._loss_fn(batch.with_times(batch.tau * tau_max), lo, hi)
+        if self._rollouts is not None:
+            loss = loss + self.config.rollout_weight * self.rollout_loss()
         self.log("train/loss", loss, prog_bar=True, batch_size=1)
         self.log("train/tau_max", tau_max, batch_size=1)
         return loss
+
+    def rollout_loss(self) -> Tensor:
+        """Mean error (the ``loss`` norm) of the raw ``V`` against a batch of the last saddle-rollout targets."""
+        assert self._rollouts is not None
+        t = self._rollouts.draw(self.config.rollout_batch, self._rollout_generator).to(self.device)
+        err = self.net.value(t.x, t.tau, t.l, clamp=False) - t.target
+        loss = err.abs().mean() if self.config.loss == "l1" else err.square().mean()
+        self.log("train/rollout_loss", loss, batch_size=1)
+        return loss
+
+    @torch.no_grad()
+    def near_safe(self, x: Tensor, count: int) -> Tensor:
+        """``count`` of the states ``x``: those with ``V(x, tau_max) > -rollout_band`` first, in random order
+        (the residual fit errs low there, 0.1 where the dynamics make the set's edge), then the next highest."""
+        tau = torch.full((x.shape[0],), self.tau_max(), device=x.device)
+        v = self.net.value(x, tau, self.failure_values(x))
+        near = v > -self.config.rollout_band
+        score = torch.where(near, 1.0 + torch.rand(v.shape, generator=self._rollout_generator).to(v.device), v)
+        return x[torch.topk(score, min(count, x.shape[0])).indices]
+
+    def refresh_rollouts(self, data: Any) -> None:
+        """Roll the data module's start states out under the current network's saddle strategies."""
+        cfg = self.config
+        starts = self.near_safe(data.rollout_starts(8 * cfg.rollout_starts).to(self.device), cfg.rollout_starts)
+        self._rollouts = saddle_rollout_targets(self.net, self.model, self.model.controls, self.failure, starts,
+                                                self.tau_max(), cfg.rollout_dt, self.parts)
 
     def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
         cfg, step = self.config, self.global_step  # global_step already counts the finished step
@@ -182,6 +213,8 @@ class ValueModule(L.LightningModule):
             data.resample_pool()
         if cfg.sampling != "uniform" and step % cfg.residual_refresh_every == 0:
             data.refresh(self.score, self.tau_max())
+        if cfg.rollout_weight and step % cfg.rollout_every == 0 and step >= cfg.rollout_from * cfg.steps:
+            self.refresh_rollouts(data)
 
     # ---- validation against references -------------------------------------------------------------
     @torch.no_grad()

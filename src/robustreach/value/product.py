@@ -37,11 +37,22 @@ def assemble_fields(parts: Sequence[ModelFields], state_slices: list[slice], con
 
 
 def _distinct_fields(model: UncertainModel, x: Tensor) -> ModelFields:
-    """``model.fields`` once per distinct row of ``x`` (a product grid repeats every copy's node many times)."""
-    if x.shape[0] > 1:
-        keys, inverse = torch.unique(x, dim=0, return_inverse=True)
-        if keys.shape[0] < x.shape[0] // 2:
-            return model.fields(keys).map(lambda t: t[inverse])
+    """``model.fields`` once per distinct row of ``x`` (a product grid repeats every copy's node many times).
+
+    Rows are told apart by one float64 projection each (a 1-D sort: ``torch.unique(x, dim=0)`` sorted rows
+    lexicographically and took 40% of a 4-D rollout on random states, which repeat none); the grouping is
+    used only if the representatives reproduce ``x`` exactly, so a projection collision cannot mix rows.
+    """
+    n = x.shape[0]
+    if n > 1:
+        weights = torch.arange(1, x.shape[1] + 1, dtype=torch.float64, device=x.device).add_(1).sqrt_()
+        keys, inverse = torch.unique(x.double() @ weights, return_inverse=True)
+        if keys.shape[0] < n // 2:
+            first = torch.empty(keys.shape[0], dtype=torch.long, device=x.device)
+            first.scatter_(0, inverse, torch.arange(n, device=x.device))
+            rows = x[first]
+            if torch.equal(rows[inverse], x):
+                return model.fields(rows).map(lambda t: t[inverse])
     return model.fields(x)
 
 

@@ -1,0 +1,103 @@
+"""Value targets from the network's own saddle rollouts: what its strategies achieve, as supervision.
+
+Why: at 4-D the residual fit's safety controller is far better than its value. On 4,000 states of the
+band ``|V_ref| < 0.05`` of the 2-copy product (bench_highdim recipe, one head a copy, 4,000 steps), the
+outcome ``J(x) = min_t l(x(t))`` of the rollout under the network's own saddle strategies has IoU 0.931
+with the exact safe set against the network's 0.625; where the network is too low (``V_net - V_ref <
+-0.05``, 27% of the band, mean -0.124) ``J - V_ref`` averages +0.003. The residual's errors accumulate
+along the horizon (the low bias grows with the time-to-go), while a rollout integrates the dynamics.
+
+A rollout from ``x_0`` over ``tau_0`` with time-varying strategies at ``grad V(x, tau_0 - t)`` gives one
+target for every state it passes: the point ``(x_k, tau_0 - k dt)`` gets ``J_k = min_{j >= k} l(x_j)``,
+the outcome of the same strategies from there. ``J`` is neither bound on the true value (the network's
+control is not optimal, nor is its disturbance the worst), so it is a target next to the residual, not a
+constraint, and a fit with it is certified like any other.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from ..integrators import rk4_step
+from ..systems.base import ControlBox
+from ..uncertainty.model import UncertainModel
+from .networks import ValueNetwork, failure_with_gradient, parts_with_gradient
+
+Failure = Callable[[Tensor], Tensor]
+
+
+@dataclass
+class RolloutTargets:
+    """Points on saddle rollouts with their outcomes: states ``(N, n)``, times-to-go ``(N,)``, the failure
+    values the network takes ``(N,)`` or parts ``(N, K)``, and targets ``J`` ``(N,)``."""
+
+    x: Tensor
+    tau: Tensor
+    l: Tensor
+    target: Tensor
+
+    @property
+    def size(self) -> int:
+        return int(self.x.shape[0])
+
+    starts: int = 0  # the first ``starts`` points are the rollouts' start states (at the largest time-to-go)
+
+    def draw(self, count: int, generator: torch.Generator) -> "RolloutTargets":
+        """``count`` points: half of them start states (the time-to-go that is scored), half from anywhere."""
+        n_start = count // 2 if self.starts else 0
+        pick = torch.cat([torch.randint(0, self.starts, (n_start,), generator=generator),
+                          torch.randint(0, self.size, (count - n_start,), generator=generator)])
+        return RolloutTargets(self.x[pick], self.tau[pick], self.l[pick], self.target[pick])
+
+    def to(self, device: torch.device | str) -> "RolloutTargets":
+        return RolloutTargets(self.x.to(device), self.tau.to(device), self.l.to(device), self.target.to(device),
+                              self.starts)
+
+
+def later_minimum(values: Tensor) -> Tensor:
+    """``out[:, k] = min_{j >= k} values[:, j]`` along dim 1 (the outcome from each point of a trajectory on)."""
+    return torch.flip(torch.cummin(torch.flip(values, [1]), 1).values, [1])
+
+
+@torch.no_grad()
+def saddle_rollout_targets(net: ValueNetwork, model: UncertainModel, controls: ControlBox, failure: Failure,
+                           x0: Tensor, tau0: float, dt: float, parts: Failure | None = None) -> RolloutTargets:
+    """Roll ``x0`` out over ``tau0`` under the network's saddle strategies and label every point passed.
+
+    Both players' inputs are held over each RK4 step of length ``tau0 / ceil(tau0 / dt)`` (as the
+    certification's rollouts), at ``p = grad V(x, tau0 - t)``. ``failure``: the fit's ``l`` (its edges
+    folded in, so leaving the box fails); ``parts``: its parts, for a network with heads. Targets are
+    floored like the network (``max(J, -c)``). The end points (``tau = 0``, where ``V = l`` exactly) are
+    left out.
+    """
+    steps = max(1, math.ceil(tau0 / dt - 1e-9))
+    dt = tau0 / steps
+    domain = model.domain
+    x = x0.to(torch.float32)
+    states, taus, ls = [], [], []
+    for k in range(steps):
+        tau = torch.full((x.shape[0],), tau0 - k * dt, dtype=x.dtype, device=x.device)
+        l, grad_l = parts_with_gradient(parts, x) if parts is not None else failure_with_gradient(failure, x)
+        _, p, _ = net.value_and_derivatives(x, tau, l, grad_l)
+        sol = model.fields(x).game(p, controls)
+
+        def rate(z: Tensor) -> Tensor:
+            f = model.fields(z)
+            return f.f1 + sol.d1 + torch.einsum("bnm,bm->bn", f.f2 + sol.d2, sol.u)
+
+        states.append(x)
+        taus.append(tau)
+        ls.append(l)
+        x = domain.wrap(rk4_step(rate, x, dt)).to(torch.float32)
+    path = torch.stack(states + [x], 1)  # (B, steps + 1, n)
+    outcome = later_minimum(failure(path.reshape(-1, path.shape[-1])).reshape(path.shape[:2]))[:, :steps]
+    if net.floor is not None:
+        outcome = outcome.clamp(min=-net.floor)
+    return RolloutTargets(torch.cat(states), torch.cat(taus), torch.cat(ls), outcome.T.reshape(-1), x0.shape[0])
+
+
+__all__ = ["RolloutTargets", "later_minimum", "saddle_rollout_targets"]

@@ -1,0 +1,89 @@
+"""Rollout targets: each point of a saddle rollout is labelled with the outcome of the same strategies from there."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from robustreach.neural import ValueTrainingConfig, fit_value
+from robustreach.neural.networks import NetworkConfig, ValueNetwork, parts_with_gradient
+from robustreach.neural.rollout_targets import later_minimum, saddle_rollout_targets
+from robustreach.neural.synthetic import synthetic_robust_model
+from robustreach.systems import DoubleIntegrator, InvertedPendulum
+from robustreach.systems.edges import head_parts
+from robustreach.systems.product import ProductSystem
+from robustreach.value.product import product_model
+
+
+def _problem():
+    copies = [InvertedPendulum(), DoubleIntegrator(max_accel=0.6, bound=0.8)]
+    models = [synthetic_robust_model(copies[0]), synthetic_robust_model(copies[1], d1=0.1, d2=0.2, grow_dim=1)]
+    return ProductSystem(copies), product_model(models)
+
+
+def _network(system, heads: int, floor: float | None) -> ValueNetwork:
+    torch.manual_seed(0)
+    net = ValueNetwork(NetworkConfig("siren", (32, 32), heads=heads), system.domain, 0.7, floor=floor)
+    with torch.no_grad():  # a correction far from zero, so the strategies depend on the network
+        for p in net.parameters():
+            p.add_(0.3 * torch.randn(p.shape))
+    return net
+
+
+def test_later_minimum_is_the_minimum_over_each_rows_remainder():
+    v = torch.randn(7, 13, generator=torch.Generator().manual_seed(0))
+    brute = torch.stack([v[:, k:].amin(1) for k in range(v.shape[1])], 1)
+    assert torch.equal(later_minimum(v), brute)
+
+
+@pytest.mark.parametrize("floor", [None, 0.3])
+def test_each_target_is_the_outcome_of_a_fresh_rollout_from_its_point(floor, one_thread):
+    system, model = _problem()
+    parts = head_parts(system.failure, system.domain)
+    k = parts(system.domain.sample(1)).shape[-1]
+    net = _network(system, k, floor)
+    x0 = system.domain.sample(64, torch.Generator().manual_seed(1))
+    tau0, steps = 0.6, 12
+    dt = tau0 / steps
+    t = saddle_rollout_targets(net, model, system.controls, system.failure, x0, tau0, dt, parts)
+    assert t.size == 64 * steps and t.starts == 64 and torch.equal(t.x[:64], x0)
+    drawn = t.draw(100, torch.Generator().manual_seed(2))
+    assert (drawn.tau[:50] == tau0).all()  # half of a draw is start states, at the time-to-go that is scored
+    assert torch.allclose(t.tau, (tau0 - dt * torch.arange(steps)).repeat_interleave(64))
+    target = t.target.view(steps, 64)
+    l = system.failure(t.x).view(steps, 64)
+    if floor is not None:
+        l = l.clamp(min=-floor)
+        assert (target >= -floor).all()
+    assert (target <= l + 1e-6).all()  # the outcome counts the point itself
+    assert (target[:-1] <= target[1:] + 1e-6).all()  # and everything after it: it only rises along a rollout
+    assert (target < l - 1e-3).any()  # the check above can fail: outcomes are not just l
+    assert torch.allclose(t.l, parts_with_gradient(parts, t.x)[0])
+    # Strategies are feedback on (x, tau): rolling out again from the k-th point reproduces its label.
+    for j in (3, 8):
+        rows = slice(64 * j, 64 * (j + 1))
+        fresh = saddle_rollout_targets(net, model, system.controls, system.failure, t.x[rows], tau0 - j * dt, dt, parts)
+        assert fresh.size == 64 * (steps - j)
+        assert torch.allclose(fresh.target[:64], t.target[rows], atol=1e-4)
+
+
+def test_a_fit_with_rollout_targets_trains_on_them(tmp_path, one_thread):
+    system, model = _problem()
+    base = dict(steps=40, batch_points=256, pool_size=4_000, hidden=(24, 24), validation_interval=40,
+                table_resolution=21, sampling="boundary", residual_candidates=2048, residual_refresh_every=10,
+                heads="parts", value_floor=0.3)
+    kw = {"trainer_kwargs": {"default_root_dir": str(tmp_path)}}
+    plain = fit_value(model, system, 0.7, ValueTrainingConfig(**base), **kw)
+    supervised = fit_value(model, system, 0.7, ValueTrainingConfig(**base, rollout_weight=1.0, rollout_every=10,
+                                                                    rollout_starts=64, rollout_batch=128), **kw)
+    x = system.domain.sample(2_000, torch.Generator().manual_seed(3))
+    # Same seed, same points: the values differ only through the rollout term.
+    assert not torch.allclose(plain.value(x), supervised.value(x), atol=1e-4)
+
+
+def test_rollout_settings_are_checked():
+    with pytest.raises(ValueError, match="rollout_weight"):
+        ValueTrainingConfig(rollout_weight=-1.0)
+    with pytest.raises(ValueError, match="positive"):
+        ValueTrainingConfig(rollout_weight=1.0, rollout_starts=0)
+    with pytest.raises(ValueError, match="sample-and-hold"):
+        ValueTrainingConfig(rollout_weight=1.0, hold=0.05)
