@@ -85,5 +85,31 @@ def test_rollout_settings_are_checked():
         ValueTrainingConfig(rollout_weight=-1.0)
     with pytest.raises(ValueError, match="positive"):
         ValueTrainingConfig(rollout_weight=1.0, rollout_starts=0)
+    with pytest.raises(ValueError, match="rollout_pessimism"):
+        ValueTrainingConfig(rollout_pessimism=0.3)
     with pytest.raises(ValueError, match="sample-and-hold"):
         ValueTrainingConfig(rollout_weight=1.0, hold=0.05)
+
+
+@pytest.mark.parametrize("pessimism", [0.5, 0.8])
+def test_the_rollout_loss_weighs_values_above_their_targets_by_the_pessimism(pessimism):
+    from robustreach.neural.module import ValueModule
+    from robustreach.neural.rollout_targets import RolloutTargets
+
+    system, model = _problem()
+    config = ValueTrainingConfig(hidden=(16, 16), rollout_weight=1.0, rollout_batch=4000, rollout_pessimism=pessimism)
+    module = ValueModule(model, system.failure, 0.7, config)
+    x = system.domain.sample(500, torch.Generator().manual_seed(4))
+    tau, l = torch.full((500,), 0.5), system.failure(x).detach()
+    with torch.no_grad():
+        v = module.net.value(x, tau, l, clamp=False)
+    offset = torch.where(torch.arange(500) % 2 == 0, 0.1, -0.3)  # half the targets below V by 0.1, half above by 0.3
+    module._rollouts = RolloutTargets(x, tau, l, v - offset, starts=500)
+    drawn = module._rollout_generator.get_state()
+    with pytest.warns(UserWarning, match="trainer"):  # self.log outside a fit: Lightning warns and goes on
+        loss = float(module.rollout_loss().detach())
+    module._rollout_generator.set_state(drawn)
+    pick = module._rollouts.draw(config.rollout_batch, module._rollout_generator)
+    over = (pick.target < module.net.value(pick.x, pick.tau, pick.l, clamp=False).detach()).float()
+    expected = (over * 2 * pessimism * 0.1 + (1 - over) * 2 * (1 - pessimism) * 0.3).mean()
+    assert loss == pytest.approx(float(expected), rel=1e-4)

@@ -88,7 +88,9 @@ class ValueTrainingConfig:
     adaptive points once there are any) are rolled out over the curriculum's ``tau_max`` with RK4 steps of
     about ``rollout_dt``, and each step draws ``rollout_batch`` points: half start states, half any point passed;
     ``rollout_from``: the share of the steps trained on the residual alone first (the strategies of an
-    early network are poor, and so are its rollouts' outcomes).
+    early network are poor, and so are its rollouts' outcomes); ``rollout_pessimism`` ``p`` in ``[0.5, 1)``: a
+    value above its target costs ``2 p`` times its error, one below it ``2 (1 - p)`` (0.5: symmetric; above, the fit
+    aims at a lower quantile of the outcomes, since the network's disturbance is not the worst one).
     """
 
     network: str = "siren"
@@ -140,6 +142,7 @@ class ValueTrainingConfig:
     rollout_dt: float = 0.01
     rollout_from: float = 0.0
     rollout_band: float = 0.15
+    rollout_pessimism: float = 0.5
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -178,6 +181,10 @@ class ValueTrainingConfig:
             raise ValueError(f"rollout_weight must be a finite number >= 0 (0 = off), got {self.rollout_weight}")
         if min(self.rollout_starts, self.rollout_every, self.rollout_batch) < 1 or not self.rollout_dt > 0:
             raise ValueError("rollout_starts, rollout_every and rollout_batch must be positive and rollout_dt > 0")
+        if not self.rollout_band > 0:
+            raise ValueError(f"rollout_band must be positive, got {self.rollout_band}")
+        if not 0.5 <= self.rollout_pessimism < 1.0:
+            raise ValueError(f"rollout_pessimism must lie in [0.5, 1), got {self.rollout_pessimism}")
         if not 0.0 <= self.rollout_from < 1.0:
             raise ValueError(f"rollout_from must lie in [0, 1), got {self.rollout_from}")
         if self.rollout_weight and self.hold > 0:

@@ -175,11 +175,14 @@ class ValueModule(L.LightningModule):
         return loss
 
     def rollout_loss(self) -> Tensor:
-        """Mean error (the ``loss`` norm) of the raw ``V`` against a batch of the last saddle-rollout targets."""
+        """Mean error (the ``loss`` norm, weighted by ``rollout_pessimism``) of the raw ``V`` against a batch of the
+        last saddle-rollout targets."""
         assert self._rollouts is not None
         t = self._rollouts.draw(self.config.rollout_batch, self._rollout_generator).to(self.device)
         err = self.net.value(t.x, t.tau, t.l, clamp=False) - t.target
-        loss = err.abs().mean() if self.config.loss == "l1" else err.square().mean()
+        # Asymmetric around the target: values above it (optimistic) cost 2 p, below it 2 (1 - p).
+        weight = torch.where(err > 0, 2.0 * self.config.rollout_pessimism, 2.0 * (1.0 - self.config.rollout_pessimism))
+        loss = (weight * (err.abs() if self.config.loss == "l1" else err.square())).mean()
         self.log("train/rollout_loss", loss, batch_size=1)
         return loss
 
