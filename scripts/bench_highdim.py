@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-DEFAULT_STEPS = {2: 3000, 4: 4000, 6: 12000, 10: 16000}
+DEFAULT_STEPS = {2: 3000, 4: 4000, 6: 16000, 10: 12000}
 
 
 def parse(argv=None) -> argparse.Namespace:

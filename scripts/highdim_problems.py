@@ -115,10 +115,17 @@ def recipe(key, steps: int, **overrides):
     (tests/test_neural_product.py). bench_highdim.py with this recipe, one thread, load 2-3: 4-D 4,000
     steps IoU 0.880, false-safe 0.20%, certified 0.781; 6-D 12,000 steps IoU 0.611, 4.6%, certified
     0.271; 10-D 8,000 steps diverged at 3e-4 too (2.3% of the box safe against 0.0085%: IoU 0.003).
+
+    Since session 14, products also take one head per copy at Adam 2e-4 and the network's own saddle-rollout
+    outcomes as targets next to the residual (weight 2, every 100 steps, pessimism 0.7;
+    :mod:`robustreach.neural.rollout_targets`). 6-D, 16,000 steps, one thread beside another run: IoU 0.917,
+    false-safe 0.52%, band IoU 0.634, certified IoU 0.702 (0 / 3 false-safe), fit 23.2 min; the same without the
+    targets at 24,000 steps: IoU 0.768, false-safe 0.506%, band IoU 0.455, certified 0.294 (0 / 0).
     """
     from robustreach.neural import ValueTrainingConfig
 
-    high = {"lr": 3e-4, "value_floor": 0.3} if len(PROBLEMS.get(key, ())) > 1 else {}  # products of 2-D copies
+    high = ({"lr": 2e-4, "value_floor": 0.3, "heads": "parts", "rollout_weight": 2.0, "rollout_every": 100,
+             "rollout_pessimism": 0.7} if len(PROBLEMS.get(key, ())) > 1 else {})  # products of 2-D copies
     base = dict(steps=steps, batch_points=4096, pool_size=200_000, sampling="boundary",
                 residual_fraction=0.5, residual_candidates=32768, residual_keep=0.25, residual_refresh_every=50,
                 validation_interval=steps, table_resolution=201, compile=True, **high)

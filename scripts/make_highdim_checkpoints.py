@@ -8,10 +8,11 @@ learned model (its level is the certified one), scored against the exact referen
 shipped 201 x 201 grid, and written with one field table per copy (``SafetyFilter.from_checkpoint`` loads it). A certified set that
 is empty on the scored samples is not written (exit status 2) unless ``--keep-empty``.
 
-    nice python scripts/make_highdim_checkpoints.py [--steps 24000] [--out checkpoints/highdim]
+    nice python scripts/make_highdim_checkpoints.py [--steps 16000] [--out checkpoints/highdim]
 
 The defaults are the shipped checkpoint's settings: one head per copy (``heads: parts``) at Adam 2e-4 over
-24,000 steps on one thread (about 22 min of fit and 5 min of certification on this project's 2-core CPU).
+16,000 steps on one thread, trained on the outcomes of the network's own saddle rollouts too (weight 2, every
+100 steps, pessimism 0.7: :mod:`robustreach.neural.rollout_targets`).
 """
 from __future__ import annotations
 
@@ -23,13 +24,12 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE.parent / "checkpoints" / "highdim"
-SHIPPED = {"heads": "parts", "lr": 2e-4}  # on top of highdim_problems.recipe; --set overrides them
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=OUT)
-    parser.add_argument("--steps", type=int, default=24000)
+    parser.add_argument("--steps", type=int, default=16000)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--certify-samples", type=int, default=20_000)
     parser.add_argument("--keep-empty", action="store_true", help="write the checkpoint even if its certified set is empty")
@@ -48,7 +48,7 @@ def main() -> None:
     quiet_lightning()
     system, model, reference = product_problem("pendulum_x3")
     sets = scoring_sets(reference, 1_000_000, 100_000, 0.05)
-    overrides = {**SHIPPED, **{k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}}
+    overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}  # on top of the recipe
     started = time.perf_counter()
     value = fit_value(model, system, HORIZON, recipe(6, args.steps, **overrides), system=system.describe())
     fit_s = time.perf_counter() - started
