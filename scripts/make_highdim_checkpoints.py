@@ -8,11 +8,12 @@ learned model (its level is the certified one), scored against the exact referen
 shipped 201 x 201 grid, and written with one field table per copy (``SafetyFilter.from_checkpoint`` loads it). A certified set that
 is empty on the scored samples is not written (exit status 2) unless ``--keep-empty``.
 
-    nice python scripts/make_highdim_checkpoints.py [--steps 16000] [--out checkpoints/highdim]
+    nice python scripts/make_highdim_checkpoints.py [--steps 24000] [--out checkpoints/highdim]
 
-The defaults are the shipped checkpoint's settings: one head per copy (``heads: parts``) at Adam 2e-4 over
-16,000 steps on one thread, trained on the outcomes of the network's own saddle rollouts too (weight 2, every
-100 steps, pessimism 0.7: :mod:`robustreach.neural.rollout_targets`).
+The defaults are the shipped checkpoint's settings (session 13): the products' recipe (one head per copy, Adam
+2e-4) without its rollout targets, 24,000 steps on one thread, 20,000 tuning and 20,000 verification states.
+With the targets (``--steps 16000 --set rollout_weight=2.0``) the certified set is 3.3 times larger but kept 1
+false-safe state among the 10^5 near-boundary ones (README, session 14), so it is not the shipped one.
 """
 from __future__ import annotations
 
@@ -24,14 +25,18 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE.parent / "checkpoints" / "highdim"
+SHIPPED = {"rollout_weight": 0.0}  # on top of highdim_problems.recipe; --set overrides it
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=OUT)
-    parser.add_argument("--steps", type=int, default=16000)
+    parser.add_argument("--steps", type=int, default=24000)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--certify-samples", type=int, default=20_000)
+    parser.add_argument("--certify-samples", type=int, default=20_000, help="verification states of the certificate")
+    parser.add_argument("--tune-samples", type=int, default=20_000,
+                        help="tuning states of the certificate (the more, the more of the states just above the level it tries)")
+    parser.add_argument("--recertify", type=Path, help="certify this fitted checkpoint again from level 0 instead of fitting")
     parser.add_argument("--keep-empty", action="store_true", help="write the checkpoint even if its certified set is empty")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="ValueTrainingConfig overrides (JSON)")
     args = parser.parse_args()
@@ -48,12 +53,18 @@ def main() -> None:
     quiet_lightning()
     system, model, reference = product_problem("pendulum_x3")
     sets = scoring_sets(reference, 1_000_000, 100_000, 0.05)
-    overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}  # on top of the recipe
-    started = time.perf_counter()
-    value = fit_value(model, system, HORIZON, recipe(6, args.steps, **overrides), system=system.describe())
-    fit_s = time.perf_counter() - started
+    overrides = {**SHIPPED, **{k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}}
+    if args.recertify:
+        from robustreach.checkpoints import load_value
+
+        value = load_value(args.recertify)
+        value.level, fit_s = 0.0, value.info.get("fit_wall_s")
+    else:
+        started = time.perf_counter()
+        value = fit_value(model, system, HORIZON, recipe(6, args.steps, **overrides), system=system.describe())
+        fit_s = time.perf_counter() - started
     before = score(value, sets)
-    cert = certify(value, config=CertificationConfig(tune_samples=args.certify_samples, samples=args.certify_samples))
+    cert = certify(value, config=CertificationConfig(tune_samples=args.tune_samples, samples=args.certify_samples))
     value.level = cert.delta
     after = score(value, sets, cert.delta)
     value.info.update(certificate=cert.to_dict(), scores={"before": before, "after": after}, fit_wall_s=fit_s,
