@@ -113,3 +113,11 @@ def test_the_rollout_loss_weighs_values_above_their_targets_by_the_pessimism(pes
     over = (pick.target < module.net.value(pick.x, pick.tau, pick.l, clamp=False).detach()).float()
     expected = (over * 2 * pessimism * 0.1 + (1 - over) * 2 * (1 - pessimism) * 0.3).mean()
     assert loss == pytest.approx(float(expected), rel=1e-4)
+
+
+def test_targets_without_marked_starts_are_drawn_from_anywhere():
+    from robustreach.neural.rollout_targets import RolloutTargets
+
+    t = RolloutTargets(torch.arange(10.0).unsqueeze(1), torch.zeros(10), torch.zeros(10), torch.zeros(10))
+    drawn = t.draw(500, torch.Generator().manual_seed(0))
+    assert drawn.size == 500 and set(drawn.x[:, 0].tolist()) == set(range(10))

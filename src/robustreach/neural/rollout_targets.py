@@ -1,7 +1,7 @@
 """Value targets from the network's own saddle rollouts: what its strategies achieve, as supervision.
 
 Why: at 4-D the residual fit's safety controller is far better than its value. On 4,000 states of the
-band ``|V_ref| < 0.05`` of the 2-copy product (bench_highdim recipe, one head a copy, 4,000 steps), the
+band ``|V_ref| < 0.05`` of the 2-copy product (bench_highdim, one head a copy, Adam 2e-4, 4,000 steps), the
 outcome ``J(x) = min_t l(x(t))`` of the rollout under the network's own saddle strategies has IoU 0.931
 with the exact safe set against the network's 0.625; where the network is too low (``V_net - V_ref <
 -0.05``, 27% of the band, mean -0.124) ``J - V_ref`` averages +0.003. The residual's errors accumulate
@@ -39,18 +39,18 @@ class RolloutTargets:
     tau: Tensor
     l: Tensor
     target: Tensor
+    starts: int = 0  # the first ``starts`` points are the rollouts' start states (at the largest time-to-go)
 
     @property
     def size(self) -> int:
         return int(self.x.shape[0])
 
-    starts: int = 0  # the first ``starts`` points are the rollouts' start states (at the largest time-to-go)
-
     def draw(self, count: int, generator: torch.Generator) -> "RolloutTargets":
         """``count`` points: half of them start states (the time-to-go that is scored), half from anywhere."""
-        n_start = count // 2 if self.starts else 0
-        pick = torch.cat([torch.randint(0, self.starts, (n_start,), generator=generator),
-                          torch.randint(0, self.size, (count - n_start,), generator=generator)])
+        pick = torch.randint(0, self.size, (count,), generator=generator)
+        if self.starts:
+            n_start = count // 2
+            pick[:n_start] = torch.randint(0, self.starts, (n_start,), generator=generator)
         return RolloutTargets(self.x[pick], self.tau[pick], self.l[pick], self.target[pick])
 
     def to(self, device: torch.device | str) -> "RolloutTargets":
