@@ -150,8 +150,7 @@ def worst_case_rollout(value: ValueFunction, x0, dt: float, horizon: float,
     def game(z: Tensor) -> tuple[Tensor, Tensor]:
         fields = value.fields(z)
         sol = fields.game(value.gradient(z), value.controls)
-        xdot = fields.f1 + sol.d1 + torch.einsum("bnm,bm->bn", fields.f2 + sol.d2, sol.u)
-        return xdot, sol.u
+        return fields.played(sol), sol.u
 
     def advance(xa: Tensor, t: float) -> tuple[Tensor, Tensor, None]:
         xdot, u = game(xa)

@@ -84,15 +84,10 @@ def saddle_rollout_targets(net: ValueNetwork, model: UncertainModel, controls: C
         l, grad_l = parts_with_gradient(parts, x) if parts is not None else failure_with_gradient(failure, x)
         _, p, _ = net.value_and_derivatives(x, tau, l, grad_l)
         sol = model.fields(x).game(p, controls)
-
-        def rate(z: Tensor) -> Tensor:
-            f = model.fields(z)
-            return f.f1 + sol.d1 + torch.einsum("bnm,bm->bn", f.f2 + sol.d2, sol.u)
-
         states.append(x)
         taus.append(tau)
         ls.append(l)
-        x = domain.wrap(rk4_step(rate, x, dt)).to(torch.float32)
+        x = domain.wrap(rk4_step(lambda z: model.fields(z).played(sol), x, dt)).to(torch.float32)
     path = torch.stack(states + [x], 1)  # (B, steps + 1, n)
     outcome = later_minimum(failure(path.reshape(-1, path.shape[-1])).reshape(path.shape[:2]))[:, :steps]
     if net.floor is not None:

@@ -56,11 +56,7 @@ def controller_rollout(value: NeuralValue, x0, dt: float, model: UncertainModel 
             return domain.wrap(rk4_step(lambda z: plant.dynamics(z, u), xa, dt)), u, None
         sol = model.fields(xa).game(p, value.controls)
 
-        def rate(z: Tensor) -> Tensor:
-            f = model.fields(z)
-            return f.f1 + sol.d1 + torch.einsum("bnm,bm->bn", f.f2 + sol.d2, sol.u)
-
-        return domain.wrap(rk4_step(rate, xa, dt)), sol.u, None
+        return domain.wrap(rk4_step(lambda z: model.fields(z).played(sol), xa, dt)), sol.u, None
 
     result = simulate(advance, x, value.controls.dim, dt, steps, value.failure, _unbounded(domain), False)
     lo, hi = domain.tensors()

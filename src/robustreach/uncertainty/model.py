@@ -41,6 +41,11 @@ class ModelFields:
         lo, hi = controls.tensors(p.device, p.dtype)
         return robust_hamiltonian(p, self.f1, self.f2, self.D1, self.D2, lo, hi)
 
+    def played(self, sol: GameSolution) -> Tensor:
+        """``xdot = f1 + d1 + (f2 + d2) u`` with both players' inputs of ``sol`` (possibly solved at other fields:
+        a held input over an integration step), ``(B, n)``."""
+        return self.f1 + sol.d1 + ((self.f2 + sol.d2) @ sol.u.unsqueeze(-1)).squeeze(-1)
+
     def hamiltonian(self, p: Tensor, controls: ControlBox) -> Tensor:
         """Only ``H = max_u min_d <p, f>`` (no strategies): the solvers' lean path, ``(B,)``."""
         lo, hi = controls.tensors(p.device, p.dtype)
