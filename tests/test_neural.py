@@ -16,6 +16,7 @@ from robustreach.checkpoints import CheckpointError
 from robustreach.neural import (CertificationConfig, GridReference, NetworkConfig, NeuralValue, Reference,
                                 ValueNetwork, ValueTrainingConfig, certify, fit_value, safe_set_metrics,
                                 violation_bound)
+from robustreach.neural.certify import sample_safe_states
 from robustreach.neural.networks import failure_with_gradient
 from robustreach.neural.residual import hji_residual
 from robustreach.neural.sampling import PointBatch
@@ -181,7 +182,7 @@ def test_safe_state_sampler_equals_plain_rejection_and_draws_until_a_tiny_set_is
     """The certificate's sampler skips the network where ``l <= level`` (``V <= l``); that must not change
     which states it returns (the same draws give the same states as plain rejection on ``V``), and a set of
     a small share of the box must get the requested count, not what a fixed number of draws finds."""
-    from robustreach.neural.certify import _value_ceiling, sample_safe_states
+    from robustreach.neural.certify import _value_ceiling
 
     value, _, system = _tiny_value(tmp_path)
     floored = NeuralValue(ValueNetwork(value.net.config, system.domain, 0.7, floor=0.3), value.failure_spec,
@@ -201,6 +202,36 @@ def test_safe_state_sampler_equals_plain_rejection_and_draws_until_a_tiny_set_is
     few, _ = sample_safe_states(value, 50, tiny, torch.Generator().manual_seed(3), batch=1000, max_drawn=50_000)
     full, full_v = sample_safe_states(value, 50, tiny, torch.Generator().manual_seed(3), batch=1000)
     assert few.shape[0] < 50 and full.shape[0] == 50 and (full_v > tiny).all()
+
+
+def test_certificate_tunes_shell_after_shell_until_the_one_above_its_level_holds_no_failure(tmp_path, monkeypatch):
+    """Failures sit just above whatever level is current, so one tuning shell above the starting level
+    leaves failing states above the raised one. Under an oracle where every state with ``V < c`` fails,
+    each tuning round after the first must sample only above the level its predecessors raised, the level
+    must end at the largest failing value seen (below ``c``), and tuning must stop at the first clean shell."""
+    cert = sys.modules["robustreach.neural.certify"]  # the package's ``certify`` names the function
+    value, model, system = _tiny_value(tmp_path)
+    v = value.value(system.domain.sample(20_000, generator=torch.Generator().manual_seed(4)))
+    c = float(torch.quantile(v[v > 0], 0.5))
+    calls = []
+
+    def oracle(val, x, *args):
+        vx = val.value(x)
+        calls.append((vx, vx < c))
+        return vx < c, torch.zeros(x.shape[0], dtype=torch.bool)
+
+    monkeypatch.setattr(cert, "rollout_failures", oracle)
+    result = certify(value, model, config=CertificationConfig(tune_samples=2000, tune_band=c / 3, samples=0,
+                                                              max_rounds=50))
+    assert len(calls) == result.tune_rounds and 2 <= result.tune_rounds < 50
+    level = float(value.level)
+    for i, (vx, failed) in enumerate(calls):
+        # every round samples above the level its predecessors raised; rounds after the first, the shell only
+        assert bool((vx > level).all()) and (i == 0 or bool((vx < level + c / 3).all()))
+        if failed.any():
+            level = max(level, float(vx[failed].max()))
+    assert not bool(calls[-1][1].any()) and bool(calls[-2][1].any())
+    assert result.delta == level < c and result.tune_failures == sum(int(f.sum()) for _, f in calls)
 
 
 def test_loading_a_bad_file_names_it(tmp_path):

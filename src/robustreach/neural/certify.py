@@ -10,7 +10,8 @@ step, with ``l`` the value's own failure function (conservative edges folded in:
 
 Two stages keep the bound honest: a tuning sample (half uniform over ``{V > delta}``, half from the
 thin shell just above ``delta``, where failures concentrate) raises ``delta`` to the largest value among its
-failing states (so ``{V > delta}`` holds none of them); a fresh verification sample from
+failing states (so ``{V > delta}`` holds none of them), and fresh shells above the raised ``delta`` are
+tuned on until one holds no failing state (at most ``max_rounds``); a fresh verification sample from
 ``{V > delta}`` then gives ``k`` failures out of ``N``. With ``k`` failures, the violation level
 ``epsilon`` is the smallest ``eps`` with ``P(Binomial(N, eps) <= k) <= 1 - beta``, i.e. the
 Clopper-Pearson upper bound ``epsilon = BetaInv(beta; k + 1, N - k)``; for ``k = 0`` this is
@@ -62,6 +63,7 @@ class CertificationResult:
     rounds: int
     left_domain: int
     on_plant: bool
+    tune_rounds: int = 1  # shell samples tuned on (the last found no failing state, unless max_rounds ran out)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -140,14 +142,21 @@ def certify(value: NeuralValue, model: UncertainModel | None = None, plant: Cont
 
     delta = float(value.level)
     # Tuning may sample as it likes (it is not part of the bound): half near the boundary, where
-    # the failures are, half uniform over the safe set.
+    # the failures are, half uniform over the safe set. Failures concentrate just above whatever level
+    # is current, so once a round has raised the level, the shell above the new level is sampled again,
+    # until a shell holds no failing state (a uniform verification sample rarely sees that shell).
     xs, vs = sample_safe_states(value, cfg.tune_samples - cfg.tune_samples // 2, delta, gen, cfg.batch, cfg.max_drawn)
-    xb, vb = sample_safe_states(value, cfg.tune_samples // 2, delta, gen, cfg.batch, cfg.max_drawn,
-                                upper=delta + cfg.tune_band)
-    x, v = torch.cat([xs, xb]), torch.cat([vs, vb])
-    failed, _ = fails(x)
-    tune_failures = int(failed.sum())
-    if tune_failures:
+    tune_failures, tune_rounds = 0, 0
+    while tune_rounds < cfg.max_rounds:
+        tune_rounds += 1
+        xb, vb = sample_safe_states(value, cfg.tune_samples // 2, delta, gen, cfg.batch, cfg.max_drawn,
+                                    upper=delta + cfg.tune_band)
+        x, v = torch.cat([xs, xb]), torch.cat([vs, vb])
+        xs, vs = xs[:0], vs[:0]  # the uniform half is tuned on once
+        failed, _ = fails(x)
+        tune_failures += int(failed.sum())
+        if not bool(failed.any()):
+            break
         delta = max(delta, float(v[failed].max()))
 
     rounds = 0
@@ -161,4 +170,4 @@ def certify(value: NeuralValue, model: UncertainModel | None = None, plant: Cont
         delta = max(delta, float(v[failed].max()))
     return CertificationResult(delta=delta, epsilon=violation_bound(n, k, cfg.beta), beta=cfg.beta, samples=n,
                                failures=k, tune_failures=tune_failures, rounds=rounds, left_domain=left_count,
-                               on_plant=plant is not None)
+                               on_plant=plant is not None, tune_rounds=tune_rounds)
