@@ -5,13 +5,17 @@ horizon 0.7 s): pass ``--ensemble PATH`` for a trained ensemble checkpoint, or l
 (375 rollout samples split 300 / 75, 5 members 3 x 256 ReLU, 128 epochs, as configs/pendulum). ``--model
 synthetic`` uses the true pendulum with state-dependent boxes instead, ``--model truth`` no uncertainty.
 
-For each step budget in ``--steps`` the network is fitted from scratch (each budget its own learning-rate
+The recipe is the pendulum study's (``experiments.pendulum.pendulum_value``: 500 steps with rollout
+targets, the fields tabulated first, compiled); ``--recipe defaults`` starts from ``ValueTrainingConfig()``
+instead (the residual alone), and ``--set`` overrides either. For each step budget in ``--steps`` (default:
+the recipe's) the network is fitted from scratch (each budget its own learning-rate
 schedule), validated against the grid along the way, and its final accuracy reported against its
 training time: the curve (time, IoU, false-safe). The largest fit is then certified (worst-case rollouts
 under the uncertain model and on the true plant) and the grid is checked for states with ``V > delta``
 that the grid calls unsafe. Results go to ``--out/bench_neural.json``.
 
-Example: ``python scripts/bench_neural.py --steps 500 1000 2000 3000 --out results/bench_neural``
+Examples: ``python scripts/bench_neural.py --threads 1 --certify-samples 0`` (the study's recipe, issue 13's
+target IoU >= 0.98 in <= 45 s); ``python scripts/bench_neural.py --recipe defaults --compile --steps 500 1200``
 """
 from __future__ import annotations
 
@@ -19,6 +23,7 @@ import argparse
 import json
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -60,10 +65,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", choices=("ensemble", "synthetic", "truth"), default="ensemble")
     parser.add_argument("--ensemble", default=None, help="ensemble checkpoint (default: train one)")
-    parser.add_argument("--steps", type=int, nargs="+", default=[500, 1000, 2000, 3000])
-    parser.add_argument("--batch-points", type=int, default=4096)
+    parser.add_argument("--recipe", choices=("study", "defaults"), default="study",
+                        help="the pendulum study's value recipe, or ValueTrainingConfig's defaults")
+    parser.add_argument("--steps", type=int, nargs="+", default=None, help="step budgets (default: the recipe's)")
+    parser.add_argument("--batch-points", type=int, default=None, help="points a step (default: the recipe's)")
     parser.add_argument("--validation-interval", type=int, default=500)
-    parser.add_argument("--compile", action="store_true", help="torch.compile the loss (about 1.4x faster a step)")
+    parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
+                        help="torch.compile the loss (about 1.4x faster a step; default: the recipe's)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--grid", type=int, default=201)
     parser.add_argument("--certify-samples", type=int, default=10_000, help="0 skips certification")
@@ -77,6 +85,7 @@ def main() -> None:
     from robustreach.grid import Grid, SolverSettings, solve_brt
     from robustreach.neural import (CertificationConfig, GridReference, ValueTrainingConfig, certify, fit_value,
                                     safe_set_metrics)
+    from robustreach.experiments.pendulum import pendulum_value
     from robustreach.systems import InvertedPendulum
 
     system, horizon = InvertedPendulum(), 0.7
@@ -89,12 +98,14 @@ def main() -> None:
     ref = GridReference(grid.axes_np(), solution.value.cpu().numpy(), grid.periodic)
     print(f"model {model_info}; grid {args.grid}^2 solve {grid_s:.1f} s, grid safe share {np.mean(ref.value > 0):.4f}")
 
+    recipe = pendulum_value() if args.recipe == "study" else ValueTrainingConfig()
+    flags = {k: v for k, v in (("batch_points", args.batch_points), ("compile", args.compile)) if v is not None}
     runs, value = [], None
     print(f"{'steps':>6} {'train s':>8} {'wall s':>7} {'CPU s':>7} {'IoU':>7} {'false-safe':>10} {'recovered':>9} {'load':>5}")
-    for steps in sorted(args.steps):
+    for steps in sorted(args.steps or [recipe.steps]):
         overrides = {k: json.loads(v) for k, v in (a.split("=", 1) for a in args.set)}
-        config = ValueTrainingConfig(**{"batch_points": args.batch_points, "compile": args.compile, **overrides,
-                                        "steps": steps, "validation_interval": min(args.validation_interval, steps)})
+        config = replace(recipe, **{**flags, **overrides, "steps": steps,
+                                    "validation_interval": min(args.validation_interval, steps)})
         start, cpu = time.perf_counter(), time.process_time()
         value = fit_value(model, system, horizon, config, reference=ref,
                           trainer_kwargs={"default_root_dir": str(args.out / f"logs_{steps}")})
@@ -108,7 +119,7 @@ def main() -> None:
     assert value is not None
     value.save(args.out / "value.ckpt")
     report = {"model": model_info, "grid": {"shape": args.grid, "solve_s": grid_s}, "runs": runs,
-              "threads": args.threads, "compile": args.compile}
+              "threads": args.threads, "recipe": args.recipe, "config": config.to_dict()}
     if args.certify_samples <= 0:
         (args.out / "bench_neural.json").write_text(json.dumps(report, indent=1))
         return

@@ -84,6 +84,17 @@ def test_every_shipped_config_is_read_by_its_command():
         assert cfg.out == yaml.safe_load((CONFIGS / rel).read_text())["out"]
 
 
+def test_the_shipped_pendulum_value_config_is_the_studys_recipe():
+    """``fit-value --config configs/pendulum/value.yaml`` fits what ``reproduce pendulum`` fits (one recipe)."""
+    from robustreach.experiments.pendulum import pendulum_value
+
+    recipe = pendulum_value().to_dict()
+    shipped = yaml.safe_load((CONFIGS / "pendulum/value.yaml").read_text())["value"]
+    differ = {k: (v, recipe[k]) for k, v in shipped.items() if k not in ("network", "hidden") and recipe[k] != v}
+    assert not differ and shipped["network"] == recipe["network"] and tuple(shipped["hidden"]) == tuple(recipe["hidden"])
+    assert recipe["rollout_weight"] > 0 and shipped["steps"] == recipe["steps"]
+
+
 def test_no_default_output_goes_into_checkpoints():
     outs = {f"{name} default": str(commands.load(name).flags["out"][1]) for name in commands.available()
             if commands.load(name).flags.get("out", (None, None))[1] is not None}

@@ -10,13 +10,16 @@ value:
   network: siren
   hidden: [128, 128, 128]
   first_omega: 10.0
-  steps: 3000
+  steps: 500                 # with the rollout targets below (the study's recipe, experiments.pendulum.pendulum_value)
   batch_points: 4096
   lr: 0.001
   curriculum_fraction: 0.2
   sampling: uniform
   validation_interval: 500
   table_resolution: 201
+  fields_from_table: true    # train on the fields the checkpoint stores (the ensemble evaluated on 201^2 nodes only)
+  rollout_weight: 2.0        # the network's own saddle rollouts as targets: IoU 0.99 in 500 steps, not 1,200
+  rollout_every: 100
   compile: true
   seed: 0
 trainer:

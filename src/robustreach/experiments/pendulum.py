@@ -34,6 +34,18 @@ COVERED = ("ours", "calibrated", "conformal")  # the ablation's rows with held-o
 IN_DISTRIBUTION = "rollouts like training (in distribution)"
 
 
+def pendulum_value() -> ValueTrainingConfig:
+    """The pendulum's neural recipe: 500 steps with the network's own rollout outcomes as targets.
+
+    Measured (``scripts/bench_neural.py``, one thread, against the 201^2 grid): IoU 0.992 / 0.989 / 0.989
+    (seeds 0 / 1 / 2) in 27-43 s of fitting, where the residual alone needs 1,200 steps (86 s) for 0.985 and
+    reaches 0.925 after 300. The fields are tabulated first (the table the checkpoint stores), so the
+    ensemble is evaluated on its 201^2 nodes only.
+    """
+    return ValueTrainingConfig(steps=500, compile=True, fields_from_table=True, rollout_weight=2.0,
+                               rollout_every=100)
+
+
 @dataclass
 class PendulumStudyConfig:
     """Everything the pendulum reproduction runs (defaults: the paper's setting).
@@ -74,7 +86,7 @@ class PendulumStudyConfig:
     calibration_samples: int = 5000
     calibration_level: float = 0.99
     neural: bool = True
-    value: ValueTrainingConfig = field(default_factory=ValueTrainingConfig)
+    value: ValueTrainingConfig = field(default_factory=pendulum_value)
     ablation_sizes: list[int] = field(default_factory=lambda: [100, 200, 300, 500, 1000, 2000])
     ablation_seeds: int = 3
     seed: int = 0
