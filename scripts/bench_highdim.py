@@ -39,6 +39,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--band", type=float, default=0.05, help="near-boundary states: |V_ref| < band")
     p.add_argument("--certify-samples", type=int, default=10_000, help="0 skips certification")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--load", type=Path, help="score and certify this saved fit (level reset to 0) instead of fitting; "
+                                              "one dimension only")
     p.add_argument("--out", type=Path, default=Path("results/bench_highdim"))
     p.add_argument("--json", type=Path, help="also write all rows here")
     p.add_argument("--child", help=argparse.SUPPRESS)
@@ -56,6 +58,7 @@ def child(args) -> dict:
     sys.path.insert(0, str(HERE))
     from highdim_problems import HORIZON, filter_latency_us, product_problem, recipe, score, scoring_sets
 
+    from robustreach.checkpoints import load_value
     from robustreach.config import quiet_lightning
     from robustreach.neural import CertificationConfig, certify, fit_value
 
@@ -68,8 +71,13 @@ def child(args) -> dict:
     system, model, reference = product_problem(key)
     sets = scoring_sets(reference, args.random, args.band_count, args.band)
     start, cpu = time.perf_counter(), time.process_time()
-    value = fit_value(model, system, HORIZON, config, system=system.describe())
-    row = {"dim": system.state_dim, "key": str(key), "copies": reference.info["copies"], "steps": steps,
+    if args.load:  # a fit saved before: its uncertified set, certified afresh by this code
+        value = load_value(args.load)
+        value.level, config = 0.0, type(config)(**value.info.get("training", config.to_dict()))
+        steps = config.steps
+    else:
+        value = fit_value(model, system, HORIZON, config, system=system.describe())
+    row = {"loaded": str(args.load) if args.load else None, "dim": system.state_dim, "key": str(key), "copies": reference.info["copies"], "steps": steps,
            "fit_wall_s": time.perf_counter() - start, "fit_cpu_s": time.process_time() - cpu,
            "config": config.to_dict(), "before": score(value, sets)}
     if args.certify_samples:
@@ -123,6 +131,8 @@ def main() -> None:
         print(json.dumps(child(args)))
         return
     rows = []
+    if args.load and len(args.dims) != 1:
+        raise SystemExit("--load takes one dimension (--dims N)")
     for dim in args.dims:
         cmd = [sys.executable, __file__, "--child", dim] + _without_dims(sys.argv[1:])
         proc = subprocess.run(cmd, capture_output=True, text=True)
