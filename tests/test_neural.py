@@ -204,11 +204,12 @@ def test_safe_state_sampler_equals_plain_rejection_and_draws_until_a_tiny_set_is
     assert few.shape[0] < 50 and full.shape[0] == 50 and (full_v > tiny).all()
 
 
-def test_certificate_tunes_shell_after_shell_until_the_one_above_its_level_holds_no_failure(tmp_path, monkeypatch):
+def test_certificate_tunes_shell_after_shell_until_narrower_and_narrower_shells_hold_no_failure(tmp_path, monkeypatch):
     """Failures sit just above whatever level is current, so one tuning shell above the starting level
     leaves failing states above the raised one. Under an oracle where every state with ``V < c`` fails,
-    each tuning round after the first must sample only above the level its predecessors raised, the level
-    must end at the largest failing value seen (below ``c``), and tuning must stop at the first clean shell."""
+    each tuning round after the first must sample only the shell above the level its predecessors raised
+    (a quarter as wide after each clean round, the full width again after a failure), the level must end at
+    the largest failing value seen (below ``c``), and tuning must stop after ``1 + tune_narrowing`` clean shells."""
     cert = sys.modules["robustreach.neural.certify"]  # the package's ``certify`` names the function
     value, model, system = _tiny_value(tmp_path)
     v = value.value(system.domain.sample(20_000, generator=torch.Generator().manual_seed(4)))
@@ -222,15 +223,17 @@ def test_certificate_tunes_shell_after_shell_until_the_one_above_its_level_holds
 
     monkeypatch.setattr(cert, "rollout_failures", oracle)
     result = certify(value, model, config=CertificationConfig(tune_samples=2000, tune_band=c / 3, samples=0,
-                                                              max_rounds=50))
-    assert len(calls) == result.tune_rounds and 2 <= result.tune_rounds < 50
-    level = float(value.level)
+                                                              tune_narrowing=2, max_tune_rounds=50))
+    assert len(calls) == result.tune_rounds and 4 <= result.tune_rounds < 50
+    level, clean = float(value.level), 0
     for i, (vx, failed) in enumerate(calls):
         # every round samples above the level its predecessors raised; rounds after the first, the shell only
-        assert bool((vx > level).all()) and (i == 0 or bool((vx < level + c / 3).all()))
+        assert bool((vx > level).all()) and (i == 0 or bool((vx < level + c / 3 / 4 ** clean).all()))
         if failed.any():
-            level = max(level, float(vx[failed].max()))
-    assert not bool(calls[-1][1].any()) and bool(calls[-2][1].any())
+            level, clean = max(level, float(vx[failed].max())), 0
+        else:
+            clean += 1
+    assert clean == 3 and bool(calls[-4][1].any())
     assert result.delta == level < c and result.tune_failures == sum(int(f.sum()) for _, f in calls)
 
 

@@ -11,7 +11,9 @@ step, with ``l`` the value's own failure function (conservative edges folded in:
 Two stages keep the bound honest: a tuning sample (half uniform over ``{V > delta}``, half from the
 thin shell just above ``delta``, where failures concentrate) raises ``delta`` to the largest value among its
 failing states (so ``{V > delta}`` holds none of them), and fresh shells above the raised ``delta`` are
-tuned on until one holds no failing state (at most ``max_rounds``); a fresh verification sample from
+tuned on until one holds no failing state; then ``tune_narrowing`` (default 0) shells, each a quarter as wide
+as the one before (as many states, so four times as dense just above the level), must hold none either (a failure
+raises ``delta`` and starts the widths again; at most ``max_tune_rounds`` shells); a fresh verification sample from
 ``{V > delta}`` then gives ``k`` failures out of ``N``. With ``k`` failures, the violation level
 ``epsilon`` is the smallest ``eps`` with ``P(Binomial(N, eps) <= k) <= 1 - beta``, i.e. the
 Clopper-Pearson upper bound ``epsilon = BetaInv(beta; k + 1, N - k)``; for ``k = 0`` this is
@@ -43,6 +45,11 @@ class CertificationConfig:
     beta: float = 1 - 1e-6
     max_failures: int = 0
     max_rounds: int = 5
+    # clean shells of width band / 4, band / 16, ... required after the first clean one (0 = none). Measured on a
+    # 6-D product fit (bench_highdim.py --load, 10,000 + 10,000 states): 2 raised the level 0.1547 -> 0.1590 in 9
+    # tuning rounds instead of 4 and about 3x the time, and left the one false-safe near-boundary state (V 0.1599).
+    tune_narrowing: int = 0
+    max_tune_rounds: int = 12
     dt: float = 0.005
     time_varying: bool = True   # controller uses grad V(x, T - t) (finite horizon) instead of grad V(x, T)
     batch: int = 20_000
@@ -63,7 +70,7 @@ class CertificationResult:
     rounds: int
     left_domain: int
     on_plant: bool
-    tune_rounds: int = 1  # shell samples tuned on (the last found no failing state, unless max_rounds ran out)
+    tune_rounds: int = 1  # shell samples tuned on (the last 1 + tune_narrowing found no failing state, unless max_tune_rounds ran out)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -146,18 +153,20 @@ def certify(value: NeuralValue, model: UncertainModel | None = None, plant: Cont
     # is current, so once a round has raised the level, the shell above the new level is sampled again,
     # until a shell holds no failing state (a uniform verification sample rarely sees that shell).
     xs, vs = sample_safe_states(value, cfg.tune_samples - cfg.tune_samples // 2, delta, gen, cfg.batch, cfg.max_drawn)
-    tune_failures, tune_rounds = 0, 0
-    while tune_rounds < cfg.max_rounds:
+    tune_failures, tune_rounds, clean = 0, 0, 0
+    while tune_rounds < cfg.max_tune_rounds and clean <= cfg.tune_narrowing:
         tune_rounds += 1
+        band = cfg.tune_band / 4 ** clean
         xb, vb = sample_safe_states(value, cfg.tune_samples // 2, delta, gen, cfg.batch, cfg.max_drawn,
-                                    upper=delta + cfg.tune_band)
+                                    upper=delta + band)
         x, v = torch.cat([xs, xb]), torch.cat([vs, vb])
         xs, vs = xs[:0], vs[:0]  # the uniform half is tuned on once
         failed, _ = fails(x)
         tune_failures += int(failed.sum())
-        if not bool(failed.any()):
-            break
-        delta = max(delta, float(v[failed].max()))
+        if bool(failed.any()):
+            delta, clean = max(delta, float(v[failed].max())), 0
+        else:
+            clean += 1
 
     rounds = 0
     while True:
