@@ -26,7 +26,10 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-DEFAULT_STEPS = {2: 3000, 4: 4000, 6: 16000, 10: 12000}
+DEFAULT_STEPS = {2: 3000, 4: 4000, 6: 16000, 10: 16000}
+# per-dimension departures from highdim_problems.recipe (under --set). 10-D: the symmetric rollout-target loss
+# (session 16: 16,000 steps IoU 0.306, where pessimism 0.7 over 12,000 kept 1 state of the 10^6, IoU 0.012)
+DEFAULT_SETTINGS = {10: {"rollout_pessimism": 0.5}}
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -66,7 +69,7 @@ def child(args) -> dict:
     quiet_lightning()
     key = _key(args.child)
     steps = args.steps or DEFAULT_STEPS.get(key, 6000)
-    overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
+    overrides = {**DEFAULT_SETTINGS.get(key, {}), **{k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}}
     config = recipe(key, steps, **overrides)
     system, model, reference = product_problem(key)
     sets = scoring_sets(reference, args.random, args.band_count, args.band)
