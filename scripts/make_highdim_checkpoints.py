@@ -10,10 +10,11 @@ is empty on the scored samples is not written (exit status 2) unless ``--keep-em
 
     nice python scripts/make_highdim_checkpoints.py [--steps 24000] [--out checkpoints/highdim]
 
-The defaults are the shipped checkpoint's settings (session 13): the products' recipe (one head per copy, Adam
-2e-4) without its rollout targets, 24,000 steps on one thread, 20,000 tuning and 20,000 verification states.
-With the targets (``--steps 16000 --set rollout_weight=2.0``) the certified set is 3.3 times larger but kept 1
-false-safe state among the 10^5 near-boundary ones (README, session 14), so it is not the shipped one.
+The defaults are the shipped checkpoint's settings (session 16): the products' recipe (one head per copy, Adam
+2e-4, the network's own rollout outcomes as targets), 16,000 steps on one thread, 20,000 tuning and 20,000
+verification states, the certificate tuning shell after shell. Its certified set keeps 179 of the 592 exact safe
+states among 10^6 uniform ones (IoU 0.302), with 0 false-safe among those and among 10^5 near-boundary states;
+session 13's (``--steps 24000 --set rollout_weight=0``) kept 55 (IoU 0.093).
 """
 from __future__ import annotations
 
@@ -25,13 +26,13 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE.parent / "checkpoints" / "highdim"
-SHIPPED = {"rollout_weight": 0.0}  # on top of highdim_problems.recipe; --set overrides it
+SHIPPED: dict = {}  # on top of highdim_problems.recipe; --set overrides it
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=OUT)
-    parser.add_argument("--steps", type=int, default=24000)
+    parser.add_argument("--steps", type=int, default=16000)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--certify-samples", type=int, default=20_000, help="verification states of the certificate")
     parser.add_argument("--tune-samples", type=int, default=20_000,
