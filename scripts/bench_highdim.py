@@ -41,6 +41,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--band-count", type=int, default=100_000)
     p.add_argument("--band", type=float, default=0.05, help="near-boundary states: |V_ref| < band")
     p.add_argument("--certify-samples", type=int, default=10_000, help="0 skips certification")
+    p.add_argument("--tune-narrowing", type=int, default=0, help="CertificationConfig.tune_narrowing")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--load", type=Path, help="score and certify this saved fit (level reset to 0) instead of fitting; "
                                               "one dimension only")
@@ -85,7 +86,8 @@ def child(args) -> dict:
            "config": config.to_dict(), "before": score(value, sets)}
     if args.certify_samples:
         start = time.perf_counter()
-        cert = certify(value, config=CertificationConfig(tune_samples=args.certify_samples, samples=args.certify_samples))
+        cert = certify(value, config=CertificationConfig(tune_samples=args.certify_samples, samples=args.certify_samples,
+                                                         tune_narrowing=args.tune_narrowing))
         value.level = cert.delta
         value.info["certificate"] = cert.to_dict()
         row.update(certificate=cert.to_dict(), certify_wall_s=time.perf_counter() - start,

@@ -45,9 +45,11 @@ class CertificationConfig:
     beta: float = 1 - 1e-6
     max_failures: int = 0
     max_rounds: int = 5
-    # clean shells of width band / 4, band / 16, ... required after the first clean one (0 = none). Measured on a
-    # 6-D product fit (bench_highdim.py --load, 10,000 + 10,000 states): 2 raised the level 0.1547 -> 0.1590 in 9
-    # tuning rounds instead of 4 and about 3x the time, and left the one false-safe near-boundary state (V 0.1599).
+    # clean shells of width band / 4, band / 16, ... required after the first clean one (0 = none). Measured with 2
+    # (bench_highdim.py --load, 10,000 + 10,000 states): 4-D product, false-safe near-boundary states above the level
+    # 5 -> 1 (level 0.054 -> 0.067, certified IoU 0.848 -> 0.816, 11 tuning rounds instead of 3, 6x the time); 6-D,
+    # 1 -> 1 (level 0.1547 -> 0.1590, 9 rounds instead of 4). Every one of those states fails the certificate's own
+    # rollouts: the misses are of sampling, so more tuning states also help.
     tune_narrowing: int = 0
     max_tune_rounds: int = 12
     dt: float = 0.005
