@@ -235,6 +235,8 @@ def test_certificate_tunes_shell_after_shell_until_narrower_and_narrower_shells_
             clean += 1
     assert clean == 3 and bool(calls[-4][1].any())
     assert result.delta == level < c and result.tune_failures == sum(int(f.sum()) for _, f in calls)
+    with pytest.raises(ValueError, match="tune_narrowing"):
+        CertificationConfig(tune_narrowing=-1)
 
 
 def test_loading_a_bad_file_names_it(tmp_path):

@@ -37,10 +37,10 @@ IN_DISTRIBUTION = "rollouts like training (in distribution)"
 def pendulum_value() -> ValueTrainingConfig:
     """The pendulum's neural recipe: 500 steps with the network's own rollout outcomes as targets.
 
-    Measured (``scripts/bench_neural.py``, one thread, against the 201^2 grid): IoU 0.992 / 0.989 / 0.989
-    (seeds 0 / 1 / 2) in 27-43 s of fitting, where the residual alone needs 1,200 steps (86 s) for 0.985 and
-    reaches 0.925 after 300. The fields are tabulated first (the table the checkpoint stores), so the
-    ensemble is evaluated on its 201^2 nodes only.
+    Measured (``scripts/bench_neural.py``, one thread, quiet, against the 201^2 grid): IoU 0.992 in 19.7 s of
+    fitting (seeds 1 / 2: 0.989 / 0.989), where the residual alone reached 0.962 after 500 steps and 0.985 after
+    1,200 (30.6 s) in the same sitting. The fields are tabulated first (the table the checkpoint stores), so
+    the ensemble is evaluated on its 201^2 nodes only.
     """
     return ValueTrainingConfig(steps=500, compile=True, fields_from_table=True, rollout_weight=2.0,
                                rollout_every=100)

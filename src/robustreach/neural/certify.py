@@ -58,6 +58,11 @@ class CertificationConfig:
     max_drawn: int = 250_000_000  # box states drawn at most for one sample (20,000 from a set of 0.008% of its box)
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if self.tune_narrowing < 0 or self.max_tune_rounds < 1 or self.max_rounds < 1:
+            raise ValueError(f"need tune_narrowing >= 0, max_tune_rounds >= 1 and max_rounds >= 1, got "
+                             f"{self.tune_narrowing}, {self.max_tune_rounds}, {self.max_rounds}")
+
 
 @dataclass(frozen=True)
 class CertificationResult:
