@@ -121,10 +121,13 @@ def recipe(key, steps: int, **overrides):
     :mod:`robustreach.neural.rollout_targets`). 6-D, 16,000 steps, one thread beside another run: IoU 0.917,
     false-safe 0.52%, band IoU 0.634, certified IoU 0.702 (0 / 3 false-safe), fit 23.2 min; the same without the
     targets at 24,000 steps: IoU 0.768, false-safe 0.506%, band IoU 0.455, certified 0.294 (0 / 0).
+
+    Session 16: rollouts every 50 steps instead of 100. 6-D, 16,000 steps, one thread beside another run, seeds
+    0 / 1: false-safe 0.326% / 0.516% against 1.00% / 0.896%, IoU 0.919 / 0.925 against 0.917 / 0.926.
     """
     from robustreach.neural import ValueTrainingConfig
 
-    high = ({"lr": 2e-4, "value_floor": 0.3, "heads": "parts", "rollout_weight": 2.0, "rollout_every": 100,
+    high = ({"lr": 2e-4, "value_floor": 0.3, "heads": "parts", "rollout_weight": 2.0, "rollout_every": 50,
              "rollout_pessimism": 0.7} if len(PROBLEMS.get(key, ())) > 1 else {})  # products of 2-D copies
     base = dict(steps=steps, batch_points=4096, pool_size=200_000, sampling="boundary",
                 residual_fraction=0.5, residual_candidates=32768, residual_keep=0.25, residual_refresh_every=50,

@@ -11,7 +11,7 @@ is empty on the scored samples is not written (exit status 2) unless ``--keep-em
     nice python scripts/make_highdim_checkpoints.py [--steps 24000] [--out checkpoints/highdim]
 
 The defaults are the shipped checkpoint's settings (session 16): the products' recipe (one head per copy, Adam
-2e-4, the network's own rollout outcomes as targets), 16,000 steps on one thread, 20,000 tuning and 20,000
+2e-4, the network's own rollout outcomes as targets, every 100 steps), 16,000 steps on one thread, 20,000 tuning and 20,000
 verification states, the certificate tuning shell after shell. Its certified set keeps 179 of the 592 exact safe
 states among 10^6 uniform ones (IoU 0.302), with 0 false-safe among those and among 10^5 near-boundary states;
 session 13's (``--steps 24000 --set rollout_weight=0``) kept 55 (IoU 0.093).
@@ -26,7 +26,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE.parent / "checkpoints" / "highdim"
-SHIPPED: dict = {}  # on top of highdim_problems.recipe; --set overrides it
+SHIPPED = {"rollout_every": 100}  # the shipped fit's, on top of highdim_problems.recipe; --set overrides it
 
 
 def main() -> None:
