@@ -81,7 +81,8 @@ def child(args) -> dict:
         steps = config.steps
     else:
         value = fit_value(model, system, HORIZON, config, system=system.describe())
-    row = {"loaded": str(args.load) if args.load else None, "dim": system.state_dim, "key": str(key), "copies": reference.info["copies"], "steps": steps,
+    row = {"loaded": str(args.load) if args.load else None, "dim": system.state_dim, "key": str(key),
+           "copies": reference.info["copies"], "steps": steps,
            "fit_wall_s": time.perf_counter() - start, "fit_cpu_s": time.process_time() - cpu,
            "config": config.to_dict(), "before": score(value, sets)}
     if args.certify_samples:
