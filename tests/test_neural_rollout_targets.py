@@ -87,8 +87,6 @@ def test_rollout_settings_are_checked():
         ValueTrainingConfig(rollout_weight=1.0, rollout_starts=0)
     with pytest.raises(ValueError, match="rollout_pessimism"):
         ValueTrainingConfig(rollout_pessimism=0.3)
-    with pytest.raises(ValueError, match="sample-and-hold"):
-        ValueTrainingConfig(rollout_weight=1.0, hold=0.05)
 
 
 @pytest.mark.parametrize("pessimism", [0.5, 0.8])

@@ -90,7 +90,9 @@ class ValueTrainingConfig:
     ``rollout_from``: the share of the steps trained on the residual alone first (the strategies of an
     early network are poor, and so are its rollouts' outcomes); ``rollout_pessimism`` ``p`` in ``[0.5, 1)``: a
     value above its target costs ``2 p`` times its error, one below it ``2 (1 - p)`` (0.5: symmetric; above, the fit
-    aims at a lower quantile of the outcomes, since the network's disturbance is not the worst one).
+    aims at a lower quantile of the outcomes, since the network's disturbance is not the worst one). With
+    ``hold``, the rollouts play the held backup's own strategies hold by hold (the best candidate against the
+    gradient-sign adversary; ``rollout_dt`` is then unused: :mod:`robustreach.neural.held_rollout_targets`).
     """
 
     network: str = "siren"
@@ -187,9 +189,6 @@ class ValueTrainingConfig:
             raise ValueError(f"rollout_pessimism must lie in [0.5, 1), got {self.rollout_pessimism}")
         if not 0.0 <= self.rollout_from < 1.0:
             raise ValueError(f"rollout_from must lie in [0, 1), got {self.rollout_from}")
-        if self.rollout_weight and self.hold > 0:
-            raise ValueError("rollout targets (rollout_weight > 0) are continuous-time saddle rollouts; a "
-                             "sample-and-hold fit (hold > 0) does not take them")
         if not 0.0 <= self.curriculum_fraction <= 1.0:
             raise ValueError(f"curriculum_fraction must be in [0, 1], got {self.curriculum_fraction}")
         self.network_config()  # validate the architecture early

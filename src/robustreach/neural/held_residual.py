@@ -53,10 +53,10 @@ def held_step(model: UncertainModel, x: Tensor, u: Tensor, hold: Tensor, substep
 
 
 @torch.no_grad()
-def worst_held_values(net: ValueNetwork, model: UncertainModel, failure: Callable[[Tensor], Tensor], x: Tensor,
+def worst_held_states(net: ValueNetwork, model: UncertainModel, failure: Callable[[Tensor], Tensor], x: Tensor,
                       us: Tensor, hold: Tensor, before: Tensor, substeps: int) -> Tensor:
-    """``min_d V(x_d(hold; x, u), before)`` ``(B,)`` for each row's held control ``us`` ``(B, m)``, taken by the
-    gradient-sign adversary at the nominal next state (module docstring; clamped to the network's range)."""
+    """The gradient-sign adversary's next states ``(B, n)`` after each row's held control ``us`` ``(B, m)``: the
+    disturbance signs of ``-grad V(., before)`` at the nominal next state, held over the hold (module docstring)."""
     centre = held_step(model, x, us, hold, substeps)
     lc, glc = failure_with_gradient(failure, centre)
     _, p, _ = net.value_and_derivatives(centre, before, lc, glc)
@@ -65,7 +65,15 @@ def worst_held_values(net: ValueNetwork, model: UncertainModel, failure: Callabl
     s1 = torch.where(p > 0, -1.0, 1.0).to(p)
     pu = p.unsqueeze(-1) * us.unsqueeze(1)
     s2 = torch.where(pu > 0, -1.0, 1.0).to(p)
-    worst = held_step(model, x, us, hold, substeps, s1, s2)
+    return held_step(model, x, us, hold, substeps, s1, s2)
+
+
+@torch.no_grad()
+def worst_held_values(net: ValueNetwork, model: UncertainModel, failure: Callable[[Tensor], Tensor], x: Tensor,
+                      us: Tensor, hold: Tensor, before: Tensor, substeps: int) -> Tensor:
+    """``min_d V(x_d(hold; x, u), before)`` ``(B,)`` for each row's held control ``us`` ``(B, m)``, taken by the
+    gradient-sign adversary at the nominal next state (module docstring; clamped to the network's range)."""
+    worst = worst_held_states(net, model, failure, x, us, hold, before, substeps)
     return net.value(worst, before, failure(worst), clamp=True)
 
 
@@ -95,4 +103,4 @@ def held_residual(net: ValueNetwork, batch: PointBatch, model: UncertainModel, f
     return v - target, v
 
 
-__all__ = ["held_step", "worst_held_values", "held_backup", "held_residual"]
+__all__ = ["held_step", "worst_held_states", "worst_held_values", "held_backup", "held_residual"]

@@ -30,6 +30,7 @@ from .config import ValueTrainingConfig
 from .networks import ValueNetwork, smallest_part
 from .held_residual import held_residual
 from .residual import hji_residual
+from .held_rollout_targets import held_rollout_targets
 from .rollout_targets import RolloutTargets, saddle_rollout_targets
 from .sampling import PointBatch
 from .validation import Reference, as_references, safe_set_metrics, zero_level_figure
@@ -197,9 +198,14 @@ class ValueModule(L.LightningModule):
         return x[torch.topk(score, min(count, x.shape[0])).indices]
 
     def refresh_rollouts(self, data: Any) -> None:
-        """Roll the data module's start states out under the current network's saddle strategies."""
+        """Roll the data module's start states out under the current network's strategies (saddle, or with
+        ``hold`` the held backup's)."""
         cfg = self.config
         starts = self.near_safe(data.rollout_starts(8 * cfg.rollout_starts).to(self.device), cfg.rollout_starts)
+        if self._held is not None:  # the held backup's own strategies, hold by hold
+            self._rollouts = held_rollout_targets(self.net, self.model, self.failure, starts, self.tau_max(),
+                                                  cfg.hold, self._held.to(self.device), cfg.hold_substeps)
+            return
         self._rollouts = saddle_rollout_targets(self.net, self.model, self.model.controls, self.failure, starts,
                                                 self.tau_max(), cfg.rollout_dt, self.parts)
 

@@ -1,0 +1,101 @@
+"""Accuracy of the sample-and-hold neural fit against what it aims at: the held backup's fixed point on a grid.
+
+The held fit (``ValueTrainingConfig.hold``) estimates the discrete-time robust value by fitted value iteration,
+and fitted value iteration drifts optimistic (README, sessions 8-9). This bench fits it on a problem where a grid
+still fits, iterates the same one-hold backup on the grid's nodes
+(:func:`robustreach.neural.held_fixed_point.held_fixed_point`) and scores the fit's set against that fixed
+point: IoU and the share of the fit's set outside it (optimism), for each ``--set`` variant side by side.
+
+Default problem: the shipped robust pendulum (``checkpoints/pendulum/ensemble.ckpt``, ours alpha = gamma = 3),
+holds of 0.05 s over 0.7 s (14 holds), 9 held controls, a 201^2 grid. ``--variant NAME:KEY=VALUE,...``
+adds a fit; ``base`` is the script's defaults (session 9's setting: 1,500 steps of 2,048 points).
+
+    python scripts/bench_held.py --threads 1
+    python scripts/bench_held.py --variant 'targets:rollout_weight=2.0,rollout_every=100'
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+DEFAULTS = dict(steps=1500, batch_points=2048, hold_controls=9, hold_substeps=2, value_floor=0.3,
+                validation_interval=1500, table_resolution=201, fields_from_table=True)
+
+
+def parse(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--ensemble", default="checkpoints/pendulum/ensemble.ckpt")
+    p.add_argument("--dt", type=float, default=0.05, help="the hold [s]")
+    p.add_argument("--holds", type=int, default=14)
+    p.add_argument("--grid", type=int, default=201, help="nodes a dim of the fixed point's grid")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=VALUE,...",
+                   help="a fit with these ValueTrainingConfig overrides (JSON values); base always runs")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--json", help="write the results here")
+    return p.parse_args(argv)
+
+
+def variants(specs: list[str]) -> dict[str, dict]:
+    out: dict[str, dict] = {"base": {}}
+    for spec in specs:
+        name, _, body = spec.partition(":")
+        if not name or not body:
+            raise SystemExit(f"--variant takes NAME:KEY=VALUE,..., got {spec!r}")
+        out[name] = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in body.split(","))}
+    return out
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    torch.set_num_threads(args.threads)
+    from robustreach.grid import Grid
+    from robustreach.grid.discrete_boxes import candidate_controls
+    from robustreach.neural import ValueTrainingConfig, fit_value
+    from robustreach.neural.fields import tabulated_model
+    from robustreach.neural.fit import solved_failure
+    from robustreach.neural.held_fixed_point import held_fixed_point
+    from robustreach.systems import InvertedPendulum
+    from robustreach.uncertainty import BoundsConfig, build_uncertain_model
+
+    system = InvertedPendulum()
+    model = build_uncertain_model(system, BoundsConfig(kind="ours", ensemble=args.ensemble, alpha=3.0, gamma=3.0))
+    base = ValueTrainingConfig(**DEFAULTS, hold=args.dt)
+    grid = Grid.from_domain(system.domain, (args.grid,) * system.domain.dim)
+    start = time.perf_counter()
+    fixed = held_fixed_point(tabulated_model(model, base.table_resolution), solved_failure(system, model, base), grid,
+                             args.dt, args.holds, candidate_controls(model.controls, base.hold_controls),
+                             base.hold_substeps)
+    exact = fixed.reshape(-1).numpy() > 0
+    print(f"fixed point: {time.perf_counter() - start:.1f} s, safe share {exact.mean():.2%}", flush=True)
+    points = grid.points()
+    rows = []
+    for name, overrides in variants(args.variant).items():
+        for seed in args.seeds:
+            cfg = replace(base, **overrides, seed=seed)
+            start = time.perf_counter()
+            value = fit_value(model, system, args.dt * args.holds, cfg,
+                              trainer_kwargs={"logger": False, "enable_progress_bar": False})
+            wall = time.perf_counter() - start
+            safe = value.value(points).numpy() > 0
+            union = (safe | exact).sum()
+            row = {"variant": name, "seed": seed, "overrides": overrides, "fit_s": wall,
+                   "iou": float((safe & exact).sum() / union) if union else 1.0,
+                   "outside_share_of_fit": float((safe & ~exact).sum() / max(1, safe.sum())),
+                   "missed_share_of_fixed_point": float((exact & ~safe).sum() / max(1, exact.sum())),
+                   "safe_share": float(safe.mean())}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"fixed_point_safe_share": float(exact.mean()), "rows": rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

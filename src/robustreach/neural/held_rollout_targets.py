@@ -1,0 +1,76 @@
+"""Rollout targets for a sample-and-hold fit: the outcomes of the held backup's own strategies.
+
+The held fit (``ValueTrainingConfig.hold``) is fitted value iteration: each point moves towards the best of
+several one-hold backups of the network itself. The best of noisy estimates is biased high, and the bias of
+one hold feeds the next (README, sessions 8-9: on the cart-pole the fits put 41-67% of their sets outside the
+discrete-time grid's). A rollout does not take a maximum over the network's errors: it plays the backup's
+strategies on the model and reads the failure function only, so its outcome ``J`` is what those
+strategies achieve there, optimistic or not.
+
+From ``x_0`` at time-to-go ``tau_0`` each hold picks the candidate control with the best worst-case backup,
+exactly the maximiser of :func:`~robustreach.neural.held_residual.held_backup`, holds it for
+``h = min(tau, dt)`` (the backup's schedule: full holds first, the last one shortened to what is left)
+against the backup's gradient-sign adversary, and goes on from that next state. Every point passed,
+``(x_k, tau_k)``, gets ``J_k = min_{j >= k} l(x_j)``: the failure function at the sample times, as the
+backup reads it. ``J`` is no bound on the value (neither player is optimal), so it is a target next to the
+residual; the fit is certified afterwards like any other.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from ..uncertainty.model import UncertainModel
+from .held_residual import worst_held_states
+from .networks import ValueNetwork
+from .rollout_targets import RolloutTargets, later_minimum
+
+Failure = Callable[[Tensor], Tensor]
+
+
+def hold_schedule(tau0: float, dt: float) -> list[float]:
+    """The times-to-go a held rollout from ``tau0`` passes before reaching 0: ``tau0, tau0 - dt, ...`` while
+    positive (the backup's schedule: the last hold is ``min(tau, dt)``)."""
+    if not (dt > 0 and tau0 >= 0):
+        raise ValueError(f"need dt > 0 and tau0 >= 0, got {dt}, {tau0}")
+    count = math.ceil(tau0 / dt - 1e-9)
+    return [tau0 - k * dt for k in range(count)]
+
+
+@torch.no_grad()
+def held_rollout_targets(net: ValueNetwork, model: UncertainModel, failure: Failure, x0: Tensor, tau0: float,
+                         dt: float, candidates: Tensor, substeps: int) -> RolloutTargets:
+    """Roll ``x0`` ``(B, n)`` out from ``tau0`` under the held backup's strategies and label every point passed.
+
+    ``failure``: the fit's ``l`` (edges folded in); ``candidates`` ``(C, m)``, ``substeps``: the fit's held
+    controls and RK4 sub-steps. Targets are floored like the network (``max(J, -c)``). Points are ordered
+    hold by hold (the first ``B`` are the start states at ``tau0``).
+    """
+    B, C = x0.shape[0], candidates.shape[0]
+    cand = candidates.to(x0)
+    x = x0.to(torch.float32)
+    states, taus, ls = [], [], []
+    for tau in hold_schedule(tau0, dt):
+        h = min(tau, dt)
+        hold = torch.full((B * C,), h, dtype=x.dtype, device=x.device)
+        before = torch.full((B * C,), tau - h, dtype=x.dtype, device=x.device)
+        nxt = worst_held_states(net, model, failure, x.repeat_interleave(C, 0), cand.repeat(B, 1), hold, before,
+                                substeps)
+        best = net.value(nxt, before, failure(nxt), clamp=True).reshape(B, C).argmax(1)
+        states.append(x)
+        taus.append(torch.full((B,), tau, dtype=x.dtype, device=x.device))
+        ls.append(failure(x))
+        x = nxt.reshape(B, C, -1)[torch.arange(B, device=x.device), best].to(torch.float32)
+    if not states:
+        raise ValueError(f"a rollout needs tau0 > 0, got {tau0}")
+    path = torch.stack(states + [x], 1)  # (B, holds + 1, n)
+    outcome = later_minimum(failure(path.reshape(-1, path.shape[-1])).reshape(path.shape[:2]))[:, :-1]
+    if net.floor is not None:
+        outcome = outcome.clamp(min=-net.floor)
+    return RolloutTargets(torch.cat(states), torch.cat(taus), torch.cat(ls), outcome.T.reshape(-1), B)
+
+
+__all__ = ["hold_schedule", "held_rollout_targets"]
