@@ -21,7 +21,6 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import torch
 
 DEFAULTS = dict(steps=1500, batch_points=2048, hold_controls=9, hold_substeps=2, value_floor=0.3,
