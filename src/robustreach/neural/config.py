@@ -93,6 +93,9 @@ class ValueTrainingConfig:
     aims at a lower quantile of the outcomes, since the network's disturbance is not the worst one). With
     ``hold``, the rollouts play the held backup's own strategies hold by hold (the best candidate against the
     gradient-sign adversary; ``rollout_dt`` is then unused: :mod:`robustreach.neural.held_rollout_targets`).
+    Measured (README, session 17): on the learned pendulum (14 holds) IoU with the backup's fixed point 0.99
+    against 0.85-0.87, with 0.15-0.18% of the set outside it against 12-14%; on the cart-pole (75 holds) the
+    greedy held strategies fall from most states and the fit collapses to an empty set, so it is opt-in.
     """
 
     network: str = "siren"
