@@ -124,11 +124,15 @@ def recipe(key, steps: int, **overrides):
 
     Session 16: rollouts every 50 steps instead of 100. 6-D, 16,000 steps, one thread beside another run, seeds
     0 / 1: false-safe 0.326% / 0.516% against 1.00% / 0.896%, IoU 0.919 / 0.925 against 0.917 / 0.926.
+
+    Session 17: four times the rollout labels a step (``rollout_batch`` 4,096, ``rollout_starts`` 1,024 instead of
+    1,024 and 512). 6-D, 16,000 steps, one thread beside another run, seeds 0 / 1: IoU 0.943 / 0.942 against
+    0.919 / 0.925, false-safe 0.506% / 0.444%, band IoU 0.710 / 0.710 against 0.653 / 0.666; fit 15.7 min.
     """
     from robustreach.neural import ValueTrainingConfig
 
     high = ({"lr": 2e-4, "value_floor": 0.3, "heads": "parts", "rollout_weight": 2.0, "rollout_every": 50,
-             "rollout_pessimism": 0.7} if len(PROBLEMS.get(key, ())) > 1 else {})  # products of 2-D copies
+             "rollout_pessimism": 0.7, "rollout_batch": 4096, "rollout_starts": 1024} if len(PROBLEMS.get(key, ())) > 1 else {})  # products of 2-D copies
     base = dict(steps=steps, batch_points=4096, pool_size=200_000, sampling="boundary",
                 residual_fraction=0.5, residual_candidates=32768, residual_keep=0.25, residual_refresh_every=50,
                 validation_interval=steps, table_resolution=201, compile=True, **high)

@@ -26,7 +26,8 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE.parent / "checkpoints" / "highdim"
-SHIPPED = {"rollout_every": 100}  # the shipped fit's, on top of highdim_problems.recipe; --set overrides it
+# The shipped fit's settings on top of highdim_problems.recipe (session 16's rollout labels); --set overrides them
+SHIPPED = {"rollout_every": 100, "rollout_batch": 1024, "rollout_starts": 512}
 
 
 def main() -> None:
