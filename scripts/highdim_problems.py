@@ -132,7 +132,8 @@ def recipe(key, steps: int, **overrides):
     from robustreach.neural import ValueTrainingConfig
 
     high = ({"lr": 2e-4, "value_floor": 0.3, "heads": "parts", "rollout_weight": 2.0, "rollout_every": 50,
-             "rollout_pessimism": 0.7, "rollout_batch": 4096, "rollout_starts": 1024} if len(PROBLEMS.get(key, ())) > 1 else {})  # products of 2-D copies
+             "rollout_pessimism": 0.7, "rollout_batch": 4096, "rollout_starts": 1024}
+            if len(PROBLEMS.get(key, ())) > 1 else {})  # products of 2-D copies
     base = dict(steps=steps, batch_points=4096, pool_size=200_000, sampling="boundary",
                 residual_fraction=0.5, residual_candidates=32768, residual_keep=0.25, residual_refresh_every=50,
                 validation_interval=steps, table_resolution=201, compile=True, **high)
