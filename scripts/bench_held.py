@@ -60,6 +60,7 @@ def main(argv=None) -> int:
     from robustreach.neural.fields import tabulated_model
     from robustreach.neural.fit import solved_failure
     from robustreach.neural.held_fixed_point import held_fixed_point
+    from robustreach.neural.validation import safe_set_metrics
     from robustreach.systems import InvertedPendulum
     from robustreach.uncertainty import BoundsConfig, build_uncertain_model
 
@@ -71,8 +72,8 @@ def main(argv=None) -> int:
     fixed = held_fixed_point(tabulated_model(model, base.table_resolution), solved_failure(system, model, base), grid,
                              args.dt, args.holds, candidate_controls(model.controls, base.hold_controls),
                              base.hold_substeps)
-    exact = fixed.reshape(-1).numpy() > 0
-    print(f"fixed point: {time.perf_counter() - start:.1f} s, safe share {exact.mean():.2%}", flush=True)
+    fixed = fixed.reshape(-1).numpy()
+    print(f"fixed point: {time.perf_counter() - start:.1f} s, safe share {(fixed > 0).mean():.2%}", flush=True)
     points = grid.points()
     rows = []
     for name, overrides in variants(args.variant).items():
@@ -82,17 +83,16 @@ def main(argv=None) -> int:
             value = fit_value(model, system, args.dt * args.holds, cfg,
                               trainer_kwargs={"logger": False, "enable_progress_bar": False})
             wall = time.perf_counter() - start
-            safe = value.value(points).numpy() > 0
-            union = (safe | exact).sum()
-            row = {"variant": name, "seed": seed, "overrides": overrides, "fit_s": wall,
-                   "iou": float((safe & exact).sum() / union) if union else 1.0,
-                   "outside_share_of_fit": float((safe & ~exact).sum() / max(1, safe.sum())),
-                   "missed_share_of_fixed_point": float((exact & ~safe).sum() / max(1, exact.sum())),
-                   "safe_share": float(safe.mean())}
+            v = value.value(points).numpy()
+            m = safe_set_metrics(v, fixed)  # false_safe: the share of the fit's set outside the fixed point's
+            row = {"variant": name, "seed": seed, "overrides": overrides, "fit_s": wall, "iou": m["iou"],
+                   "outside_share_of_fit": m["false_safe"], "missed_share_of_fixed_point": 1.0 - m["recovered"],
+                   "safe_share": float((v > 0).mean())}
             rows.append(row)
             print(json.dumps(row), flush=True)
     if args.json:
-        Path(args.json).write_text(json.dumps({"fixed_point_safe_share": float(exact.mean()), "rows": rows}, indent=2))
+        Path(args.json).write_text(json.dumps({"fixed_point_safe_share": float((fixed > 0).mean()), "rows": rows},
+                                              indent=2))
     return 0
 
 

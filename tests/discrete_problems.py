@@ -110,3 +110,24 @@ def solve_pendulum(steps: int | None = 25, save_every: int | None = None,
     sol = solve_discrete(model, keep_in_q, grid, settings, steps=steps, save_every=save_every, **CPU)
     system = {"name": "pendulum_like_test"}
     return DiscreteGridValue.from_solution(sol, grid, system, model.controls, model.domain), model
+
+
+# ---- a single integrator against a disturbance (the held residual's and held rollouts' closed forms) ----
+
+
+def single_integrator(d: float = 1.5) -> UncertainModel:
+    """``x' = u + d``, ``|u| <= 1``, ``|d| <= d`` on ``[-1, 1]`` (a second, inert axis)."""
+    domain = StateDomain((-1.0, -1.0), (1.0, 1.0), (False, False))
+
+    def fields(x):
+        f2 = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
+        f2[:, 0, 0] = 1.0
+        D1 = torch.zeros_like(x)
+        D1[:, 0] = d
+        return ModelFields(torch.zeros_like(x), f2, D1, torch.zeros_like(f2))
+
+    return UncertainModel(fields, ControlBox((-1.0,), (1.0,)), domain, "single")
+
+
+def keep_in(x):
+    return 1.0 - x[:, 0].abs()

@@ -4,32 +4,14 @@ from __future__ import annotations
 import pytest
 import torch
 
+from discrete_problems import keep_in, single_integrator
+
 from robustreach.grid.discrete_boxes import candidate_controls
 from robustreach.neural import ValueTrainingConfig, fit_value
 from robustreach.neural.held_rollout_targets import held_rollout_targets, hold_schedule
 from robustreach.neural.networks import NetworkConfig, ValueNetwork
 from robustreach.neural.synthetic import synthetic_robust_model
 from robustreach.systems import DoubleIntegrator
-from robustreach.systems.base import ControlBox, StateDomain
-from robustreach.uncertainty.model import ModelFields, UncertainModel
-
-
-def _single_integrator(d: float = 1.5) -> UncertainModel:
-    """``x' = u + d``, ``|u| <= 1``, ``|d| <= d`` on ``[-1, 1]`` (a second, inert axis)."""
-    domain = StateDomain((-1.0, -1.0), (1.0, 1.0), (False, False))
-
-    def fields(x):
-        f2 = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
-        f2[:, 0, 0] = 1.0
-        D1 = torch.zeros_like(x)
-        D1[:, 0] = d
-        return ModelFields(torch.zeros_like(x), f2, D1, torch.zeros_like(f2))
-
-    return UncertainModel(fields, ControlBox((-1.0,), (1.0,)), domain, "single")
-
-
-def _keep_in(x):
-    return 1.0 - x[:, 0].abs()
 
 
 def _zero_net(domain, floor=None) -> ValueNetwork:
@@ -52,17 +34,17 @@ def test_against_a_stronger_disturbance_the_held_strategies_lose_the_closed_form
     # V = l at every time-to-go: the best candidate u = -sign(x) moves 0.1 back per 0.1 s hold, the gradient-sign
     # adversary 0.15 out, so each full hold adds 0.05 to |x| and the shortened last one (0.05 s) adds 0.025.
     # The outcome from every point is l at the end: 1 - |x_0| - 0.175 over the holds 0.35, 0.25, 0.15, 0.05.
-    model = _single_integrator()
+    model = single_integrator()
     net = _zero_net(model.domain)
     signs = torch.tensor([1.0, -1.0]).repeat(5)[:9]  # both sides of the centre
     x0 = torch.stack([signs * torch.linspace(0.2, 0.6, 9), torch.zeros(9)], -1)
-    t = held_rollout_targets(net, model, _keep_in, x0, 0.35, 0.1, torch.tensor([[-1.0], [0.0], [1.0]]), 2)
+    t = held_rollout_targets(net, model, keep_in, x0, 0.35, 0.1, torch.tensor([[-1.0], [0.0], [1.0]]), 2)
     assert t.size == 4 * 9 and t.starts == 9 and torch.equal(t.x[:9], x0)
     assert torch.allclose(t.tau, torch.tensor([0.35, 0.25, 0.15, 0.05]).repeat_interleave(9))
     drift = torch.tensor([0.0, 0.05, 0.1, 0.15]).repeat_interleave(9)
     assert torch.allclose(t.x[:, 0].abs(), x0[:, 0].abs().repeat(4) + drift, atol=1e-5)
     assert torch.allclose(t.target, (1.0 - x0[:, 0].abs() - 0.175).repeat(4), atol=1e-5)
-    assert torch.allclose(t.l, _keep_in(t.x))
+    assert torch.allclose(t.l, keep_in(t.x))
 
 
 @pytest.mark.parametrize("floor", [None, 0.3])

@@ -12,7 +12,7 @@ import itertools
 
 import numpy as np
 import torch
-from discrete_problems import depth, exact_kernel
+from discrete_problems import depth, exact_kernel, keep_in, single_integrator
 
 from robustreach.grid import Grid
 from robustreach.grid.discrete import DiscreteSettings, solve_discrete
@@ -23,24 +23,6 @@ from robustreach.neural.sampling import PointBatch
 from robustreach.systems import DoubleIntegrator
 from robustreach.systems.base import ControlBox, StateDomain
 from robustreach.uncertainty.model import ModelFields, UncertainModel, system_model
-
-
-def _single_integrator(d: float = 1.5) -> UncertainModel:
-    """``x' = u + d``, ``|u| <= 1``, ``|d| <= 1.5`` on ``[-1, 1]`` (a second, inert axis)."""
-    domain = StateDomain((-1.0, -1.0), (1.0, 1.0), (False, False))
-
-    def fields(x):
-        f2 = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
-        f2[:, 0, 0] = 1.0
-        D1 = torch.zeros_like(x)
-        D1[:, 0] = d
-        return ModelFields(torch.zeros_like(x), f2, D1, torch.zeros_like(f2))
-
-    return UncertainModel(fields, ControlBox((-1.0,), (1.0,)), domain, "single")
-
-
-def _keep_in(x):
-    return 1.0 - x[:, 0].abs()
 
 
 def test_held_step_is_exact_for_the_double_integrator():
@@ -57,25 +39,25 @@ def test_backup_of_the_failure_function_is_the_exact_one_hold_value():
     # With V(., tau) = l for every tau (the network's correction zeroed), one hold of 0.1 s: the best
     # candidate u = -sign(x) moves the state 0.1 back, the disturbance 0.15 out, so the exact one-step
     # value is min(l(x), l(x) - 0.05) = 0.95 - |x| wherever |x| >= 0.1; at tau = 0 the backup is l itself.
-    model = _single_integrator()
+    model = single_integrator()
     net = ValueNetwork(NetworkConfig("mlp", (8,)), model.domain, horizon=1.0).double()
     with torch.no_grad():
         for p in net.parameters():
             p.zero_()
     x = torch.stack([torch.linspace(-0.9, 0.9, 91, dtype=torch.float64), torch.zeros(91, dtype=torch.float64)], -1)
-    l = _keep_in(x)
+    l = keep_in(x)
     candidates = torch.tensor([[-1.0], [0.0], [1.0]], dtype=torch.float64)
-    one = held_backup(net, model, _keep_in, x, torch.full((91,), 0.5, dtype=torch.float64), l, 0.1, candidates, 2)
+    one = held_backup(net, model, keep_in, x, torch.full((91,), 0.5, dtype=torch.float64), l, 0.1, candidates, 2)
     moving = x[:, 0].abs() >= 0.1 - 1e-12
     assert torch.allclose(one[moving], 0.95 - x[moving, 0].abs(), atol=1e-9)
     assert (one <= l + 1e-12).all()
-    zero = held_backup(net, model, _keep_in, x, torch.zeros(91, dtype=torch.float64), l, 0.1, candidates, 2)
+    zero = held_backup(net, model, keep_in, x, torch.zeros(91, dtype=torch.float64), l, 0.1, candidates, 2)
     assert torch.allclose(zero, l, atol=1e-12)
     # The residual's backup reads the target network when one is given, not the trained one.
     trained = ValueNetwork(NetworkConfig("mlp", (8,)), model.domain, horizon=1.0).double()
     tau = torch.full((91,), 0.5, dtype=torch.float64)
-    batch = PointBatch(x, tau, l, failure_with_gradient(_keep_in, x)[1], None)
-    r, v = held_residual(trained, batch, model, _keep_in, 0.1, candidates, 2, target_net=net)
+    batch = PointBatch(x, tau, l, failure_with_gradient(keep_in, x)[1], None)
+    r, v = held_residual(trained, batch, model, keep_in, 0.1, candidates, 2, target_net=net)
     assert torch.allclose(v - r, one, atol=1e-9)
 
 
@@ -116,14 +98,14 @@ def test_backup_with_two_controls_equals_the_brute_force_max_min_over_disturbanc
 
 
 def test_backup_uses_the_floored_failure_function_of_a_floored_network():
-    model = _single_integrator()
+    model = single_integrator()
     net = ValueNetwork(NetworkConfig("mlp", (8,)), model.domain, horizon=1.0, floor=0.3).double()
     with torch.no_grad():
         for p in net.parameters():
             p.zero_()
     x = torch.tensor([[0.95, 0.0], [1.4, 0.0]], dtype=torch.float64)  # l = 0.05 and -0.4 (below the floor)
-    l = _keep_in(x)
-    one = held_backup(net, model, _keep_in, x, torch.zeros(2, dtype=torch.float64), l, 0.1,
+    l = keep_in(x)
+    one = held_backup(net, model, keep_in, x, torch.zeros(2, dtype=torch.float64), l, 0.1,
                       torch.tensor([[0.0]], dtype=torch.float64), 1)
     assert torch.allclose(one, torch.tensor([0.05, -0.3], dtype=torch.float64))
 
@@ -165,10 +147,10 @@ def test_tiny_held_fit_of_the_double_integrator_matches_the_discrete_time_grid_s
 def test_the_averaged_target_starts_from_the_weights_the_fit_starts_with():
     from robustreach.neural.fit import build_module
 
-    model = _single_integrator()
+    model = single_integrator()
     cfg = ValueTrainingConfig(network="mlp", hidden=(8,), hold=0.1, hold_controls=3, hold_target_decay=0.9,
                               edges="extrapolate")
-    module = build_module(model, _keep_in, 1.0, cfg)
+    module = build_module(model, keep_in, 1.0, cfg)
     assert module._target[0] is None  # made at fit start, after a resumed fit's weights are restored
     with torch.no_grad():
         next(module.net.parameters()).add_(1.0)

@@ -78,16 +78,24 @@ def worst_held_values(net: ValueNetwork, model: UncertainModel, failure: Callabl
 
 
 @torch.no_grad()
+def held_candidates(net: ValueNetwork, model: UncertainModel, failure: Callable[[Tensor], Tensor], x: Tensor,
+                    tau: Tensor, dt: float, candidates: Tensor, substeps: int) -> tuple[Tensor, Tensor]:
+    """Each candidate control ``(C, m)`` held for ``h = min(tau, dt)`` from each state ``x`` ``(B, n)``: the
+    adversary's next states ``(B, C, n)`` and ``min_d V(x_d, tau - h)`` there ``(B, C)`` (module docstring)."""
+    B, C = x.shape[0], candidates.shape[0]
+    hold = torch.clamp(tau, max=dt).repeat_interleave(C)
+    before = tau.repeat_interleave(C) - hold
+    worst = worst_held_states(net, model, failure, x.repeat_interleave(C, 0), candidates.to(x).repeat(B, 1), hold,
+                              before, substeps)
+    v = net.value(worst, before, failure(worst), clamp=True)
+    return worst.reshape(B, C, -1), v.reshape(B, C)
+
+
+@torch.no_grad()
 def held_backup(net: ValueNetwork, model: UncertainModel, failure: Callable[[Tensor], Tensor], x: Tensor,
                 tau: Tensor, l: Tensor, dt: float, candidates: Tensor, substeps: int) -> Tensor:
     """The one-hold backup ``min(l(x), max_u min_d V(x_d, tau - h))`` ``(B,)`` (module docstring)."""
-    B, C = x.shape[0], candidates.shape[0]
-    hold = torch.clamp(tau, max=dt)
-    xs = x.repeat_interleave(C, 0)
-    us = candidates.to(x).repeat(B, 1)
-    v = worst_held_values(net, model, failure, xs, us, hold.repeat_interleave(C), (tau - hold).repeat_interleave(C),
-                          substeps)
-    best = v.reshape(B, C).amax(1)
+    best = held_candidates(net, model, failure, x, tau, dt, candidates, substeps)[1].amax(1)
     return torch.minimum(floored(l, None, net.floor)[0], best)  # the (floored) l the network solves for
 
 
@@ -103,4 +111,4 @@ def held_residual(net: ValueNetwork, batch: PointBatch, model: UncertainModel, f
     return v - target, v
 
 
-__all__ = ["held_step", "worst_held_states", "worst_held_values", "held_backup", "held_residual"]
+__all__ = ["held_step", "worst_held_states", "worst_held_values", "held_candidates", "held_backup", "held_residual"]

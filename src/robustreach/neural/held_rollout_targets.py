@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from ..uncertainty.model import UncertainModel
-from .held_residual import worst_held_states
+from .held_residual import held_candidates
 from .networks import ValueNetwork
 from .rollout_targets import RolloutTargets, later_minimum
 
@@ -49,21 +49,16 @@ def held_rollout_targets(net: ValueNetwork, model: UncertainModel, failure: Fail
     controls and RK4 sub-steps. Targets are floored like the network (``max(J, -c)``). Points are ordered
     hold by hold (the first ``B`` are the start states at ``tau0``).
     """
-    B, C = x0.shape[0], candidates.shape[0]
-    cand = candidates.to(x0)
+    B = x0.shape[0]
     x = x0.to(torch.float32)
     states, taus, ls = [], [], []
     for tau in hold_schedule(tau0, dt):
-        h = min(tau, dt)
-        hold = torch.full((B * C,), h, dtype=x.dtype, device=x.device)
-        before = torch.full((B * C,), tau - h, dtype=x.dtype, device=x.device)
-        nxt = worst_held_states(net, model, failure, x.repeat_interleave(C, 0), cand.repeat(B, 1), hold, before,
-                                substeps)
-        best = net.value(nxt, before, failure(nxt), clamp=True).reshape(B, C).argmax(1)
+        t = torch.full((B,), tau, dtype=x.dtype, device=x.device)
+        nxt, v = held_candidates(net, model, failure, x, t, dt, candidates, substeps)
         states.append(x)
-        taus.append(torch.full((B,), tau, dtype=x.dtype, device=x.device))
+        taus.append(t)
         ls.append(failure(x))
-        x = nxt.reshape(B, C, -1)[torch.arange(B, device=x.device), best].to(torch.float32)
+        x = nxt[torch.arange(B, device=x.device), v.argmax(1)].to(torch.float32)
     if not states:
         raise ValueError(f"a rollout needs tau0 > 0, got {tau0}")
     path = torch.stack(states + [x], 1)  # (B, holds + 1, n)
