@@ -11,6 +11,9 @@ The 1-minute load average before and after each stage is printed: the CPU may be
 
 Targets (issue 13 item 5): the full neural stage in <= 4 minutes on 2 cores at IoU >= 0.99 with the grid,
 peak <= 2 GiB (issue 7's were 20 minutes and 0.95). ``--keep DIR`` reuses a grid stage solved before.
+``--fine-grid 71,71,56,23`` also solves a finer grid (reused from ``--keep`` like the grid) and scores both the
+study's grid and the neural fit against it on the study grid's nodes: how much of the neural-grid gap is the
+grid's own error.
 """
 from __future__ import annotations
 
@@ -32,6 +35,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--quick", action="store_true", help="the --quick study config (small nets, coarse grid)")
     p.add_argument("--steps", type=int, help="neural training steps (default: the config's)")
     p.add_argument("--grid", help="4-D grid shape, e.g. 31,31,24,11 (default: the config's)")
+    p.add_argument("--fine-grid", help="also score against a finer 4-D grid of this shape, e.g. 71,71,56,23")
     p.add_argument("--neural-horizon", type=float, help="time-to-go [s] of the neural solve (default: the config's)")
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
@@ -39,7 +43,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--keep", help="keep the work folder here; a grid stage already in it (same grid and "
                                   "ensemble) is reused instead of solved again")
     p.add_argument("--json", help="also write the results here")
-    p.add_argument("--stage", choices=["grid", "neural"], help=argparse.SUPPRESS)  # child processes
+    p.add_argument("--stage", choices=["grid", "fine", "neural"], help=argparse.SUPPRESS)  # child processes
     p.add_argument("--work", help=argparse.SUPPRESS)
     return p.parse_args(argv)
 
@@ -52,13 +56,20 @@ def study_config(args):
     if args.steps:
         cfg = replace(cfg, value=replace(cfg.value, steps=args.steps))
     if args.grid:
-        cfg = replace(cfg, grid_shape=[int(v) for v in args.grid.split(",")])
+        cfg = replace(cfg, grid_shape=shape_of(args.grid))
     if args.neural_horizon:
         cfg = replace(cfg, neural_horizon=args.neural_horizon)
     if args.set:
         overrides = {k: json.loads(v) for k, v in (a.split("=", 1) for a in args.set)}
         cfg = replace(cfg, value=replace(cfg.value, **overrides))
     return cfg
+
+
+FINE_ON_COARSE = "fine_on_grid_nodes.npy"  # the fine grid's V at the study grid's nodes
+
+
+def shape_of(text: str) -> list[int]:
+    return [int(v) for v in text.split(",")]
 
 
 def peak_rss_mib() -> float:
@@ -90,6 +101,15 @@ def child(args) -> None:
         wall = time.perf_counter() - start
         np.save(work / "grid_nodes.npy", solve.nodes)
         row = {"stage": "grid", "grid_shape": list(grid.shape), **solve.check}
+    elif args.stage == "fine":
+        fine = Grid.from_domain(vehicle.domain, shape_of(args.fine_grid))
+        solve = solve_on_grid(model, vehicle.failure, fine, vehicle.describe(), cfg)
+        wall = time.perf_counter() - start
+        on_coarse = solve.value.value(grid.points()).numpy()
+        np.save(work / FINE_ON_COARSE, on_coarse)
+        coarse_safe = np.load(work / "grid_nodes.npy").reshape(-1) > 0
+        row = {"stage": "fine", "grid_shape": list(fine.shape), **solve.check,
+               **{f"{k}_grid_vs_fine": v for k, v in set_agreement(coarse_safe, on_coarse > 0).items()}}
     else:
         nodes = np.load(work / "grid_nodes.npy")
         reference = GridSolve(None, nodes, {})
@@ -106,6 +126,9 @@ def child(args) -> None:
                **{f"{k}_vs_grid": v for k, v in set_agreement(safe, ref).items()},
                **{f"{k}_vs_grid_interior": v for k, v in set_agreement(safe[interior], ref[interior]).items()},
                "history": neural.info.get("history"), "config": cfg.value.to_dict()}
+        if args.fine_grid:
+            fine_safe = np.load(work / FINE_ON_COARSE) > 0
+            row.update({f"{k}_vs_fine": v for k, v in set_agreement(safe, fine_safe).items()})
     row.update({"wall_s": wall, "cpu_s": time.process_time() - cpu, "peak_rss_mib": peak_rss_mib(), "rss_before_mib": base_rss,
                 "load_before": load0, "load_after": os.getloadavg()[0], "threads": args.threads})
     print("RESULT " + json.dumps(row), flush=True)
@@ -128,41 +151,49 @@ def main(argv=None) -> int:
             module, trainer = train_ensemble(collect_trajectories(cfg.system.build(), cfg.data), cfg)
             ensemble = str(Path(work) / "ensemble.ckpt")
             trainer.save_checkpoint(ensemble)
-        rows = []
-        saved = Path(work) / "grid_row.json"
-        for stage in ("grid", "neural"):
-            if stage == "grid" and saved.exists():
+        rows = {}
+        for stage in ("grid", "fine", "neural"):
+            if stage == "fine" and not args.fine_grid:
+                continue
+            saved = Path(work) / f"{stage}_row.json"
+            shape = shape_of(args.fine_grid) if stage == "fine" else list(study_config(args).grid_shape)
+            if stage != "neural" and saved.exists():
                 row = json.loads(saved.read_text())
-                if row.get("grid_shape") == list(study_config(args).grid_shape) and row.get("ensemble") == ensemble:
-                    rows.append(row)
-                    print("grid stage reused from", saved, flush=True)
+                # the fine stage scores the study grid too, so it is reused only with that grid
+                same_grid = stage == "grid" or rows["grid"].get("reused")
+                if row.get("grid_shape") == shape and row.get("ensemble") == ensemble and same_grid:
+                    rows[stage] = {**row, "reused": True}
+                    print(f"{stage} stage reused from", saved, flush=True)
                     continue
             cmd = [sys.executable, __file__, "--stage", stage, "--work", work, "--ensemble", ensemble,
                    "--threads", str(args.threads)] + (["--quick"] if args.quick else []) + \
                   (["--steps", str(args.steps)] if args.steps else []) + (["--grid", args.grid] if args.grid else []) + \
                   (["--neural-horizon", str(args.neural_horizon)] if args.neural_horizon else []) + \
-                  (["--set", *args.set] if args.set else [])
+                  (["--fine-grid", args.fine_grid] if args.fine_grid else []) + (["--set", *args.set] if args.set else [])
             proc = subprocess.run(cmd, capture_output=True, text=True)
             lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
             if proc.returncode or not lines:
                 print(proc.stdout[-3000:], proc.stderr[-3000:], file=sys.stderr)
                 raise SystemExit(f"stage {stage} failed (exit {proc.returncode})")
             row = json.loads(lines[-1][len("RESULT "):])
-            rows.append(row)
-            if stage == "grid":
+            rows[stage] = row
+            if stage != "neural":
                 from robustreach.files import write_json
                 write_json(saved, {**row, "ensemble": ensemble})
             shown = {k: v for k, v in row.items() if k != "history"}
             print(json.dumps(shown), flush=True)
-    grid_row, neural_row = rows
+    grid_row, neural_row = rows["grid"], rows["neural"]
     verdict = {"neural_wall_min": neural_row["wall_s"] / 60, "neural_cpu_min": neural_row["cpu_s"] / 60,
                "neural_peak_gib": neural_row["peak_rss_mib"] / 1024,
                "under_4_min": neural_row["wall_s"] <= 240, "iou": neural_row["iou_vs_grid"],
                "iou_at_least_0.99": neural_row["iou_vs_grid"] >= 0.99,
                "peak_at_most_2_gib": neural_row["peak_rss_mib"] <= 2048, "grid_wall_s": grid_row["wall_s"]}
+    if "fine" in rows:
+        verdict.update({"fine_grid": rows["fine"]["grid_shape"], "grid_iou_vs_fine": rows["fine"]["iou_grid_vs_fine"],
+                        "neural_iou_vs_fine": neural_row["iou_vs_fine"]})
     print(json.dumps(verdict))
     if args.json:
-        Path(args.json).write_text(json.dumps({"grid": grid_row, "neural": neural_row, "verdict": verdict}, indent=2))
+        Path(args.json).write_text(json.dumps({**rows, "verdict": verdict}, indent=2))
     return 0
 
 
