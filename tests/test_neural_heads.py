@@ -95,6 +95,18 @@ def test_heads_boundary_condition_and_derivatives_equal_autograd():
     assert heads_used.numel() >= 2  # the test exercises more than one head
 
 
+def test_head_values_are_each_part_plus_its_correction_and_their_minimum_is_the_raw_value():
+    value, system = _heads_value()
+    x = _states(system, 400, 4)
+    parts = value.failure_values(x)
+    tau = torch.rand(400, generator=torch.Generator().manual_seed(5)) * 0.7
+    heads = value.net.head_values(x, tau, parts)
+    assert heads.shape == parts.shape
+    assert torch.allclose(heads, parts + (tau / 0.7 * 2.0)[:, None] * value.net.correction(x, tau), atol=1e-6)
+    assert torch.equal(heads.amin(-1), value.net.value(x, tau, parts, clamp=False))
+    assert torch.allclose(value.net.head_values(x, torch.zeros_like(tau), parts), parts)  # l at tau = 0
+
+
 def test_heads_numpy_mirror_and_both_query_paths_agree_with_the_torch_value():
     value, system = _heads_value(1)
     x = _states(system, 300, 4)

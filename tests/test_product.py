@@ -152,6 +152,8 @@ def test_product_value_checkpoint_loads_in_the_filter(tmp_path):
     x = pv.domain.sample(300, torch.Generator().manual_seed(5))
     expect = torch.minimum(va.value(x[:, :2]), vb.value(x[:, 2:]) - 0.05)
     assert torch.allclose(loaded.value(x), expect, atol=1e-6)
+    factors = loaded.factor_values(x)  # each copy's own value less its level, in state order
+    assert torch.allclose(factors, torch.stack([va.value(x[:, :2]), vb.value(x[:, 2:]) - 0.05], -1), atol=1e-6)
     q = loaded.query_np(x.numpy())
     np.testing.assert_allclose(q.value, expect.numpy(), atol=1e-6)
     np.testing.assert_allclose(q.gradient, pv.gradient(x).numpy(), atol=1e-5)

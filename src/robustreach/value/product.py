@@ -175,6 +175,10 @@ class ProductValue(ValueFunction):
     def _levels(self) -> list[float]:
         return [float(f.level) for f in self.factors]
 
+    def factor_values(self, x: Tensor) -> Tensor:
+        """Every copy's ``V_i(x_i) - level_i``, ``(B, k)``; the product's value is their minimum."""
+        return self._values(x)
+
     def _values(self, x: Tensor) -> Tensor:
         x = torch.as_tensor(x, dtype=torch.float32)
         return torch.stack([f.value(x[:, s]).to(x) - lv
