@@ -26,7 +26,9 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-DEFAULT_STEPS = {2: 3000, 4: 4000, 6: 16000, 10: 16000}
+# 10-D fills its 45 min budget (session 18, one thread beside another run: 32,000 steps IoU 0.628 in 40.6 min,
+# against 0.523 at 16,000 in 18.4 min)
+DEFAULT_STEPS = {2: 3000, 4: 4000, 6: 16000, 10: 32000}
 # per-dimension departures from highdim_problems.recipe (under --set). 10-D: the symmetric rollout-target loss
 # (session 16: 16,000 steps IoU 0.306, where pessimism 0.7 over 12,000 kept 1 state of the 10^6, IoU 0.012)
 DEFAULT_SETTINGS = {10: {"rollout_pessimism": 0.5}}
