@@ -102,7 +102,8 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     bounds = dict(ensemble=None, alpha=cfg.alpha, gamma=cfg.gamma)
     models = {"ours": build_uncertain_model(system, BoundsConfig(kind="ours", **bounds), ensemble),
               "mean": build_uncertain_model(system, BoundsConfig(kind="mean", **bounds), ensemble),
-              "calibrated": calibrated_bounds(ensemble, system, calibration, cfg.calibration_level, training=data)}
+              "calibrated": calibrated_bounds(ensemble, system, calibration, cfg.calibration_level, training=data,
+                                            floor_rule=cfg.calibration_floor_rule)}
     metrics: dict = {"config": plain_config(cfg), "env": cfg.env, "dt": dt,
                      "data": {"samples": len(data), "labels": data.meta["collection"]["labels"]},
                      "coverage": coverage_table(models, {"set_state resets over the box (as training)": heldout,
@@ -232,8 +233,10 @@ def _check_fits(cfg: GymStudyConfig, system, env) -> None:
 _REUSABLE = ("ensemble.ckpt", "robust_grid.npz", "mean_grid.npz", "calibrated_grid.npz", "continuous_grid.npz")
 # What the reusable files depend on (the neural fit, the episodes and the policies do not change them).
 _REUSE_KEYS = ("env", "system", "collection", "calibration_samples", "ensemble", "alpha", "gamma", "calibration_level",
-               "grid_shape", "holds", "substeps", "controls_per_axis", "reserve_every", "continuous_horizon", "accuracy",
-               "seed", "trainer")
+               "calibration_floor_rule", "grid_shape", "holds", "substeps", "controls_per_axis", "reserve_every",
+               "continuous_horizon", "accuracy", "seed", "trainer")
+# Settings added after runs were first recorded: what a record without them was run with.
+_RECORDED_BEFORE = {"calibration_floor_rule": "fixed"}
 
 
 def _check_reuse(cfg: GymStudyConfig, out: Path) -> set[str]:
@@ -247,7 +250,7 @@ def _check_reuse(cfg: GymStudyConfig, out: Path) -> set[str]:
     found: set[str] = set()
     if cfg.reuse and path.exists():
         before = json.loads(path.read_text())
-        differ = sorted(k for k in _REUSE_KEYS if before.get(k) != settings.get(k))
+        differ = sorted(k for k in _REUSE_KEYS if before.get(k, _RECORDED_BEFORE.get(k)) != settings.get(k))
         if differ:
             raise ConfigError(f"study.reuse: {out} holds a run with other settings ({', '.join(differ)}); "
                               "use another --out or drop --study.reuse")
