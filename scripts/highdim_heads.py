@@ -32,9 +32,7 @@ def copy_heads(value, x: torch.Tensor, owner: list[int], copies: int, chunk: int
         for i in range(0, len(x), chunk):
             xb = x[i:i + chunk]
             tau = torch.full((len(xb),), value.horizon)
-            parts = value.failure_values(xb)
-            floored = parts if value.net.floor is None else parts.clamp(min=-value.net.floor)
-            h = torch.minimum(value.net.head_values(xb, tau, parts), floored)  # clamped as the value is
+            h = value.net.head_values(xb, tau, value.failure_values(xb), clamp=True)  # as the value clamps
             out.append(torch.stack([h[:, [k for k, o in enumerate(owner) if o == c]].amin(-1)
                                     for c in range(copies)], -1))
     return torch.cat(out).numpy()

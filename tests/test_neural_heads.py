@@ -105,6 +105,9 @@ def test_head_values_are_each_part_plus_its_correction_and_their_minimum_is_the_
     assert torch.allclose(heads, parts + (tau / 0.7 * 2.0)[:, None] * value.net.correction(x, tau), atol=1e-6)
     assert torch.equal(heads.amin(-1), value.net.value(x, tau, parts, clamp=False))
     assert torch.allclose(value.net.head_values(x, torch.zeros_like(tau), parts), parts)  # l at tau = 0
+    clamped = value.net.head_values(x, tau, parts, clamp=True)
+    assert torch.equal(clamped, torch.minimum(heads, parts))
+    assert torch.equal(clamped.amin(-1), value.net.value(x, tau, parts))
 
 
 def test_heads_numpy_mirror_and_both_query_paths_agree_with_the_torch_value():

@@ -261,22 +261,24 @@ class ValueNetwork(nn.Module):
         out = self.layers(self.embed(x, tau))
         return out.squeeze(-1) if self.heads == 1 else out
 
-    def head_values(self, x: Tensor, tau: Tensor, l: Tensor) -> Tensor:
-        """Each head's raw value ``l_k + (tau / T) NN_k(x, tau)``, ``(B, K)`` (``(B, 1)`` for one head); ``V`` is
-        their minimum. A diagnostic: with a product's parts, head ``k`` estimates the value of its part's copy."""
+    def head_values(self, x: Tensor, tau: Tensor, l: Tensor, clamp: bool = False) -> Tensor:
+        """Each head's value ``l_k + (tau / T) NN_k(x, tau)``, ``(B, K)`` (``(B, 1)`` for one head), each clamped to
+        its own part with ``clamp``; :meth:`value` is their minimum. With a product's parts, the heads of one
+        copy's parts estimate that copy's value (``scripts/highdim_heads.py``)."""
         parts = floored(self._parts(l), None, self.floor)[0]
         w = (tau / self.horizon * self.scale).unsqueeze(-1)
-        return parts + w * self.layers(self.embed(x, tau))
+        heads = parts + w * self.layers(self.embed(x, tau))
+        return torch.minimum(heads, parts) if clamp else heads
 
     def value(self, x: Tensor, tau: Tensor, l: Tensor, clamp: bool = True) -> Tensor:
         """``V(x, tau)`` from the precomputed failure values ``l = l(x)`` (``(B, K)`` parts with heads), ``(B,)``.
 
         ``clamp``: return ``min(V, l)``. The true value never exceeds ``l`` (the state has not failed
         yet), so clamping can only move the network closer to it, pointwise; training uses the raw form,
-        whose residual term ``l - V`` already penalises ``V > l`` and keeps a gradient there.
+        whose residual term ``l - V`` already penalises ``V > l`` and keeps a gradient there. (Clamping each
+        head to its part and then taking the minimum is the same: ``min_k min(h_k, l_k) = min(V, min_k l_k)``.)
         """
-        v = self.head_values(x, tau, l).amin(-1)
-        return torch.minimum(v, floored(self._parts(l), None, self.floor)[0].amin(-1)) if clamp else v
+        return self.head_values(x, tau, l, clamp).amin(-1)
 
     def value_and_derivatives(self, x: Tensor, tau: Tensor, l: Tensor, grad_l: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``V``, ``grad_x V`` ``(B, n)`` and ``dV/dtau`` ``(B,)`` by forward tangents (differentiable in the weights).

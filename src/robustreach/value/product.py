@@ -177,19 +177,16 @@ class ProductValue(ValueFunction):
 
     def factor_values(self, x: Tensor) -> Tensor:
         """Every copy's ``V_i(x_i) - level_i``, ``(B, k)``; the product's value is their minimum."""
-        return self._values(x)
-
-    def _values(self, x: Tensor) -> Tensor:
         x = torch.as_tensor(x, dtype=torch.float32)
         return torch.stack([f.value(x[:, s]).to(x) - lv
                             for f, s, lv in zip(self.factors, self.state_slices, self._levels())], dim=-1)
 
     def value(self, x: Tensor) -> Tensor:
-        return self._values(x).amin(dim=-1)
+        return self.factor_values(x).amin(dim=-1)
 
     def active(self, x: Tensor) -> Tensor:
         """Index ``(B,)`` of the copy closest to failing (the minimiser of ``V_i - level_i``)."""
-        return self._values(x).argmin(dim=-1)
+        return self.factor_values(x).argmin(dim=-1)
 
     def gradient(self, x: Tensor) -> Tensor:
         x = torch.as_tensor(x, dtype=torch.float32)
