@@ -56,6 +56,9 @@ def test_metrics_json_has_the_issue_layout(study):
             if on_disk["starts"]["ours_grid_filter"]:
                 assert 0.0 <= row[key]["ours_grid_filter"] <= 1.0
     assert set(on_disk["safe_share"]) >= {"ours_grid", "mean_grid", "ours_neural", "ours_continuous"}
+    # The calibrated set's checkpoint keeps its calibration record (issue 17), the one metrics.json reports.
+    record = load_value(out / "calibrated_grid.npz").config["calibration"]
+    assert record == on_disk["calibration"] and record["level"] == 0.99 and len(record["kappa"]) == 4
     for name in ("robust_grid.npz", "mean_grid.npz", "calibrated_grid.npz", "continuous_grid.npz",
                  "robust_neural.ckpt", "sets.png"):
         assert (out / name).exists(), name

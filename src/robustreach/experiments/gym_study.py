@@ -57,8 +57,10 @@ def solve_held(model, system, grid: Grid, cfg: GymStudyConfig, dt: float) -> Dis
     settings = DiscreteSettings(dt=dt, substeps=cfg.substeps, controls_per_axis=cfg.controls_per_axis)
     sol = solve_discrete(model, system.failure, grid, settings, cfg.holds, save_every=cfg.reserve_every or None,
                          device="cpu")
+    record = (model.info or {}).get("calibration")  # calibrated bounds: level, kappa, n, the calibration set
     return DiscreteGridValue.from_solution(sol, grid, system.describe(), system.controls, system.domain,
-                                           {"model": model.name, "holds": cfg.holds})
+                                           {"model": model.name, "holds": cfg.holds,
+                                            **({"calibration": record} if record else {})})
 
 
 def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
@@ -105,6 +107,7 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
               "calibrated": calibrated_bounds(ensemble, system, calibration, cfg.calibration_level, training=data,
                                             floor_rule=cfg.calibration_floor_rule)}
     metrics: dict = {"config": plain_config(cfg), "env": cfg.env, "dt": dt,
+                     "calibration": models["calibrated"].info["calibration"],
                      "data": {"samples": len(data), "labels": data.meta["collection"]["labels"]},
                      "coverage": coverage_table(models, {"set_state resets over the box (as training)": heldout,
                                                          "env resets, long runs (off distribution)": off})}
