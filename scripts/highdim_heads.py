@@ -97,23 +97,28 @@ def main(argv=None) -> int:
                                 "per_copy": rows}
         print(f"{name}: {len(x)} states, {int(false_safe.sum())} false safe, {int(missed.sum())} missed")
         for r in rows:
-            print(f"  copy {r['copy']}: {r['deciding_states']} deciding, error mean {r['mean_error']:+.4f} "
-                  f"|median| {r['median_abs_error']:.4f}, {r['sign_errors']} sign errors; blamed for "
-                  f"{r['blamed_false_safe']} false safe, {r['blamed_missed']} missed")
+            errors = (f"error mean {r['mean_error']:+.4f} |median| {r['median_abs_error']:.4f}"
+                      if r["deciding_states"] else "no error figures")
+            print(f"  copy {r['copy']}: {r['deciding_states']} deciding, {errors}, {r['sign_errors']} sign errors; "
+                  f"blamed for {r['blamed_false_safe']} false safe, {r['blamed_missed']} missed")
     g = torch.Generator().manual_seed(1)
     xb = torch.as_tensor(sets["boundary"].states, dtype=torch.float32)
     vb = reference.factor_values(xb)
     report["cross_talk"] = []
     for c, sl in enumerate(reference.state_slices):
         pool = xb[torch.cat([vb[:, :c], vb[:, c + 1:]], 1).amin(1) > 0]
-        own = xb[vb[:, c].abs() < 0.02][:200]
+        on_boundary = vb[:, c].abs() < 0.02
+        own, own_v = xb[on_boundary][:200], vb[on_boundary, c][:200]
+        if not len(pool) or not len(own):
+            print(f"cross-talk, copy {c}: no states to test")
+            continue
         spread, bias = [], []
         for i in range(len(own)):
             xs = pool[torch.randint(len(pool), (args.contexts,), generator=g)].clone()
             xs[:, sl] = own[i, sl]
             h = copy_heads(value, xs, owner, copies)[:, c]
             spread.append(h.std())
-            bias.append(h.mean() - max(float(vb[vb[:, c].abs() < 0.02][i, c]), -floor))
+            bias.append(h.mean() - max(float(own_v[i]), -floor))
         row = {"copy": c, "states": len(own), "spread_median": float(np.median(spread)),
                "spread_p90": float(np.quantile(spread, 0.9)), "bias_median": float(np.median(bias))}
         report["cross_talk"].append(row)
