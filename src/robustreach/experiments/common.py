@@ -32,6 +32,13 @@ class GridSolve:
     check: dict
 
 
+def calibration_entry(model: UncertainModel) -> dict:
+    """``{"calibration": record}`` for calibrated bounds (level, kappa, n, the calibration set; issue 17), else
+    ``{}``: what a value solved for ``model`` keeps in its config."""
+    record = (model.info or {}).get("calibration")
+    return {"calibration": record} if record else {}
+
+
 def solve_on_grid(model: UncertainModel, failure: Callable[[Tensor], Tensor], grid: Grid, system: dict,
                   accuracy: str, horizon: float, check_fraction: float | None = 0.8,
                   config: dict | None = None, snapshots: int = 0) -> GridSolve:
@@ -40,7 +47,8 @@ def solve_on_grid(model: UncertainModel, failure: Callable[[Tensor], Tensor], gr
     ``set_change``: the share of nodes whose sign flipped between ``check_fraction * horizon`` and the
     horizon, relative to the final safe set (0: the set had stopped changing). A tolerance on ``max |dV|``
     does not serve here: outside the safe set ``V`` keeps falling for ever. ``snapshots``: also keep that
-    many evenly spaced ``V(., tau)`` in the value (for the time-varying safety controller).
+    many evenly spaced ``V(., tau)`` in the value (for the time-varying safety controller). The value's config
+    keeps ``config`` and, for calibrated bounds, their record (:func:`calibration_entry`).
     """
     settings = SolverSettings.preset(accuracy)
     times = sorted(set(np.linspace(0.0, horizon, snapshots).tolist()) if snapshots > 1 else set())
@@ -57,7 +65,8 @@ def solve_on_grid(model: UncertainModel, failure: Callable[[Tensor], Tensor], gr
                      set_change=float((before != after).sum()) / max(1, int(after.sum())))
     keep = snapshots > 1
     value = GridValue(sol.value, grid, sol.fields, system, model.controls, model.domain,
-                      {**(config or {}), "model": model.name, "accuracy": accuracy, "check": check}, horizon=horizon,
+                      {**calibration_entry(model), **(config or {}), "model": model.name, "accuracy": accuracy,
+                       "check": check}, horizon=horizon,
                       values=sol.values if keep else None, times=sol.times if keep else None)
     return GridSolve(value, sol.value.cpu().numpy(), check)
 

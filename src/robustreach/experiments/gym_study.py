@@ -43,7 +43,7 @@ from ..systems import make_system
 from ..uncertainty import BoundsConfig, build_uncertain_model
 from ..uncertainty.calibrated import calibrated_bounds
 from ..uncertainty.coverage import coverage_table
-from .common import device_arguments, load_solve, plain_config, solve_on_grid
+from .common import calibration_entry, device_arguments, load_solve, plain_config, solve_on_grid
 from .gym_config import GymStudyConfig
 from .gym_episodes import BatchPolicy, run_episodes
 from .gym_figures import plot_episode_pair, plot_set_slice
@@ -57,10 +57,8 @@ def solve_held(model, system, grid: Grid, cfg: GymStudyConfig, dt: float) -> Dis
     settings = DiscreteSettings(dt=dt, substeps=cfg.substeps, controls_per_axis=cfg.controls_per_axis)
     sol = solve_discrete(model, system.failure, grid, settings, cfg.holds, save_every=cfg.reserve_every or None,
                          device="cpu")
-    record = (model.info or {}).get("calibration")  # calibrated bounds: level, kappa, n, the calibration set
     return DiscreteGridValue.from_solution(sol, grid, system.describe(), system.controls, system.domain,
-                                           {"model": model.name, "holds": cfg.holds,
-                                            **({"calibration": record} if record else {})})
+                                           {"model": model.name, "holds": cfg.holds, **calibration_entry(model)})
 
 
 def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:

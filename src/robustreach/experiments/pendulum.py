@@ -130,8 +130,7 @@ def grid_value(model: UncertainModel, system: ControlAffineSystem, grid: Grid, c
     """The grid value function (``V(x, 0)`` and the model's fields) for one uncertain model, with the
     convergence check over the last 20% of the horizon in its config."""
     return solve_on_grid(model, system.failure, grid, system.describe(), cfg.accuracy, cfg.horizon, 0.8,
-                         {"bounds": model.name, "horizon": cfg.horizon,
-                          **({"calibration": model.info["calibration"]} if "calibration" in model.info else {})},
+                         {"bounds": model.name, "horizon": cfg.horizon},
                          snapshots=cfg.snapshots).value
 
 

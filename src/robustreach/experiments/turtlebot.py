@@ -63,7 +63,7 @@ def train_ensemble(data: TransitionDataset, cfg: TurtleBotStudyConfig):
 def solve_on_grid(model: UncertainModel, failure: Callable[[Tensor], Tensor], grid: Grid, system: dict,
                   cfg: TurtleBotStudyConfig, config: dict | None = None) -> GridSolve:
     """A grid solve over ``cfg.horizon`` with the convergence check at ``cfg.convergence_check``
-    (``config``: extra entries for the value's config, e.g. a calibration record)."""
+    (``config``: extra entries for the value's config; a calibrated model's record is kept anyway)."""
     return common.solve_on_grid(model, failure, grid, system, cfg.accuracy, cfg.horizon, cfg.convergence_check,
                                 config)
 
@@ -177,9 +177,7 @@ def run_turtlebot_study(cfg: TurtleBotStudyConfig, out: str | Path, log=print, r
             solves[name] = load_solve(path)
             log(f"{LABELS[name]}: resumed from {path}")
             continue
-        record = {"calibration": model.info["calibration"]} if name == "calibrated" else None
-        solves[name] = solve_dubins(cfg) if name == "dubins" else \
-            solve_on_grid(model, vehicle.failure, grid, desc, cfg, record)
+        solves[name] = solve_dubins(cfg) if name == "dubins" else solve_on_grid(model, vehicle.failure, grid, desc, cfg)
         solves[name].value.save(path)
         t = lap(f"grid_{name}_s", t)
         log(f"{LABELS[name]}: {json.dumps(solves[name].check)}")
