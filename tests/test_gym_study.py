@@ -92,9 +92,7 @@ def test_the_neural_checkpoint_carries_the_certified_level(study):
 def test_reuse_loads_the_earlier_run_and_refuses_other_settings(study):
     on_disk, _, out = study
     cfg = GymStudyConfig(**{**_config_of(on_disk), "neural": False, "reuse": True})
-    record = json.loads((out / "study_config.json").read_text())
-    del record["calibration_floor_rule"]  # a run recorded before the setting existed ran with the fixed floor
-    (out / "study_config.json").write_text(json.dumps(record))
+    assert cfg.calibration_floor_rule == "width"  # the study's default
     again = run_gym_study(cfg, out, log=lambda *_: None)
     assert again["reused"] == ["calibrated_grid.npz", "continuous_grid.npz", "ensemble.ckpt", "mean_grid.npz",
                                "robust_grid.npz"]
@@ -105,7 +103,12 @@ def test_reuse_loads_the_earlier_run_and_refuses_other_settings(study):
     with pytest.raises(ConfigError, match="holds"):
         run_gym_study(replace(cfg, holds=cfg.holds + 1), out, log=lambda *_: None)
     with pytest.raises(ConfigError, match="calibration_floor_rule"):  # the calibrated set depends on it
-        run_gym_study(replace(cfg, calibration_floor_rule="width"), out, log=lambda *_: None)
+        run_gym_study(replace(cfg, calibration_floor_rule="fixed"), out, log=lambda *_: None)
+    record = json.loads((out / "study_config.json").read_text())
+    del record["calibration_floor_rule"]  # a run recorded before the setting existed ran with the fixed floor
+    (out / "study_config.json").write_text(json.dumps(record))
+    with pytest.raises(ConfigError, match="calibration_floor_rule"):
+        run_gym_study(cfg, out, log=lambda *_: None)
 
 
 def _config_of(metrics: dict) -> dict:

@@ -45,7 +45,7 @@ study:
     hidden: [128, 128, 128]
     first_omega: 10.0
     hidden_omega: 30.0
-    steps: 8000
+    steps: 4000
     batch_points: 8192
     lr: 0.001
     lr_final_ratio: 0.05
@@ -54,6 +54,13 @@ study:
     pool_size: 200000
     validation_interval: 1000
     table_resolution: 121
+    sampling: level           # a quarter of each batch at the network's zero level set
+    rollout_weight: 2.0       # the network's own rollout outcomes as targets (README, session 19)
+    rollout_every: 100
+    rollout_dt: 0.05
+    rollout_batch: 4096
+    rollout_starts: 1024
+    rollout_pessimism: 0.8
     seed: 0
   certify: true             # raise the neural level until worst-case rollouts on the learned model stay inside
   certify_samples: 2000

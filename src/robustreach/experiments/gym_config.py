@@ -83,9 +83,11 @@ class GymStudyConfig:
         calibration_samples: held-out transitions for the calibrated bounds (another seed).
         ensemble: the control-affine ensemble; alpha, gamma: our bounds' multiples of its spread.
         calibration_level: ``1 - epsilon`` of the calibrated bounds.
-        calibration_floor_rule: their floor, ``fixed`` (0.1 x the median spread) or ``width`` (chosen on half of
-            the calibration samples, ``kappa`` from the other half;
-            :func:`~robustreach.uncertainty.calibrated.calibrated_bounds`).
+        calibration_floor_rule: their floor, ``width`` (default: chosen on half of the calibration samples,
+            ``kappa`` from the other half; :func:`~robustreach.uncertainty.calibrated.calibrated_bounds`) or
+            ``fixed`` (0.1 x the median spread). Measured on the cart-pole (README): over 40 calibration draws
+            both rules cover at the nominal rate on average, and the width floor's filter failed 1 and 0 of
+            200 episodes where the fixed floor's failed 103 and 0.
         grid_shape: every grid solve's nodes; empty: no grid (above 4-D), the neural held fits are the sets
             (:mod:`.gym_neural`: ours and mean dynamics).
         holds: discrete-time horizon in env steps (``holds * dt`` seconds).
@@ -118,7 +120,7 @@ class GymStudyConfig:
     alpha: float = 3.0
     gamma: float = 3.0
     calibration_level: float = 0.99
-    calibration_floor_rule: str = "fixed"
+    calibration_floor_rule: str = "width"
     grid_shape: list[int] = field(default_factory=lambda: [31, 31, 31, 31])
     holds: int = 75
     substeps: int = 4

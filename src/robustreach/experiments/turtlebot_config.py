@@ -51,11 +51,17 @@ def _default_value() -> ValueTrainingConfig:
     # 200 of 200 starts inside its set. Each residual divided by 1 + |grad l|: IoU 0.965 counting the edge
     # planes, 0 of 200 (bench_turtlebot.py --quick; the study's quick run). Edges left out instead: IoU 0.843
     # counting the planes (0.968 off them), also 0 of 200, but the network then solves another problem.
+    # Rollout targets (the network's own saddle rollouts' outcomes, 4,096 a step from 1,024 rollouts every 100
+    # steps, weighted 2, an error above the outcome costing 4x one below: pessimism 0.8) with a quarter of each
+    # batch at the network's zero level set: IoU 0.9901-0.9912 with the grid in 3.2-3.3 min on 2 cores (seeds 0
+    # to 2), where 8,000 steps of the residual alone reached 0.9891 in 4.11 min (scripts/bench_turtlebot.py; README).
     return ValueTrainingConfig(network="siren", hidden=(128, 128, 128), first_omega=10.0, hidden_omega=30.0,
-                               steps=8000, batch_points=8192, lr=1e-3, lr_final_ratio=0.05, lr_decay_fraction=0.5,
+                               steps=4000, batch_points=8192, lr=1e-3, lr_final_ratio=0.05, lr_decay_fraction=0.5,
                                curriculum_fraction=0.8, pool_size=200_000, validation_interval=1000,
                                table_resolution=121, compile=True, fields_from_table=True,
-                               residual_weight="failure_slope")
+                               residual_weight="failure_slope", sampling="level", rollout_weight=2.0,
+                               rollout_every=100, rollout_dt=0.05, rollout_batch=4096, rollout_starts=1024,
+                               rollout_pessimism=0.8)
 
 
 @dataclass
@@ -148,7 +154,7 @@ class TurtleBotStudyConfig:
         24 x 11 the grid's own set is eroded, IoU 0.958 with the 41 one, so it would be no check)."""
         return replace(self, ensemble=replace(self.ensemble, hidden=[128, 128, 128], max_epochs=20),
                        grid_shape=[41, 41, 32, 15], dubins_grid_shape=[61, 61, 48],
-                       value=replace(self.value, steps=min(self.value.steps, 4000), batch_points=4096,
+                       value=replace(self.value, steps=max(1, self.value.steps // 2), batch_points=4096,
                                      pool_size=100_000, validation_interval=500, table_resolution=61))
 
 
