@@ -27,13 +27,19 @@ def main() -> None:
     parser.add_argument("run", type=Path, help="the folder of a full `robustreach reproduce gym` run")
     parser.add_argument("--out", type=Path, default=OUT)
     parser.add_argument("--max-mb", type=float, default=50.0)
-    parser.add_argument("--skip-neural", action="store_true", help="the run had --study.neural false")
+    parser.add_argument("--skip-neural", action="store_true",
+                        help="ship the grids only (the run had --study.neural false, or its neural value is uncertified)")
     args = parser.parse_args()
     metrics = json.loads((args.run / "metrics.json").read_text())
     shape = metrics["config"]["grid_shape"]
     if metrics["config"]["episodes"] < 200:
         raise SystemExit(f"{args.run} is a reduced run ({metrics['config']['episodes']} episodes a policy, grid "
                          f"{shape}); ship checkpoints from a full run")
+    neural = metrics.get("neural") or {}
+    if not args.skip_neural and not neural.get("certified", False):  # the project ships certified sets only
+        what = neural.get("certificate", "no neural row")
+        raise SystemExit(f"{args.run}: its neural value is not certified for the hold ({what}); ship the grids "
+                         "alone with --skip-neural")
     names = [f for f in FILES if not (args.skip_neural and f.endswith(".ckpt"))]
     for name in names:
         path = args.run / name
