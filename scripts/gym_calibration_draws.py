@@ -7,7 +7,8 @@ Clopper-Pearson interval of one draw is too narrow. This script draws ``--draws`
 held-out) pairs with the study's collection settings (seeds ``--seed0 + 2 k``, ``+ 2 k + 1``; the study itself
 uses seed + 1 and + 2, so these are other draws), calibrates with each floor rule, and prints per component:
 the mean held-out coverage over draws with its standard error, the lowest draw, and the share of draws at or
-above 1 - eps. ``--run-steps 1`` (with ``--hold``: one label per reset) makes the samples independent.
+above 1 - eps. ``--run-steps 2`` (the study's hold of 2 steps: one central-difference label a reset) makes the
+samples independent.
 
     python scripts/gym_calibration_draws.py --run DIR --draws 40 --threads 1
 """
@@ -58,6 +59,7 @@ def main() -> None:
     rules = args.rules.split(",")
     names = list(system.domain.names)
     cover: dict[str, list[list[float]]] = {r: [] for r in rules}
+    rows: list[str] = []
     started = time.perf_counter()
     for k in range(args.draws):
         cal = collect_transitions(system, replace(collection, samples=n_cal, seed=args.seed0 + 2 * k))
@@ -65,10 +67,9 @@ def main() -> None:
         for rule in rules:
             model = calibrated_bounds(ensemble, system, cal, cfg.calibration_level, floor_rule=rule, floor_seed=k)
             rep = coverage_report(model, held).to_dict()
-            rows = model.info["calibration"]["rows"]
-            cover[rule].append([rep["per_component"][names[j]]["coverage"] for j in rows] + [rep["joint"]["coverage"]])
+            rows = [names[j] for j in model.info["calibration"]["rows"]]  # the learned (calibrated) components
+            cover[rule].append([rep["per_component"][name]["coverage"] for name in rows] + [rep["joint"]["coverage"]])
     level = cfg.calibration_level
-    rows = [names[j] for j in calibrated_bounds(ensemble, system, cal, level).info["calibration"]["rows"]]
     summary: dict = {"env": cfg.env, "draws": args.draws, "calibration_samples": n_cal,
                      "heldout_samples": args.heldout_samples, "run_steps": collection.run_steps, "level": level,
                      "wall_s": time.perf_counter() - started, "rules": {}}
