@@ -61,11 +61,10 @@ def train_ensemble(data: TransitionDataset, cfg: TurtleBotStudyConfig):
 
 
 def solve_on_grid(model: UncertainModel, failure: Callable[[Tensor], Tensor], grid: Grid, system: dict,
-                  cfg: TurtleBotStudyConfig, config: dict | None = None) -> GridSolve:
-    """A grid solve over ``cfg.horizon`` with the convergence check at ``cfg.convergence_check``
-    (``config``: extra entries for the value's config; a calibrated model's record is kept anyway)."""
-    return common.solve_on_grid(model, failure, grid, system, cfg.accuracy, cfg.horizon, cfg.convergence_check,
-                                config)
+                  cfg: TurtleBotStudyConfig) -> GridSolve:
+    """A grid solve over ``cfg.horizon`` with the convergence check at ``cfg.convergence_check`` (a calibrated
+    model's record goes into the value's config: :func:`~robustreach.experiments.common.calibration_entry`)."""
+    return common.solve_on_grid(model, failure, grid, system, cfg.accuracy, cfg.horizon, cfg.convergence_check)
 
 
 def fit_neural(model: UncertainModel, system: ControlAffineSystem, cfg: TurtleBotStudyConfig,
