@@ -42,7 +42,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--random", type=int, default=1_000_000)
     p.add_argument("--band-count", type=int, default=100_000)
     p.add_argument("--band", type=float, default=0.05, help="near-boundary states: |V_ref| < band")
-    p.add_argument("--certify-samples", type=int, default=10_000, help="0 skips certification")
+    # 40,000 tuning + 40,000 verification states (session 20): at 4-D, 10,000 + 10,000 left 1 false-safe state among
+    # the 10^5 near-boundary ones (session 17); 40,000 + 40,000 left none (level 0.052, certified IoU 0.849, 136 s)
+    p.add_argument("--certify-samples", type=int, default=40_000, help="0 skips certification")
     p.add_argument("--tune-narrowing", type=int, default=0, help="CertificationConfig.tune_narrowing")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--load", type=Path, help="score and certify this saved fit (level reset to 0) instead of fitting; "
