@@ -46,6 +46,9 @@ def parse(argv=None) -> argparse.Namespace:
     # the 10^5 near-boundary ones (session 17); 40,000 + 40,000 left none (level 0.052, certified IoU 0.849, 136 s)
     p.add_argument("--certify-samples", type=int, default=40_000, help="0 skips certification")
     p.add_argument("--tune-narrowing", type=int, default=0, help="CertificationConfig.tune_narrowing")
+    # 20,000 proposals a tuning round near the set's known states (session 20): at 10-D, where the set is 0.0055% of the
+    # box, uniform tuning left 2 false-safe states among the 10^5 near-boundary ones; with them, none (level 0.191 -> 0.218)
+    p.add_argument("--tune-proposals", type=int, default=20_000, help="CertificationConfig.tune_proposals (0 = none)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--load", type=Path, help="score and certify this saved fit (level reset to 0) instead of fitting; "
                                               "one dimension only")
@@ -92,7 +95,8 @@ def child(args) -> dict:
     if args.certify_samples:
         start = time.perf_counter()
         cert = certify(value, config=CertificationConfig(tune_samples=args.certify_samples, samples=args.certify_samples,
-                                                         tune_narrowing=args.tune_narrowing))
+                                                         tune_narrowing=args.tune_narrowing,
+                                                         tune_proposals=args.tune_proposals))
         value.level = cert.delta
         value.info["certificate"] = cert.to_dict()
         row.update(certificate=cert.to_dict(), certify_wall_s=time.perf_counter() - start,

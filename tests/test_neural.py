@@ -379,3 +379,40 @@ def test_slope_weighted_residual_loss_divides_each_point_by_one_plus_the_failure
     r, _ = hji_residual(plain.net, batch, lo, hi)
     assert torch.allclose(weighted.residual_loss(batch, lo, hi), (r.abs() / slope_weight(batch.l, batch.grad_l)).mean())
     assert torch.allclose(plain.residual_loss(batch, lo, hi), r.abs().mean())
+
+
+def test_tuning_proposals_are_states_of_the_set_near_its_known_states_and_join_every_tuning_round(tmp_path, monkeypatch):
+    """``tune_proposals`` adds, to each tuning round, states of ``{V > delta}`` drawn by Gaussian steps from the set's
+    states found so far: inside the box, above the level, within a few steps of a seed; none without seeds."""
+    from robustreach.neural.certify import propose_safe_states
+
+    cert = sys.modules["robustreach.neural.certify"]
+    value, model, system = _tiny_value(tmp_path)
+    gen = torch.Generator().manual_seed(6)
+    v = value.value(system.domain.sample(20_000, generator=torch.Generator().manual_seed(7)))
+    level = float(torch.quantile(v, 0.99))
+    seeds, _ = sample_safe_states(value, 50, level, gen)
+    x, vx = propose_safe_states(value, seeds, 400, level, 0.02, gen)
+    assert x.shape[0] == 400 and (vx > level).all() and system.domain.contains(x).all()
+    lo, hi = system.domain.tensors()
+    gap = ((x[:, None, :] - seeds[None]) / (hi - lo)).abs().amax(-1).amin(-1)  # nearest seed, in box widths
+    assert float(gap.max()) < 6 * 0.02
+    assert propose_safe_states(value, seeds[:0], 400, level, 0.02, gen)[0].shape[0] == 0
+    calls = []
+
+    def no_failures(val, xs, *args):
+        calls.append(val.value(xs))
+        return torch.zeros(xs.shape[0], dtype=torch.bool), torch.zeros(xs.shape[0], dtype=torch.bool)
+
+    monkeypatch.setattr(cert, "rollout_failures", no_failures)
+    value.level = level
+    plain = certify(value, model, config=CertificationConfig(tune_samples=200, samples=0, tune_narrowing=1))
+    sizes_plain = [c.shape[0] for c in calls]
+    calls.clear()
+    proposed = certify(value, model, config=CertificationConfig(tune_samples=200, samples=0, tune_narrowing=1,
+                                                                tune_proposals=300))
+    assert plain.tune_rounds == proposed.tune_rounds == 2
+    assert [c.shape[0] for c in calls] == [n + 300 for n in sizes_plain]
+    assert all(bool((c > level).all()) for c in calls)
+    with pytest.raises(ValueError, match="tune_proposals"):
+        CertificationConfig(tune_proposals=-1)

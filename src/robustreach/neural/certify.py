@@ -13,7 +13,9 @@ thin shell just above ``delta``, where failures concentrate) raises ``delta`` to
 failing states (so ``{V > delta}`` holds none of them), and fresh shells above the raised ``delta`` are
 tuned on until one holds no failing state; then ``tune_narrowing`` (default 0) shells, each a quarter as wide
 as the one before (as many states, so four times as dense just above the level), must hold none either (a failure
-raises ``delta`` and starts the widths again; at most ``max_tune_rounds`` shells); a fresh verification sample from
+raises ``delta`` and starts the widths again; at most ``max_tune_rounds`` shells; with ``tune_proposals``, each round
+also tunes on states of the set proposed near those it has seen, which finds the failing states of a set too small
+for uniform draws to land on often); a fresh verification sample from
 ``{V > delta}`` then gives ``k`` failures out of ``N``. With ``k`` failures, the violation level
 ``epsilon`` is the smallest ``eps`` with ``P(Binomial(N, eps) <= k) <= 1 - beta``, i.e. the
 Clopper-Pearson upper bound ``epsilon = BetaInv(beta; k + 1, N - k)``; for ``k = 0`` this is
@@ -52,6 +54,11 @@ class CertificationConfig:
     # rollouts: the misses are of sampling, so more tuning states also help.
     tune_narrowing: int = 0
     max_tune_rounds: int = 12
+    # each tuning round also tunes on this many states of {V > delta} proposed by Gaussian steps (tune_proposal_scale x
+    # each domain width) from the states of the set found so far (0 = none): a set of a tiny share of its box is
+    # sampled densely where its states are. Not uniform, which tuning may be (it is not part of the bound).
+    tune_proposals: int = 0
+    tune_proposal_scale: float = 0.02
     dt: float = 0.005
     time_varying: bool = True   # controller uses grad V(x, T - t) (finite horizon) instead of grad V(x, T)
     batch: int = 20_000
@@ -59,6 +66,9 @@ class CertificationConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if self.tune_proposals < 0 or not self.tune_proposal_scale > 0:
+            raise ValueError(f"need tune_proposals >= 0 and tune_proposal_scale > 0, got {self.tune_proposals}, "
+                             f"{self.tune_proposal_scale}")
         if self.tune_narrowing < 0 or self.max_tune_rounds < 1 or self.max_rounds < 1:
             raise ValueError(f"need tune_narrowing >= 0, max_tune_rounds >= 1 and max_rounds >= 1, got "
                              f"{self.tune_narrowing}, {self.max_tune_rounds}, {self.max_rounds}")
@@ -132,6 +142,31 @@ def sample_safe_states(value: NeuralValue, count: int, level: float, generator: 
     return torch.cat(xs)[:count], torch.cat(vs)[:count]
 
 
+@torch.no_grad()
+def propose_safe_states(value: NeuralValue, seeds: Tensor, count: int, level: float, scale: float,
+                        generator: torch.Generator, tries: int = 20) -> tuple[Tensor, Tensor]:
+    """Up to ``count`` states with ``V > level`` near ``seeds`` ``(S, n)``: Gaussian steps of ``scale`` times each
+    domain width from random seeds, wrapped, kept inside the box and above the level (at most ``tries`` batches)."""
+    lo, hi = value.domain.tensors()
+    xs, vs, have = [], [], 0
+    for _ in range(tries if seeds.shape[0] else 0):
+        if have >= count:
+            break
+        pick = torch.randint(0, seeds.shape[0], (count,), generator=generator)
+        x = value.domain.wrap(seeds[pick] + scale * (hi - lo) * torch.randn(count, seeds.shape[1], generator=generator))
+        x = x[value.domain.contains(x)]
+        x = x[_value_ceiling(value, x) > level]
+        if not x.shape[0]:
+            continue
+        v = value.value(x)
+        xs.append(x[v > level])
+        vs.append(v[v > level])
+        have += int(xs[-1].shape[0])
+    if not xs:
+        return seeds[:0], torch.zeros(0)
+    return torch.cat(xs)[:count], torch.cat(vs)[:count]
+
+
 def certify(value: NeuralValue, model: UncertainModel | None = None, plant: ControlAffineSystem | None = None,
             config: CertificationConfig | None = None) -> CertificationResult:
     """Raise the level until sampled safe states survive worst-case rollouts; return the level and its bound.
@@ -161,6 +196,7 @@ def certify(value: NeuralValue, model: UncertainModel | None = None, plant: Cont
     # until a shell holds no failing state (a uniform verification sample rarely sees that shell).
     xs, vs = sample_safe_states(value, cfg.tune_samples - cfg.tune_samples // 2, delta, gen, cfg.batch, cfg.max_drawn)
     tune_failures, tune_rounds, clean = 0, 0, 0
+    known = xs[:0]  # states of the set tuned on before: the proposals' seeds
     while tune_rounds < cfg.max_tune_rounds and clean <= cfg.tune_narrowing:
         tune_rounds += 1
         band = cfg.tune_band / 4 ** clean
@@ -168,6 +204,12 @@ def certify(value: NeuralValue, model: UncertainModel | None = None, plant: Cont
                                     upper=delta + band)
         x, v = torch.cat([xs, xb]), torch.cat([vs, vb])
         xs, vs = xs[:0], vs[:0]  # the uniform half is tuned on once
+        if cfg.tune_proposals:
+            seeds = torch.cat([known, x])
+            seeds = seeds[value.value(seeds) > delta] if seeds.shape[0] else seeds
+            xp, vp = propose_safe_states(value, seeds, cfg.tune_proposals, delta, cfg.tune_proposal_scale, gen)
+            x, v = torch.cat([x, xp]), torch.cat([v, vp])
+            known = torch.cat([known, x])[-4 * cfg.tune_proposals:]
         failed, _ = fails(x)
         tune_failures += int(failed.sum())
         if bool(failed.any()):
