@@ -11,10 +11,13 @@ is empty on the scored samples is not written (exit status 2) unless ``--keep-em
     nice python scripts/make_highdim_checkpoints.py [--steps 24000] [--out checkpoints/highdim]
 
 The defaults are the shipped checkpoint's settings (session 16): the products' recipe (one head per copy, Adam
-2e-4, the network's own rollout outcomes as targets, every 100 steps), 16,000 steps on one thread, 20,000 tuning and 20,000
-verification states, the certificate tuning shell after shell. Its certified set keeps 179 of the 592 exact safe
-states among 10^6 uniform ones (IoU 0.302), with 0 false-safe among those and among 10^5 near-boundary states;
-session 13's (``--steps 24000 --set rollout_weight=0``) kept 55 (IoU 0.093).
+2e-4, the network's own rollout outcomes as targets, every 100 steps), 16,000 steps on one thread, the certificate tuning
+shell after shell. Since session 20 the certificate is bench_highdim.py's: 40,000 tuning and 40,000 verification
+states, and 20,000 tuning states a round proposed near the set's known states. The shipped fit, recertified so
+(``--recertify``; session 16's certificate of 20,000 + 20,000 uniform states had put the level at 0.0992), is certified
+at level 0.1062 (681 tuning failures, 0 of 40,000 verification rollouts failing, epsilon 0.035%). Its certified set
+keeps 175 of the 592 exact safe states among 10^6 uniform ones (IoU 0.296), with 0 false-safe among those and among
+10^5 near-boundary states; session 13's (``--steps 24000 --set rollout_weight=0``) kept 55 (IoU 0.093).
 """
 from __future__ import annotations
 
@@ -35,8 +38,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=OUT)
     parser.add_argument("--steps", type=int, default=16000)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--certify-samples", type=int, default=20_000, help="verification states of the certificate")
-    parser.add_argument("--tune-samples", type=int, default=20_000,
+    # the certificate of bench_highdim.py since session 20: 40,000 + 40,000 states and 20,000 tuning proposals a round
+    parser.add_argument("--certify-samples", type=int, default=40_000, help="verification states of the certificate")
+    parser.add_argument("--tune-proposals", type=int, default=20_000,
+                        help="CertificationConfig.tune_proposals: tuning states proposed near the set's known states")
+    parser.add_argument("--tune-samples", type=int, default=40_000,
                         help="tuning states of the certificate (the more, the more of the states just above the level it tries)")
     parser.add_argument("--recertify", type=Path, help="certify this fitted checkpoint again from level 0 instead of fitting")
     parser.add_argument("--keep-empty", action="store_true", help="write the checkpoint even if its certified set is empty")
@@ -66,7 +72,8 @@ def main() -> None:
         value = fit_value(model, system, HORIZON, recipe(6, args.steps, **overrides), system=system.describe())
         fit_s = time.perf_counter() - started
     before = score(value, sets)
-    cert = certify(value, config=CertificationConfig(tune_samples=args.tune_samples, samples=args.certify_samples))
+    cert = certify(value, config=CertificationConfig(tune_samples=args.tune_samples, samples=args.certify_samples,
+                                                     tune_proposals=args.tune_proposals))
     value.level = cert.delta
     after = score(value, sets, cert.delta)
     value.info.update(certificate=cert.to_dict(), scores={"before": before, "after": after}, fit_wall_s=fit_s,
