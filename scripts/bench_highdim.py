@@ -26,6 +26,8 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from highdim_problems import CERTIFY_SAMPLES, TUNE_PROPOSALS  # noqa: E402
 # 10-D fills its 45 min budget (session 18, one thread beside another run: 32,000 steps IoU 0.628 in 40.6 min,
 # against 0.523 at 16,000 in 18.4 min)
 DEFAULT_STEPS = {2: 3000, 4: 4000, 6: 16000, 10: 32000}
@@ -42,13 +44,10 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--random", type=int, default=1_000_000)
     p.add_argument("--band-count", type=int, default=100_000)
     p.add_argument("--band", type=float, default=0.05, help="near-boundary states: |V_ref| < band")
-    # 40,000 tuning + 40,000 verification states (session 20): at 4-D, 10,000 + 10,000 left 1 false-safe state among
-    # the 10^5 near-boundary ones (session 17); 40,000 + 40,000 left none (level 0.052, certified IoU 0.849, 136 s)
-    p.add_argument("--certify-samples", type=int, default=40_000, help="0 skips certification")
+    p.add_argument("--certify-samples", type=int, default=CERTIFY_SAMPLES, help="tuning and verification states "
+                                                                                 "of the certificate (0 skips it)")
     p.add_argument("--tune-narrowing", type=int, default=0, help="CertificationConfig.tune_narrowing")
-    # 20,000 proposals a tuning round near the set's known states (session 20): at 10-D, where the set is 0.0055% of the
-    # box, uniform tuning left 2 false-safe states among the 10^5 near-boundary ones; with them, none (level 0.191 -> 0.218)
-    p.add_argument("--tune-proposals", type=int, default=20_000, help="CertificationConfig.tune_proposals (0 = none)")
+    p.add_argument("--tune-proposals", type=int, default=TUNE_PROPOSALS, help="CertificationConfig.tune_proposals (0 = none)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--load", type=Path, help="score and certify this saved fit (level reset to 0) instead of fitting; "
                                               "one dimension only")
@@ -66,7 +65,6 @@ def child(args) -> dict:
     """One dimension in this process."""
     import torch
 
-    sys.path.insert(0, str(HERE))
     from highdim_problems import HORIZON, filter_latency_us, product_problem, recipe, score, scoring_sets
 
     from robustreach.checkpoints import load_value

@@ -17,6 +17,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 HORIZON = 0.7
+# The certificate of both scripts (session 20): 40,000 tuning and 40,000 verification states (at 4-D, 10,000 + 10,000
+# left 1 false-safe state among the 10^5 near-boundary ones; 40,000 + 40,000 none: level 0.052, certified IoU 0.849) and
+# 20,000 tuning states a round proposed near the set's known states (at 10-D, where the set is 0.0055% of the box,
+# uniform tuning left 2 near-boundary false-safe states; with the proposals none: level 0.191 -> 0.218)
+CERTIFY_SAMPLES = 40_000
+TUNE_PROPOSALS = 20_000
 PROBLEMS = {
     2: ["pendulum"],
     4: ["pendulum", "di_a"],

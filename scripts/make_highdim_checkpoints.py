@@ -28,6 +28,8 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from highdim_problems import CERTIFY_SAMPLES, TUNE_PROPOSALS  # noqa: E402
 OUT = HERE.parent / "checkpoints" / "highdim"
 # The shipped fit's settings on top of highdim_problems.recipe (session 16's rollout labels); --set overrides them
 SHIPPED = {"rollout_every": 100, "rollout_batch": 1024, "rollout_starts": 512}
@@ -38,11 +40,10 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=OUT)
     parser.add_argument("--steps", type=int, default=16000)
     parser.add_argument("--threads", type=int, default=1)
-    # the certificate of bench_highdim.py since session 20: 40,000 + 40,000 states and 20,000 tuning proposals a round
-    parser.add_argument("--certify-samples", type=int, default=40_000, help="verification states of the certificate")
-    parser.add_argument("--tune-proposals", type=int, default=20_000,
+    parser.add_argument("--certify-samples", type=int, default=CERTIFY_SAMPLES, help="verification states of the certificate")
+    parser.add_argument("--tune-proposals", type=int, default=TUNE_PROPOSALS,
                         help="CertificationConfig.tune_proposals: tuning states proposed near the set's known states")
-    parser.add_argument("--tune-samples", type=int, default=40_000,
+    parser.add_argument("--tune-samples", type=int, default=CERTIFY_SAMPLES,
                         help="tuning states of the certificate (the more, the more of the states just above the level it tries)")
     parser.add_argument("--recertify", type=Path, help="certify this fitted checkpoint again from level 0 instead of fitting")
     parser.add_argument("--keep-empty", action="store_true", help="write the checkpoint even if its certified set is empty")
@@ -51,7 +52,6 @@ def main() -> None:
 
     import torch
 
-    sys.path.insert(0, str(HERE))
     from highdim_problems import HORIZON, filter_latency_us, product_problem, recipe, score, scoring_sets
 
     from robustreach.config import quiet_lightning

@@ -127,19 +127,26 @@ def sample_safe_states(value: NeuralValue, count: int, level: float, generator: 
     """
     xs, vs, have, drawn = [], [], 0, 0
     while have < count and drawn < max_drawn:
-        x = value.domain.sample(batch, generator=generator)
+        x, v = _above_level(value, value.domain.sample(batch, generator=generator), level, upper)
         drawn += batch
-        x = x[_value_ceiling(value, x) > level]
-        if not x.shape[0]:
-            continue
-        v = value.value(x)
-        keep = (v > level) & (v < upper)
-        xs.append(x[keep])
-        vs.append(v[keep])
-        have += int(keep.sum())
+        xs.append(x)
+        vs.append(v)
+        have += int(x.shape[0])
     if have == 0:
         return value.domain.sample(0, generator=generator), torch.zeros(0)
     return torch.cat(xs)[:count], torch.cat(vs)[:count]
+
+
+@torch.no_grad()
+def _above_level(value: NeuralValue, x: Tensor, level: float, upper: float = float("inf")) -> tuple[Tensor, Tensor]:
+    """The states of ``x`` with ``level < V < upper`` and their values; the network runs only on the states whose
+    ceiling :func:`_value_ceiling` lets them above the level."""
+    x = x[_value_ceiling(value, x) > level]
+    if not x.shape[0]:
+        return x, x.new_zeros(0)
+    v = value.value(x)
+    keep = (v > level) & (v < upper)
+    return x[keep], v[keep]
 
 
 @torch.no_grad()
@@ -154,14 +161,10 @@ def propose_safe_states(value: NeuralValue, seeds: Tensor, count: int, level: fl
             break
         pick = torch.randint(0, seeds.shape[0], (count,), generator=generator)
         x = value.domain.wrap(seeds[pick] + scale * (hi - lo) * torch.randn(count, seeds.shape[1], generator=generator))
-        x = x[value.domain.contains(x)]
-        x = x[_value_ceiling(value, x) > level]
-        if not x.shape[0]:
-            continue
-        v = value.value(x)
-        xs.append(x[v > level])
-        vs.append(v[v > level])
-        have += int(xs[-1].shape[0])
+        x, v = _above_level(value, x[value.domain.contains(x)], level)
+        xs.append(x)
+        vs.append(v)
+        have += int(x.shape[0])
     if not xs:
         return seeds[:0], torch.zeros(0)
     return torch.cat(xs)[:count], torch.cat(vs)[:count]
@@ -196,7 +199,7 @@ def certify(value: NeuralValue, model: UncertainModel | None = None, plant: Cont
     # until a shell holds no failing state (a uniform verification sample rarely sees that shell).
     xs, vs = sample_safe_states(value, cfg.tune_samples - cfg.tune_samples // 2, delta, gen, cfg.batch, cfg.max_drawn)
     tune_failures, tune_rounds, clean = 0, 0, 0
-    known = xs[:0]  # states of the set tuned on before: the proposals' seeds
+    known, known_v = xs[:0], vs[:0]  # states of the set tuned on before, with their values: the proposals' seeds
     while tune_rounds < cfg.max_tune_rounds and clean <= cfg.tune_narrowing:
         tune_rounds += 1
         band = cfg.tune_band / 4 ** clean
@@ -205,11 +208,12 @@ def certify(value: NeuralValue, model: UncertainModel | None = None, plant: Cont
         x, v = torch.cat([xs, xb]), torch.cat([vs, vb])
         xs, vs = xs[:0], vs[:0]  # the uniform half is tuned on once
         if cfg.tune_proposals:
-            seeds = torch.cat([known, x])
-            seeds = seeds[value.value(seeds) > delta] if seeds.shape[0] else seeds
-            xp, vp = propose_safe_states(value, seeds, cfg.tune_proposals, delta, cfg.tune_proposal_scale, gen)
+            seeds, seed_v = torch.cat([known, x]), torch.cat([known_v, v])
+            xp, vp = propose_safe_states(value, seeds[seed_v > delta], cfg.tune_proposals, delta,
+                                         cfg.tune_proposal_scale, gen)
             x, v = torch.cat([x, xp]), torch.cat([v, vp])
-            known = torch.cat([known, x])[-4 * cfg.tune_proposals:]
+            keep = 4 * cfg.tune_proposals  # the latest seeds
+            known, known_v = torch.cat([known, x])[-keep:], torch.cat([known_v, v])[-keep:]
         failed, _ = fails(x)
         tune_failures += int(failed.sum())
         if bool(failed.any()):
