@@ -101,6 +101,28 @@ def test_fields_with_input_dims_equal_the_full_evaluation_and_run_once_per_disti
     seen.clear()
     keyed.fields(vehicle.domain.sample(50, torch.Generator().manual_seed(0)))  # all distinct: no dedupe
     assert seen == [50]
+    import dataclasses
+    seen.clear()
+    plain = dataclasses.replace(keyed, dedupe=False).fields(x)  # as a table's model: every row looked up
+    assert seen == [x.shape[0]] and torch.equal(plain.f1, full.f1)
+
+
+def test_a_tabulated_model_looks_up_every_row_and_matches_its_source_at_the_nodes():
+    from robustreach.neural.fields import tabulated_model
+    from robustreach.systems import make_system
+    from robustreach.uncertainty.model import ModelFields, UncertainModel
+
+    vehicle = make_system("payload_turtlebot")
+
+    def fields_fn(x):
+        f1 = torch.stack([torch.cos(x[:, 2]), torch.sin(x[:, 2]), x[:, 3], -x[:, 3]], -1)
+        return ModelFields(f1, torch.ones(x.shape[0], 4, 1), f1.abs(), torch.ones(x.shape[0], 4, 1))
+
+    source = UncertainModel(fields_fn, vehicle.controls, vehicle.domain, input_dims=(2, 3))
+    table = tabulated_model(source, resolution=41)
+    assert source.dedupe and not table.dedupe and table.input_dims == (2, 3)
+    x = vehicle.domain.sample(500, torch.Generator().manual_seed(1))
+    assert torch.allclose(table.fields(x).f1, source.fields(x).f1, atol=0.02)
 
 
 class DeclaredPendulum(InvertedPendulum):

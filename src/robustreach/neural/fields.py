@@ -11,6 +11,7 @@ the ensemble's own weights
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -163,7 +164,8 @@ def tabulated_model(model: UncertainModel, resolution: int = 201, seed: int = 0)
     evaluations on a shared 2-core CPU, against seconds of interpolation.
     """
     store = TabulatedFields.tabulate(model, torch.Generator().manual_seed(seed), resolution)
-    return model.with_fields(store.fields, model.name, {**(model.info or {}), "tabulated": resolution})
+    tabulated = model.with_fields(store.fields, model.name, {**(model.info or {}), "tabulated": resolution})
+    return dataclasses.replace(tabulated, dedupe=False)  # a look-up is cheaper than finding repeated keys
 
 
 def tabulated_for_training(model: UncertainModel, resolution: int, seed: int = 0) -> UncertainModel:

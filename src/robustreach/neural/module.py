@@ -85,6 +85,9 @@ class ValueModule(L.LightningModule):
         self._rollout_generator = torch.Generator().manual_seed(config.seed + 104729)
         compiled = config.compile and self._held is None
         self._loss_fn = torch.compile(self.residual_loss) if compiled else self.residual_loss
+        # The rollout targets' loss is a second network pass a step (4,096 points on the TurtleBot): eager it
+        # was about a fifth of the step there.
+        self._rollout_fn = torch.compile(self.rollout_error) if compiled else self.rollout_error
 
     # ---- set-up ----------------------------------------------------------------------------------
     def setup(self, stage: str) -> None:
@@ -180,12 +183,16 @@ class ValueModule(L.LightningModule):
         last saddle-rollout targets."""
         assert self._rollouts is not None
         t = self._rollouts.draw(self.config.rollout_batch, self._rollout_generator).to(self.device)
-        err = self.net.value(t.x, t.tau, t.l, clamp=False) - t.target
-        # Asymmetric around the target: values above it (optimistic) cost 2 p, below it 2 (1 - p).
-        weight = torch.where(err > 0, 2.0 * self.config.rollout_pessimism, 2.0 * (1.0 - self.config.rollout_pessimism))
-        loss = (weight * (err.abs() if self.config.loss == "l1" else err.square())).mean()
+        loss = self._rollout_fn(t.x, t.tau, t.l, t.target)
         self.log("train/rollout_loss", loss, batch_size=1)
         return loss
+
+    def rollout_error(self, x: Tensor, tau: Tensor, l: Tensor, target: Tensor) -> Tensor:
+        """The weighted mean error of :meth:`rollout_loss` at points ``x, tau`` (with ``l``) against ``target``."""
+        err = self.net.value(x, tau, l, clamp=False) - target
+        # Asymmetric around the target: values above it (optimistic) cost 2 p, below it 2 (1 - p).
+        weight = torch.where(err > 0, 2.0 * self.config.rollout_pessimism, 2.0 * (1.0 - self.config.rollout_pessimism))
+        return (weight * (err.abs() if self.config.loss == "l1" else err.square())).mean()
 
     @torch.no_grad()
     def near_safe(self, x: Tensor, count: int) -> Tensor:

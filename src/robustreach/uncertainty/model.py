@@ -85,6 +85,9 @@ class UncertainModel:
     ``input_dims``: the state dims the fields depend on (``None``: all). A grid repeats each combination
     of those dims many times (a vehicle's 51 x 51 positions for every heading and yaw rate), so
     :meth:`fields` evaluates ``fields_fn`` once per distinct combination and broadcasts.
+    ``dedupe``: whether :meth:`fields` looks for repeated keys at all; a table look-up (``tabulated_model``)
+    costs less than the search (``torch.unique`` sorts every row: 5% of a TurtleBot fit, whose rollouts
+    evaluate 1,024 distinct states at a time).
     ``origin``: what rebuilds exactly these fields without a table, for a model that
     :func:`~robustreach.uncertainty.build_uncertain_model` made from an ensemble (the ensemble module, the
     bounds config as a dict, the system's description); a neural checkpoint above 4 field dims keeps it
@@ -98,6 +101,7 @@ class UncertainModel:
     info: dict | None = None
     input_dims: tuple[int, ...] | None = None
     origin: dict | None = None
+    dedupe: bool = True
 
     @property
     def state_dim(self) -> int:
@@ -120,7 +124,7 @@ class UncertainModel:
         if x.ndim != 2 or x.shape[-1] != self.state_dim:
             raise ValueError(f"states must have shape (B, {self.state_dim}), got {tuple(x.shape)}")
         dims = self.input_dims
-        if dims is not None and len(dims) < self.state_dim and x.shape[0] > 1:
+        if self.dedupe and dims is not None and len(dims) < self.state_dim and x.shape[0] > 1:
             keys, inverse = torch.unique(x[:, list(dims)], dim=0, return_inverse=True)
             if keys.shape[0] < x.shape[0] // 2:  # worth it: on random states every row is distinct
                 # One representative state per distinct key (the other dims do not matter).
