@@ -62,21 +62,23 @@ def test_folded_edges_add_one_part_per_bounded_axis_and_keep_the_minimum():
     assert smooth.parts(x).shape == (3000, 1) and smooth.parts_np(x.numpy()) is None  # a soft minimum does not split
 
 
-def _heads_value(seed: int = 0) -> tuple[NeuralValue, ProductSystem]:
+def _heads_value(seed: int = 0, trunks: str = "shared") -> tuple[NeuralValue, ProductSystem]:
     system = _product()
     folded = solved_failure(system, system_model(system), ValueTrainingConfig(heads="parts"))
     k = folded.parts(_states(system, 2, 0)).shape[-1]
     torch.manual_seed(seed)
-    net = ValueNetwork(NetworkConfig("siren", (32, 32), heads=k), system.domain, horizon=0.7, scale=2.0)
+    net = ValueNetwork(NetworkConfig("siren", (32, 32), heads=k, trunks=trunks), system.domain, horizon=0.7, scale=2.0)
     with torch.no_grad():  # larger, varied heads: several heads are the smallest somewhere
-        net.layers.linears[-1].weight.mul_(20.0)
+        out = net.layers.out_weight if trunks == "per_head" else net.layers.linears[-1].weight
+        out.mul_(20.0)
     value = NeuralValue.from_model(net, system_model(system), system, table_resolution=9,
                                    edges=folded.describe())
     return value, system
 
 
-def test_heads_boundary_condition_and_derivatives_equal_autograd():
-    value, system = _heads_value()
+@pytest.mark.parametrize("trunks", ["shared", "per_head"])
+def test_heads_boundary_condition_and_derivatives_equal_autograd(trunks):
+    value, system = _heads_value(trunks=trunks)
     net = copy.deepcopy(value.net).double()
     x = _states(system, 500, 2).double()
     parts, grad_parts = parts_with_gradient(value._parts, x)
@@ -110,8 +112,9 @@ def test_head_values_are_each_part_plus_its_correction_and_their_minimum_is_the_
     assert torch.equal(clamped.amin(-1), value.net.value(x, tau, parts))
 
 
-def test_heads_numpy_mirror_and_both_query_paths_agree_with_the_torch_value():
-    value, system = _heads_value(1)
+@pytest.mark.parametrize("trunks", ["shared", "per_head"])
+def test_heads_numpy_mirror_and_both_query_paths_agree_with_the_torch_value(trunks):
+    value, system = _heads_value(1, trunks)
     x = _states(system, 300, 4)
     mirror = NumpyValueNetwork.from_network(value.net)
     assert mirror is not None and mirror.heads == value.net.heads
@@ -123,13 +126,31 @@ def test_heads_numpy_mirror_and_both_query_paths_agree_with_the_torch_value():
     np.testing.assert_allclose(q_torch.gradient, g_t.double().numpy(), atol=5e-3)
 
 
-def test_heads_checkpoint_round_trip(tmp_path):
-    value, system = _heads_value(2)
+@pytest.mark.parametrize("trunks", ["shared", "per_head"])
+def test_heads_checkpoint_round_trip(tmp_path, trunks):
+    value, system = _heads_value(2, trunks)
     path = value.save(tmp_path / "heads.ckpt")
     loaded = load_value(path)
-    assert loaded.net.heads == value.net.heads > 1
+    assert loaded.net.heads == value.net.heads > 1 and loaded.net.config.trunks == trunks
     x = _states(system, 400, 5)
     assert torch.equal(loaded.value(x), value.value(x))
+
+
+def test_per_head_trunks_share_no_weights_so_one_heads_trunk_moves_only_that_head():
+    value, system = _heads_value(3, "per_head")
+    net = value.net
+    x = _states(system, 300, 6)
+    tau = torch.full((300,), 0.5)
+    before = net.correction(x, tau)
+    with torch.no_grad():
+        net.layers.weights[0][1].add_(0.3 * torch.randn_like(net.layers.weights[0][1]))  # trunk 1's hidden layer
+        net.layers.first.weight[32:64].mul_(1.5)                                        # and its first layer
+    after = net.correction(x, tau)
+    others = [k for k in range(net.heads) if k != 1]
+    assert torch.equal(after[:, others], before[:, others])
+    assert not torch.allclose(after[:, 1], before[:, 1])
+    shared, _ = _heads_value(3, "shared")
+    assert sum(p.numel() for p in net.parameters()) > sum(p.numel() for p in shared.net.parameters())
 
 
 def test_tiny_heads_fit_of_a_four_d_product_is_scored_against_the_exact_reference(one_thread):
@@ -192,3 +213,15 @@ def test_a_value_fitted_on_an_already_folded_failure_stores_its_base_and_loads(t
     x = _states(system, 300, 7)
     assert torch.allclose(loaded.failure(x), folded(x), atol=1e-3)
     assert torch.allclose(loaded.value(x), value.value(x))
+
+
+def test_trunks_setting_is_checked_and_reaches_the_network():
+    with pytest.raises(ValueError, match="trunks"):
+        ValueTrainingConfig(trunks="separate")
+    with pytest.raises(ValueError, match="bf16_hidden"):
+        ValueTrainingConfig(heads="parts", trunks="per_head", bf16_hidden=True)
+    with pytest.raises(ValueError, match="trunks"):
+        NetworkConfig(trunks="separate")
+    assert ValueTrainingConfig(heads="parts", trunks="per_head").network_config(3).trunks == "per_head"
+    one = ValueNetwork(NetworkConfig(heads=1, trunks="per_head"), _product().domain, horizon=0.7)
+    assert hasattr(one.layers, "linears")  # one head: the plain stack

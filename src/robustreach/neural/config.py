@@ -25,6 +25,11 @@ class ValueTrainingConfig:
     ``failure_parts``: keep-in and keep-out primitives, product copies, plus one part per domain edge),
     ``V = min_k (l_k + (tau / T) * output_scale * NN_k)`` (:class:`~robustreach.neural.networks.ValueNetwork`);
     a failure function of one part (``edge_smooth > 0`` makes the folded one a single part) gets one head.
+    ``trunks`` (with ``parts``): ``shared``, one hidden stack for every head, or ``per_head``, a stack of
+    ``hidden`` for each (:mod:`robustreach.neural.trunks`; ``bf16_hidden`` does not apply to it). Measured
+    (session 21, the 6-D product, 7 heads of 3 x 48 against the shared 3 x 128, as many weights): more
+    conservative at 8,000 steps (IoU 0.894 / false-safe 0.067% against 0.912 / 0.524%); with
+    ``rollout_pessimism`` 0.5 over 16,000 steps IoU 0.938, false-safe 0.192%, at 1.4x the fit's time.
     ``value_floor`` (``c > 0``; 0 = none): fit ``max(V, -c)``, the exact value of the floored failure
     function ``max(l, -c)`` (same zero level set; flat where ``V < -c``, see ``networks.floored``);
     ``pool_flat_keep``: with a floor, the share of pool states with ``l < -2c`` (where ``V = -c``) kept.
@@ -105,6 +110,7 @@ class ValueTrainingConfig:
     hidden_omega: float = 30.0
     output_scale: float = 1.0
     heads: str = "single"
+    trunks: str = "shared"
     value_floor: float = 0.0
     pool_flat_keep: float = 1.0
     steps: int = 3000
@@ -158,6 +164,8 @@ class ValueTrainingConfig:
             raise ValueError("residual_fraction and proposal_fraction must lie in [0, 1]")
         if self.heads not in HEADS:
             raise ValueError(f"heads must be one of {', '.join(HEADS)}, got {self.heads!r}")
+        if self.trunks not in ("shared", "per_head") or (self.trunks == "per_head" and self.bf16_hidden):
+            raise ValueError(f"trunks must be 'shared' or 'per_head' (not with bf16_hidden), got {self.trunks!r}")
         if self.edges not in EDGE_RULES:
             raise ValueError(f"edges must be one of {', '.join(EDGE_RULES)}, got {self.edges!r}")
         if not 0.0 < self.edge_band <= 0.5:
@@ -198,7 +206,8 @@ class ValueTrainingConfig:
 
     def network_config(self, heads: int = 1) -> NetworkConfig:
         """The architecture, with ``heads`` outputs (the number of failure parts when ``heads="parts"``)."""
-        return NetworkConfig(self.network, self.hidden, self.activation, self.first_omega, self.hidden_omega, heads)
+        return NetworkConfig(self.network, self.hidden, self.activation, self.first_omega, self.hidden_omega, heads,
+                             self.trunks)
 
     def to_dict(self) -> dict:
         d = asdict(self)

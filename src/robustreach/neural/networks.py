@@ -18,6 +18,8 @@ import torch
 from torch import Tensor, nn
 
 from ..systems.base import StateDomain
+from .activations import activation_and_slope
+from .trunks import TrunkLayers
 
 
 
@@ -27,7 +29,9 @@ class NetworkConfig:
 
     ``kind``: ``siren`` (sine activations, SIREN initialisation, ``first_omega`` on the first layer) or
     ``mlp`` (``activation`` in tanh / relu / softplus, Xavier initialisation). ``heads``: outputs, one per
-    part of the failure function (:class:`ValueNetwork`); 1 is the plain form.
+    part of the failure function (:class:`ValueNetwork`); 1 is the plain form. ``trunks``: ``shared`` (one hidden
+    stack feeds every head) or ``per_head`` (:class:`~robustreach.neural.trunks.TrunkLayers`: a stack of
+    ``hidden`` for each head; with one head it is the plain form).
     """
 
     kind: str = "siren"
@@ -36,12 +40,15 @@ class NetworkConfig:
     first_omega: float = 10.0
     hidden_omega: float = 30.0
     heads: int = 1
+    trunks: str = "shared"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
         object.__setattr__(self, "heads", int(self.heads))
         if self.heads < 1:
             raise ValueError(f"heads must be at least 1, got {self.heads}")
+        if self.trunks not in ("shared", "per_head"):
+            raise ValueError(f"trunks must be 'shared' or 'per_head', got {self.trunks!r}")
         if self.kind not in ("siren", "mlp"):
             raise ValueError(f"network kind must be 'siren' or 'mlp', got {self.kind!r}")
         if self.kind == "mlp" and self.activation not in ("tanh", "relu", "softplus"):
@@ -128,17 +135,7 @@ class _Layers(nn.Module):
 
     def _act(self, z: Tensor, omega: float) -> tuple[Tensor, Tensor]:
         """Activation value and its derivative w.r.t. ``z``."""
-        if self.act == "sine":
-            wz = omega * z
-            return torch.sin(wz), omega * torch.cos(wz)
-        if self.act == "tanh":
-            t = torch.tanh(z)
-            return t, 1 - t * t
-        if self.act == "relu":
-            return torch.relu(z), (z > 0).to(z.dtype)
-        if self.act == "softplus":
-            return nn.functional.softplus(z), torch.sigmoid(z)
-        raise ValueError(f"unknown activation {self.act!r}")
+        return activation_and_slope(self.act, z, omega)
 
     def forward(self, h: Tensor) -> Tensor:
         for k, lin in enumerate(self.linears[:-1]):
@@ -184,8 +181,19 @@ def _siren_init(layers: _Layers, first_omega: float, hidden_omega: float) -> Non
             lin.bias.uniform_(-bound, bound)
 
 
-def build_layers(config: NetworkConfig, in_features: int) -> _Layers:
-    """The hidden stack ``in_features -> hidden... -> heads`` for a :class:`NetworkConfig`."""
+def build_layers(config: NetworkConfig, in_features: int) -> _Layers | TrunkLayers:
+    """The hidden stack ``in_features -> hidden... -> heads`` for a :class:`NetworkConfig` (with
+    ``trunks="per_head"``, one such stack of ``hidden`` per head)."""
+    if config.trunks == "per_head" and config.heads > 1:
+        act = "sine" if config.kind == "siren" else config.activation
+        omegas = ([config.first_omega] + [config.hidden_omega] * (len(config.hidden) - 1) if config.kind == "siren"
+                  else [1.0] * len(config.hidden))
+        trunks = TrunkLayers(in_features, config.hidden, config.heads, act, omegas)
+        if config.kind == "siren":
+            trunks.init_siren(config.first_omega, config.hidden_omega)
+        else:
+            trunks.init_xavier()
+        return trunks
     sizes = [in_features, *config.hidden, config.heads]
     if config.kind == "siren":
         omegas = [config.first_omega] + [config.hidden_omega] * (len(config.hidden) - 1)

@@ -63,10 +63,13 @@ class NumpyValueNetwork:
         # same scaled weights on the way back, so omega is applied once here rather than every call.
         self.weights: list[np.ndarray] = []  # (out, in), omega folded in for hidden layers
         self.biases: list[np.ndarray] = []
-        for j, lin in enumerate(layers.linears):
-            omega = float(layers.omegas[j]) if j < len(layers.linears) - 1 else 1.0
-            self.weights.append(omega * lin.weight.detach().cpu().double().numpy())
-            self.biases.append(omega * lin.bias.detach().cpu().double().numpy())
+        # One trunk per head (neural.trunks) is mirrored as its block-diagonal dense equivalent.
+        stack = ([(lin.weight, lin.bias) for lin in layers.linears] if hasattr(layers, "linears")
+                 else layers.dense_weights())
+        for j, (weight, bias) in enumerate(stack):
+            omega = float(layers.omegas[j]) if j < len(stack) - 1 else 1.0
+            self.weights.append(omega * weight.detach().cpu().double().numpy())
+            self.biases.append(omega * bias.detach().cpu().double().numpy())
         self.weights_t = [np.ascontiguousarray(w.T) for w in self.weights[:-1]]  # hidden, (in, out): h @ W^T
         self.heads = int(self.weights[-1].shape[0])
         self.out_row = self.weights[-1][0]  # d NN / d h_L, (H_L,) (one head)
