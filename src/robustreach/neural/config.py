@@ -5,6 +5,7 @@ from dataclasses import asdict, dataclass
 
 from ..systems.edges import EDGE_BAND, EDGE_RULES
 from .networks import NetworkConfig
+from .trunks import TRUNK_KINDS
 
 SAMPLING = ("uniform", "residual", "level", "boundary", "safe")
 HEADS = ("single", "parts")
@@ -164,8 +165,9 @@ class ValueTrainingConfig:
             raise ValueError("residual_fraction and proposal_fraction must lie in [0, 1]")
         if self.heads not in HEADS:
             raise ValueError(f"heads must be one of {', '.join(HEADS)}, got {self.heads!r}")
-        if self.trunks not in ("shared", "per_head") or (self.trunks == "per_head" and self.bf16_hidden):
-            raise ValueError(f"trunks must be 'shared' or 'per_head' (not with bf16_hidden), got {self.trunks!r}")
+        if self.trunks not in TRUNK_KINDS or (self.trunks == "per_head" and self.bf16_hidden):
+            raise ValueError(f"trunks must be one of {', '.join(TRUNK_KINDS)} (per_head not with bf16_hidden), got "
+                             f"{self.trunks!r}")
         if self.edges not in EDGE_RULES:
             raise ValueError(f"edges must be one of {', '.join(EDGE_RULES)}, got {self.edges!r}")
         if not 0.0 < self.edge_band <= 0.5:

@@ -19,7 +19,7 @@ from torch import Tensor, nn
 
 from ..systems.base import StateDomain
 from .activations import activation_and_slope
-from .trunks import TrunkLayers
+from .trunks import TRUNK_KINDS, TrunkLayers
 
 
 
@@ -47,8 +47,8 @@ class NetworkConfig:
         object.__setattr__(self, "heads", int(self.heads))
         if self.heads < 1:
             raise ValueError(f"heads must be at least 1, got {self.heads}")
-        if self.trunks not in ("shared", "per_head"):
-            raise ValueError(f"trunks must be 'shared' or 'per_head', got {self.trunks!r}")
+        if self.trunks not in TRUNK_KINDS:
+            raise ValueError(f"trunks must be one of {', '.join(TRUNK_KINDS)}, got {self.trunks!r}")
         if self.kind not in ("siren", "mlp"):
             raise ValueError(f"network kind must be 'siren' or 'mlp', got {self.kind!r}")
         if self.kind == "mlp" and self.activation not in ("tanh", "relu", "softplus"):
@@ -184,23 +184,20 @@ def _siren_init(layers: _Layers, first_omega: float, hidden_omega: float) -> Non
 def build_layers(config: NetworkConfig, in_features: int) -> _Layers | TrunkLayers:
     """The hidden stack ``in_features -> hidden... -> heads`` for a :class:`NetworkConfig` (with
     ``trunks="per_head"``, one such stack of ``hidden`` per head)."""
+    siren = config.kind == "siren"
+    act = "sine" if siren else config.activation
+    omegas = [config.first_omega] + [config.hidden_omega] * (len(config.hidden) - 1) if siren else [1.0] * len(config.hidden)
     if config.trunks == "per_head" and config.heads > 1:
-        act = "sine" if config.kind == "siren" else config.activation
-        omegas = ([config.first_omega] + [config.hidden_omega] * (len(config.hidden) - 1) if config.kind == "siren"
-                  else [1.0] * len(config.hidden))
         trunks = TrunkLayers(in_features, config.hidden, config.heads, act, omegas)
-        if config.kind == "siren":
+        if siren:
             trunks.init_siren(config.first_omega, config.hidden_omega)
         else:
             trunks.init_xavier()
         return trunks
-    sizes = [in_features, *config.hidden, config.heads]
-    if config.kind == "siren":
-        omegas = [config.first_omega] + [config.hidden_omega] * (len(config.hidden) - 1)
-        layers = _Layers(sizes, "sine", omegas)
+    layers = _Layers([in_features, *config.hidden, config.heads], act, omegas)
+    if siren:
         _siren_init(layers, config.first_omega, config.hidden_omega)
     else:
-        layers = _Layers(sizes, config.activation, [1.0] * len(config.hidden))
         for lin in layers.linears:
             nn.init.xavier_uniform_(lin.weight)
             nn.init.zeros_(lin.bias)

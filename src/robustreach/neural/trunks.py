@@ -20,6 +20,8 @@ from torch import Tensor, nn
 
 from .activations import activation_and_slope
 
+TRUNK_KINDS = ("shared", "per_head")  # one hidden stack for every head, or one each (this module)
+
 
 class TrunkLayers(nn.Module):
     """``heads`` stacks ``in_features -> hidden... -> 1``, one per head; outputs ``(B, heads)``.
@@ -113,4 +115,4 @@ class TrunkLayers(nn.Module):
         return out, g, k
 
 
-__all__ = ["TrunkLayers"]
+__all__ = ["TRUNK_KINDS", "TrunkLayers"]
