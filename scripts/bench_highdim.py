@@ -27,7 +27,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from highdim_problems import CERTIFY_SAMPLES, TUNE_PROPOSALS  # noqa: E402
+from highdim_problems import CERTIFY_SAMPLES, TUNE_FALSIFY, TUNE_PROPOSALS  # noqa: E402
 # 10-D fills its 45 min budget (session 18, one thread beside another run: 32,000 steps IoU 0.628 in 40.6 min,
 # against 0.523 at 16,000 in 18.4 min)
 DEFAULT_STEPS = {2: 3000, 4: 4000, 6: 16000, 10: 32000}
@@ -48,6 +48,7 @@ def parse(argv=None) -> argparse.Namespace:
                                                                                  "of the certificate (0 skips it)")
     p.add_argument("--tune-narrowing", type=int, default=0, help="CertificationConfig.tune_narrowing")
     p.add_argument("--tune-proposals", type=int, default=TUNE_PROPOSALS, help="CertificationConfig.tune_proposals (0 = none)")
+    p.add_argument("--tune-falsify", type=int, default=TUNE_FALSIFY, help="CertificationConfig.tune_falsify (0 = none)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--load", type=Path, help="score and certify this saved fit (level reset to 0) instead of fitting; "
                                               "one dimension only")
@@ -94,7 +95,8 @@ def child(args) -> dict:
         start = time.perf_counter()
         cert = certify(value, config=CertificationConfig(tune_samples=args.certify_samples, samples=args.certify_samples,
                                                          tune_narrowing=args.tune_narrowing,
-                                                         tune_proposals=args.tune_proposals))
+                                                         tune_proposals=args.tune_proposals,
+                                                         tune_falsify=args.tune_falsify))
         value.level = cert.delta
         value.info["certificate"] = cert.to_dict()
         row.update(certificate=cert.to_dict(), certify_wall_s=time.perf_counter() - start,

@@ -23,6 +23,9 @@ HORIZON = 0.7
 # uniform tuning left 2 near-boundary false-safe states; with the proposals none: level 0.191 -> 0.218)
 CERTIFY_SAMPLES = 40_000
 TUNE_PROPOSALS = 20_000
+# and 20,000 more a round proposed near the failing and closest-to-failing states tested so far (session 22: at 6-D a
+# certified level had kept 1 false-safe state of the 10^5 near-boundary ones, a failure of its own rollouts)
+TUNE_FALSIFY = 20_000
 PROBLEMS = {
     2: ["pendulum"],
     4: ["pendulum", "di_a"],

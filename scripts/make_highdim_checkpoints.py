@@ -29,7 +29,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from highdim_problems import CERTIFY_SAMPLES, TUNE_PROPOSALS  # noqa: E402
+from highdim_problems import CERTIFY_SAMPLES, TUNE_FALSIFY, TUNE_PROPOSALS  # noqa: E402
 OUT = HERE.parent / "checkpoints" / "highdim"
 # The shipped fit's settings on top of highdim_problems.recipe (session 16's rollout labels); --set overrides them
 SHIPPED = {"rollout_every": 100, "rollout_batch": 1024, "rollout_starts": 512}
@@ -43,6 +43,8 @@ def main() -> None:
     parser.add_argument("--certify-samples", type=int, default=CERTIFY_SAMPLES, help="verification states of the certificate")
     parser.add_argument("--tune-proposals", type=int, default=TUNE_PROPOSALS,
                         help="CertificationConfig.tune_proposals: tuning states proposed near the set's known states")
+    parser.add_argument("--tune-falsify", type=int, default=TUNE_FALSIFY,
+                        help="CertificationConfig.tune_falsify: tuning states proposed near the hardest states tested")
     parser.add_argument("--tune-samples", type=int, default=CERTIFY_SAMPLES,
                         help="tuning states of the certificate (the more, the more of the states just above the level it tries)")
     parser.add_argument("--recertify", type=Path, help="certify this fitted checkpoint again from level 0 instead of fitting")
@@ -73,7 +75,8 @@ def main() -> None:
         fit_s = time.perf_counter() - started
     before = score(value, sets)
     cert = certify(value, config=CertificationConfig(tune_samples=args.tune_samples, samples=args.certify_samples,
-                                                     tune_proposals=args.tune_proposals))
+                                                     tune_proposals=args.tune_proposals,
+                                                     tune_falsify=args.tune_falsify))
     value.level = cert.delta
     after = score(value, sets, cert.delta)
     value.info.update(certificate=cert.to_dict(), scores={"before": before, "after": after}, fit_wall_s=fit_s,

@@ -219,9 +219,9 @@ def test_certificate_tunes_shell_after_shell_until_narrower_and_narrower_shells_
     def oracle(val, x, *args):
         vx = val.value(x)
         calls.append((vx, vx < c))
-        return vx < c, torch.zeros(x.shape[0], dtype=torch.bool)
+        return vx < c, torch.zeros(x.shape[0], dtype=torch.bool), vx - c
 
-    monkeypatch.setattr(cert, "rollout_failures", oracle)
+    monkeypatch.setattr(cert, "rollout_outcomes", oracle)
     result = certify(value, model, config=CertificationConfig(tune_samples=2000, tune_band=c / 3, samples=0,
                                                               tune_narrowing=2, max_tune_rounds=50))
     assert len(calls) == result.tune_rounds and 4 <= result.tune_rounds < 50
@@ -402,9 +402,9 @@ def test_tuning_proposals_are_states_of_the_set_near_its_known_states_and_join_e
 
     def no_failures(val, xs, *args):
         calls.append(val.value(xs))
-        return torch.zeros(xs.shape[0], dtype=torch.bool), torch.zeros(xs.shape[0], dtype=torch.bool)
+        return torch.zeros(xs.shape[0], dtype=torch.bool), torch.zeros(xs.shape[0], dtype=torch.bool), torch.ones(xs.shape[0])
 
-    monkeypatch.setattr(cert, "rollout_failures", no_failures)
+    monkeypatch.setattr(cert, "rollout_outcomes", no_failures)
     value.level = level
     plain = certify(value, model, config=CertificationConfig(tune_samples=200, samples=0, tune_narrowing=1))
     sizes_plain = [c.shape[0] for c in calls]
@@ -416,3 +416,42 @@ def test_tuning_proposals_are_states_of_the_set_near_its_known_states_and_join_e
     assert all(bool((c > level).all()) for c in calls)
     with pytest.raises(ValueError, match="tune_proposals"):
         CertificationConfig(tune_proposals=-1)
+
+
+def test_rollout_margin_is_the_smallest_failure_value_along_the_rollout_and_negative_exactly_on_failure(tmp_path):
+    from robustreach.neural.rollouts import controller_rollout, rollout_outcomes
+
+    value, _, system = _tiny_value(tmp_path)
+    x = system.domain.sample(300, generator=torch.Generator().manual_seed(8))
+    failed, left, margin = rollout_outcomes(value, x, dt=0.02)
+    r = controller_rollout(value, x, 0.02)
+    assert torch.equal(failed, r.failed) and torch.equal(left, r.left_domain)
+    direct = torch.stack([value.failure(r.states[:, t]) for t in range(r.states.shape[1])], 1).amin(1)
+    assert torch.allclose(margin, direct) and torch.equal(margin < 0, failed) and 0 < int(failed.sum()) < 300
+
+
+def test_falsifying_proposals_find_a_thin_failing_patch_that_uniform_and_shell_tuning_miss(tmp_path, monkeypatch):
+    """Under an oracle whose failing states are a small patch of the set (a ball of 1.5% of each domain width), with
+    margins that shrink towards it, tuning on uniform and shell draws alone finds too few failing states to raise
+    the level over the patch; with ``tune_falsify`` the proposals near the failing and closest-to-failing states
+    concentrate there, more failing states are found, and the level rises over the patch's top value."""
+    cert = sys.modules["robustreach.neural.certify"]
+    value, model, system = _tiny_value(tmp_path)
+    lo, hi = system.domain.tensors()
+    safe, _ = sample_safe_states(value, 1, 0.0, torch.Generator().manual_seed(9))
+    centre, radius = safe[0], 0.015 * (hi - lo)
+
+    def patch_oracle(val, x, *args):
+        dist = ((x - centre) / radius).norm(dim=-1)  # 1 on the patch's edge
+        return dist < 1, torch.zeros(x.shape[0], dtype=torch.bool), dist - 1
+
+    monkeypatch.setattr(cert, "rollout_outcomes", patch_oracle)
+    near = centre + radius * (2 * torch.rand(20_000, 2, generator=torch.Generator().manual_seed(10)) - 1)
+    top = float(value.value(near[((near - centre) / radius).norm(dim=-1) < 1]).max())
+    config = dict(tune_samples=400, tune_band=1.0, samples=0, max_tune_rounds=6, tune_narrowing=1, seed=1)
+    plain = certify(value, model, config=CertificationConfig(**config))
+    falsified = certify(value, model, config=CertificationConfig(**config, tune_falsify=400))
+    assert falsified.tune_failures > 5 * max(plain.tune_failures, 1)
+    assert falsified.delta < top + 1e-3 and top - falsified.delta < 0.2 * (top - plain.delta)
+    with pytest.raises(ValueError, match="tune_falsify"):
+        CertificationConfig(tune_falsify=-1)

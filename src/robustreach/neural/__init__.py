@@ -30,7 +30,8 @@ _EXPORTS = {
 
 # Eager: the function ``certify`` shares its module's name, and a lazily imported submodule would
 # shadow it as a package attribute.
-from .certify import CertificationConfig, CertificationResult, certify, rollout_failures, violation_bound  # noqa: E402,F401
+from .certify import CertificationConfig, CertificationResult, certify, violation_bound  # noqa: E402,F401
+from .rollouts import rollout_failures  # noqa: E402,F401
 
 
 def __getattr__(name: str):

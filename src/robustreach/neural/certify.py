@@ -15,7 +15,9 @@ tuned on until one holds no failing state; then ``tune_narrowing`` (default 0) s
 as the one before (as many states, so four times as dense just above the level), must hold none either (a failure
 raises ``delta`` and starts the widths again; at most ``max_tune_rounds`` shells; with ``tune_proposals``, each round
 also tunes on states of the set proposed near those it has seen, which finds the failing states of a set too small
-for uniform draws to land on often); a fresh verification sample from
+for uniform draws to land on often; with ``tune_falsify``, also on states proposed near the hardest states tested so
+far, the failing ones and those whose rollouts came closest to failing (smallest ``min_t l(x(t))``), which finds
+failing states where a network's errors put them in a few thin patches); a fresh verification sample from
 ``{V > delta}`` then gives ``k`` failures out of ``N``. With ``k`` failures, the violation level
 ``epsilon`` is the smallest ``eps`` with ``P(Binomial(N, eps) <= k) <= 1 - beta``, i.e. the
 Clopper-Pearson upper bound ``epsilon = BetaInv(beta; k + 1, N - k)``; for ``k = 0`` this is
@@ -26,6 +28,7 @@ a fresh verification sample is drawn (at most ``max_rounds`` times).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import torch
@@ -33,7 +36,7 @@ from torch import Tensor
 
 from ..systems.base import ControlAffineSystem
 from ..uncertainty.model import UncertainModel
-from .rollouts import rollout_failures
+from .rollouts import rollout_outcomes
 from .value import NeuralValue
 
 
@@ -59,6 +62,13 @@ class CertificationConfig:
     # sampled densely where its states are. Not uniform, which tuning may be (it is not part of the bound).
     tune_proposals: int = 0
     tune_proposal_scale: float = 0.02
+    # each tuning round also tunes on this many states of {V > delta} proposed (same steps) near the hardest states
+    # tested so far (0 = none): every failing one and the tune_hard_share of the rest with the smallest rollout
+    # margin min_t l(x(t)). Failing states cluster where the network over-values; uniform and shell draws rarely
+    # land in such a patch (6-D, session 22: 2 of the 90 near-boundary states kept by a certified level failed the
+    # certificate's own rollouts, while 20,000 shell states of the last tuning round held none).
+    tune_falsify: int = 0
+    tune_hard_share: float = 0.01
     dt: float = 0.005
     time_varying: bool = True   # controller uses grad V(x, T - t) (finite horizon) instead of grad V(x, T)
     batch: int = 20_000
@@ -66,6 +76,9 @@ class CertificationConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if self.tune_falsify < 0 or not 0 < self.tune_hard_share <= 1:
+            raise ValueError(f"need tune_falsify >= 0 and 0 < tune_hard_share <= 1, got {self.tune_falsify}, "
+                             f"{self.tune_hard_share}")
         if self.tune_proposals < 0 or not self.tune_proposal_scale > 0:
             raise ValueError(f"need tune_proposals >= 0 and tune_proposal_scale > 0, got {self.tune_proposals}, "
                              f"{self.tune_proposal_scale}")
@@ -170,6 +183,13 @@ def propose_safe_states(value: NeuralValue, seeds: Tensor, count: int, level: fl
     return torch.cat(xs)[:count], torch.cat(vs)[:count]
 
 
+def _hardest(x: Tensor, failed: Tensor, margin: Tensor, share: float) -> Tensor:
+    """The failing states of ``x`` and the ``share`` of the others with the smallest rollout margin."""
+    rest = (~failed).nonzero().squeeze(1)
+    closest = rest[margin[rest].argsort()[:math.ceil(share * rest.numel())]]
+    return torch.cat([x[failed], x[closest]])
+
+
 def certify(value: NeuralValue, model: UncertainModel | None = None, plant: ControlAffineSystem | None = None,
             config: CertificationConfig | None = None) -> CertificationResult:
     """Raise the level until sampled safe states survive worst-case rollouts; return the level and its bound.
@@ -180,17 +200,21 @@ def certify(value: NeuralValue, model: UncertainModel | None = None, plant: Cont
     cfg = config or CertificationConfig()
     gen = torch.Generator().manual_seed(cfg.seed)
 
-    def fails(x: Tensor) -> tuple[Tensor, Tensor]:
-        out, left = [], []
+    def fails(x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(failed, left_domain, margin)`` of each state's rollouts (on the model, and on the plant if given)."""
+        out, left, margins = [], [], []
         for i in range(0, x.shape[0], cfg.batch):
             xb = x[i:i + cfg.batch]
-            f, lft = rollout_failures(value, xb, model, None, cfg.dt, cfg.time_varying)
+            f, lft, m = rollout_outcomes(value, xb, model, None, cfg.dt, cfg.time_varying)
             if plant is not None:
-                fp, lp = rollout_failures(value, xb, model, plant, cfg.dt, cfg.time_varying)
-                f, lft = f | fp, lft | lp
+                fp, lp, mp = rollout_outcomes(value, xb, model, plant, cfg.dt, cfg.time_varying)
+                f, lft, m = f | fp, lft | lp, torch.minimum(m, mp)
             out.append(f)
             left.append(lft)
-        return (torch.cat(out), torch.cat(left)) if out else (torch.zeros(0, dtype=torch.bool),) * 2
+            margins.append(m)
+        if not out:
+            return torch.zeros(0, dtype=torch.bool), torch.zeros(0, dtype=torch.bool), torch.zeros(0)
+        return torch.cat(out), torch.cat(left), torch.cat(margins)
 
     delta = float(value.level)
     # Tuning may sample as it likes (it is not part of the bound): half near the boundary, where
@@ -200,6 +224,7 @@ def certify(value: NeuralValue, model: UncertainModel | None = None, plant: Cont
     xs, vs = sample_safe_states(value, cfg.tune_samples - cfg.tune_samples // 2, delta, gen, cfg.batch, cfg.max_drawn)
     tune_failures, tune_rounds, clean = 0, 0, 0
     known, known_v = xs[:0], vs[:0]  # states of the set tuned on before, with their values: the proposals' seeds
+    hard = xs[:0]  # the failing and closest-to-failing states tested so far: the falsifying proposals' seeds
     while tune_rounds < cfg.max_tune_rounds and clean <= cfg.tune_narrowing:
         tune_rounds += 1
         band = cfg.tune_band / 4 ** clean
@@ -214,7 +239,12 @@ def certify(value: NeuralValue, model: UncertainModel | None = None, plant: Cont
             x, v = torch.cat([x, xp]), torch.cat([v, vp])
             keep = 4 * cfg.tune_proposals  # the latest seeds
             known, known_v = torch.cat([known, x])[-keep:], torch.cat([known_v, v])[-keep:]
-        failed, _ = fails(x)
+        if cfg.tune_falsify:
+            xf, vf = propose_safe_states(value, hard, cfg.tune_falsify, delta, cfg.tune_proposal_scale, gen)
+            x, v = torch.cat([x, xf]), torch.cat([v, vf])
+        failed, _, margin = fails(x)
+        if cfg.tune_falsify:
+            hard = torch.cat([hard, _hardest(x, failed, margin, cfg.tune_hard_share)])[-cfg.tune_falsify:]
         tune_failures += int(failed.sum())
         if bool(failed.any()):
             delta, clean = max(delta, float(v[failed].max())), 0
@@ -225,7 +255,7 @@ def certify(value: NeuralValue, model: UncertainModel | None = None, plant: Cont
     while True:
         rounds += 1
         x, v = sample_safe_states(value, cfg.samples, delta, gen, cfg.batch, cfg.max_drawn)
-        failed, left = fails(x)
+        failed, left, _ = fails(x)
         n, k, left_count = x.shape[0], int(failed.sum()), int(left.sum())
         if k <= cfg.max_failures or rounds >= cfg.max_rounds:
             break  # the reported (n, k) always belong to the returned delta

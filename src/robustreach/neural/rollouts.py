@@ -74,4 +74,15 @@ def rollout_failures(value: NeuralValue, x0: Tensor, model: UncertainModel | Non
     return r.failed, r.left_domain
 
 
-__all__ = ["controller_rollout", "rollout_failures"]
+def rollout_outcomes(value: NeuralValue, x0: Tensor, model: UncertainModel | None = None,
+                     plant: ControlAffineSystem | None = None, dt: float = 0.005,
+                     time_varying: bool = True) -> tuple[Tensor, Tensor, Tensor]:
+    """``(failed, left_domain, margin)`` of :func:`controller_rollout`, with ``margin = min_t l(x(t))`` ``(B,)``
+    over the recorded states (negative exactly when ``failed``): how close each start came to failing."""
+    r = controller_rollout(value, x0, dt, model, plant, time_varying)
+    B, T, n = r.states.shape
+    margin = value.failure(r.states.reshape(B * T, n)).reshape(B, T).amin(1)
+    return r.failed, r.left_domain, margin
+
+
+__all__ = ["controller_rollout", "rollout_failures", "rollout_outcomes"]
