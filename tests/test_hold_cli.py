@@ -173,9 +173,35 @@ def test_fit_value_with_a_hold_is_levelled_for_its_hold_and_loads_with_the_held_
         main(["--threads", "1", "fit-value", "--system.name=double_integrator", "--model.kind=truth", "--horizon=0.4",
               "--value.hold=0.1", "--value.steps=200", "--value.batch_points=256", "--value.hidden=[16, 16]",
               "--value.network=mlp", "--certify=50", "--logger.kind=none", "--trainer.progress_bar=false",
-              f"--out={out}"])
+              f"--trainer.default_root_dir={tmp_path}", f"--out={out}"])
     f = load_filter(out)
     held = f.value_function.info["sample_and_hold"]
     assert isinstance(f, DiscreteSafetyFilter) and f.dt == pytest.approx(0.1)
     assert "4 holds of 0.1 s" in held["certificate"] and isinstance(held["certified"], bool)
     assert f"level {f.level:.4g}" in held["certificate"]  # the stored level is the certificate's
+
+
+def test_fit_value_certify_stores_its_certificate_whose_level_is_the_checkpoints(tmp_path, monkeypatch):
+    """The continuous-time ``--certify N`` tunes on N states plus N/2 proposed near the set's known states and N/2
+    near its hardest ones, and the checkpoint records the certificate whose level it carries."""
+    from robustreach.neural import certify as certify_module
+
+    cert = sys.modules["robustreach.neural.certify"]
+    seen = []
+    real = certify_module
+
+    def spy(value, *args, config=None, **kwargs):
+        seen.append(config)
+        return real(value, *args, config=config, **kwargs)
+
+    monkeypatch.setattr(cert, "certify", spy)
+    out = tmp_path / "v.ckpt"
+    main(["--threads", "1", "fit-value", "--system.name=double_integrator", "--model.kind=truth", "--horizon=0.4",
+          "--value.steps=100", "--value.batch_points=256", "--value.hidden=[16, 16]", "--value.network=mlp",
+          "--certify=60", "--logger.kind=none", "--trainer.progress_bar=false",
+          f"--trainer.default_root_dir={tmp_path}", f"--out={out}"])
+    (config,) = seen
+    assert (config.samples, config.tune_samples, config.tune_proposals, config.tune_falsify) == (60, 60, 30, 30)
+    value = load_value(out)
+    record = value.info["certificate"]
+    assert record["delta"] == pytest.approx(value.level) and record["samples"] <= 60 and record["tune_rounds"] >= 1

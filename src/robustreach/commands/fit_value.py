@@ -22,8 +22,10 @@ def _value_config_type():
                                         "validation metrics"),
           "out": (str, "results/pendulum/robust_neural.ckpt", "value-function checkpoint to write"),
           "resume": (str | None, None, "Lightning training checkpoint to resume from (checked, read weights-only)"),
-          "certify": (int, 0, "after training, certify with this many sampled safe states (0: skip); a fit with "
-                              "value.hold: worst-case held-control rollouts under its one-hold filter")})
+          "certify": (int, 0, "after training, certify with this many sampled safe states (0: skip; tuning also "
+                              "on half as many states proposed near the set's known states and half near its hardest "
+                              "ones); a fit with value.hold: worst-case held-control rollouts under its one-hold "
+                              "filter")})
 def fit_value_command(system: SystemConfig, model: BoundsConfig, value, trainer: TrainerConfig,
                       logger: LoggerConfig, horizon: float, reference: str | None, out: str, resume: str | None,
                       certify: int, resolved_config: dict) -> None:
@@ -63,8 +65,10 @@ def fit_value_command(system: SystemConfig, model: BoundsConfig, value, trainer:
     elif certify:
         from ..neural.certify import CertificationConfig, certify as certify_value
         result = certify_value(neural, plant=plant if model.kind != "truth" else None,
-                               config=CertificationConfig(samples=certify, tune_samples=certify))
+                               config=CertificationConfig(samples=certify, tune_samples=certify,
+                                                          tune_proposals=certify // 2, tune_falsify=certify // 2))
         neural.level = result.delta
+        neural.info["certificate"] = result.to_dict()
         print(result)
     neural.info["config"] = resolved_config
     for note in neural.info.get("caveats", []):
