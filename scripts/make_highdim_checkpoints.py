@@ -18,6 +18,8 @@ states, and 20,000 tuning states a round proposed near the set's known states. T
 at level 0.1062 (681 tuning failures, 0 of 40,000 verification rollouts failing, epsilon 0.035%). Its certified set
 keeps 175 of the 592 exact safe states among 10^6 uniform ones (IoU 0.296), with 0 false-safe among those and among
 10^5 near-boundary states; session 13's (``--steps 24000 --set rollout_weight=0``) kept 55 (IoU 0.093).
+Since session 22 each tuning round also rolls out 20,000 states proposed near the hardest states tested
+(``--tune-falsify``); the shipped fit recertified so keeps the same level, bit for bit.
 """
 from __future__ import annotations
 
