@@ -184,15 +184,14 @@ def test_fit_value_with_a_hold_is_levelled_for_its_hold_and_loads_with_the_held_
 def test_fit_value_certify_stores_its_certificate_whose_level_is_the_checkpoints(tmp_path, monkeypatch):
     """The continuous-time ``--certify N`` tunes on N states plus N/2 proposed near the set's known states and N/2
     near its hardest ones, and the checkpoint records the certificate whose level it carries."""
-    from robustreach.neural import certify as certify_module
+    from robustreach.neural import certify as real_certify  # the function (the package exports it by that name)
 
     cert = sys.modules["robustreach.neural.certify"]
     seen = []
-    real = certify_module
 
     def spy(value, *args, config=None, **kwargs):
         seen.append(config)
-        return real(value, *args, config=config, **kwargs)
+        return real_certify(value, *args, config=config, **kwargs)
 
     monkeypatch.setattr(cert, "certify", spy)
     out = tmp_path / "v.ckpt"

@@ -434,7 +434,8 @@ def test_falsifying_proposals_find_a_thin_failing_patch_that_uniform_and_shell_t
     """Under an oracle whose failing states are a small patch of the set (a ball of 1.5% of each domain width), with
     margins that shrink towards it, tuning on uniform and shell draws alone finds too few failing states to raise
     the level over the patch; with ``tune_falsify`` the proposals near the failing and closest-to-failing states
-    concentrate there, more failing states are found, and the level rises over the patch's top value."""
+    concentrate there, more failing states are found, and the level rises to within a fifth of the gap that
+    plain tuning leaves below the patch's top value."""
     cert = sys.modules["robustreach.neural.certify"]
     value, model, system = _tiny_value(tmp_path)
     lo, hi = system.domain.tensors()
