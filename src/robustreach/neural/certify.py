@@ -36,7 +36,7 @@ from torch import Tensor
 
 from ..systems.base import ControlAffineSystem
 from ..uncertainty.model import UncertainModel
-from .rollouts import rollout_outcomes
+from .rollouts import rollout_failures, rollout_outcomes
 from .value import NeuralValue
 
 
@@ -183,6 +183,12 @@ def propose_safe_states(value: NeuralValue, seeds: Tensor, count: int, level: fl
     return torch.cat(xs)[:count], torch.cat(vs)[:count]
 
 
+def _without_margin(*args) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`rollout_failures` with zero margins, for rollouts whose margins nobody reads."""
+    failed, left = rollout_failures(*args)
+    return failed, left, torch.zeros(failed.shape[0])
+
+
 def _hardest(x: Tensor, failed: Tensor, margin: Tensor, share: float) -> Tensor:
     """The failing states of ``x`` and the ``share`` of the others with the smallest rollout margin."""
     rest = (~failed).nonzero().squeeze(1)
@@ -200,14 +206,16 @@ def certify(value: NeuralValue, model: UncertainModel | None = None, plant: Cont
     cfg = config or CertificationConfig()
     gen = torch.Generator().manual_seed(cfg.seed)
 
-    def fails(x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``(failed, left_domain, margin)`` of each state's rollouts (on the model, and on the plant if given)."""
+    def fails(x: Tensor, with_margin: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+        """``(failed, left_domain, margin)`` of each state's rollouts (on the model, and on the plant if given); the
+        margins only ``with_margin`` (zeros otherwise: verification needs none)."""
+        rollout = rollout_outcomes if with_margin else _without_margin
         out, left, margins = [], [], []
         for i in range(0, x.shape[0], cfg.batch):
             xb = x[i:i + cfg.batch]
-            f, lft, m = rollout_outcomes(value, xb, model, None, cfg.dt, cfg.time_varying)
+            f, lft, m = rollout(value, xb, model, None, cfg.dt, cfg.time_varying)
             if plant is not None:
-                fp, lp, mp = rollout_outcomes(value, xb, model, plant, cfg.dt, cfg.time_varying)
+                fp, lp, mp = rollout(value, xb, model, plant, cfg.dt, cfg.time_varying)
                 f, lft, m = f | fp, lft | lp, torch.minimum(m, mp)
             out.append(f)
             left.append(lft)
@@ -242,7 +250,7 @@ def certify(value: NeuralValue, model: UncertainModel | None = None, plant: Cont
         if cfg.tune_falsify:
             xf, vf = propose_safe_states(value, hard, cfg.tune_falsify, delta, cfg.tune_proposal_scale, gen)
             x, v = torch.cat([x, xf]), torch.cat([v, vf])
-        failed, _, margin = fails(x)
+        failed, _, margin = fails(x, with_margin=True)
         if cfg.tune_falsify:
             hard = torch.cat([hard, _hardest(x, failed, margin, cfg.tune_hard_share)])[-cfg.tune_falsify:]
         tune_failures += int(failed.sum())
@@ -255,7 +263,7 @@ def certify(value: NeuralValue, model: UncertainModel | None = None, plant: Cont
     while True:
         rounds += 1
         x, v = sample_safe_states(value, cfg.samples, delta, gen, cfg.batch, cfg.max_drawn)
-        failed, left, _ = fails(x)
+        failed, left, _ = fails(x)  # no margins: verification only counts failures
         n, k, left_count = x.shape[0], int(failed.sum()), int(left.sum())
         if k <= cfg.max_failures or rounds >= cfg.max_rounds:
             break  # the reported (n, k) always belong to the returned delta
