@@ -73,7 +73,9 @@ def bare_step_ms(members: int, datamodule: TransitionDataModule, args: argparse.
 
 def main() -> None:
     args = parse()
-    torch.set_num_threads(args.threads)
+    from robustreach.runtime import set_threads
+
+    set_threads(args.threads)  # and keep freed memory for reuse
     logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
     warnings.filterwarnings("ignore")
     data = collect_rollouts(InvertedPendulum(), RolloutConfig(num_samples=args.samples, seed=0))

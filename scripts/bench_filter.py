@@ -120,7 +120,9 @@ def main() -> None:
     ap.add_argument("--grid-nodes", type=int, default=201, help="nodes a dim of the stand-in grid")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (the neural batch uses them)")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    from robustreach.runtime import set_threads
+
+    set_threads(args.threads)  # and keep freed memory for reuse
     print(f"CPU: {os.cpu_count()} cores visible, load average {os.getloadavg()[0]:.2f}; torch threads {args.threads}")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -21,7 +21,6 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import torch
 
 DEFAULTS = dict(steps=1500, batch_points=2048, hold_controls=9, hold_substeps=2, value_floor=0.3,
                 validation_interval=1500, table_resolution=201, fields_from_table=True)
@@ -53,7 +52,9 @@ def variants(specs: list[str]) -> dict[str, dict]:
 
 def main(argv=None) -> int:
     args = parse(argv)
-    torch.set_num_threads(args.threads)
+    from robustreach.runtime import set_threads
+
+    set_threads(args.threads)  # and keep freed memory for reuse
     from robustreach.grid import Grid
     from robustreach.grid.discrete_boxes import candidate_controls
     from robustreach.neural import ValueTrainingConfig, fit_value

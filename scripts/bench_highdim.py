@@ -64,7 +64,6 @@ def _key(text: str):
 
 def child(args) -> dict:
     """One dimension in this process."""
-    import torch
 
     from highdim_problems import HORIZON, filter_latency_us, product_problem, recipe, score, scoring_sets
 
@@ -72,7 +71,9 @@ def child(args) -> dict:
     from robustreach.config import quiet_lightning
     from robustreach.neural import CertificationConfig, certify, fit_value
 
-    torch.set_num_threads(args.threads)
+    from robustreach.runtime import set_threads
+
+    set_threads(args.threads)  # and keep freed memory for reuse
     quiet_lightning()
     key = _key(args.child)
     steps = args.steps or DEFAULT_STEPS.get(key, 6000)

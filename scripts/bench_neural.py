@@ -79,7 +79,9 @@ def main() -> None:
                         help="ValueTrainingConfig overrides (JSON values), e.g. value_floor=0.3 batch_points=2048")
     parser.add_argument("--out", type=Path, default=Path("results/bench_neural"))
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    from robustreach.runtime import set_threads
+
+    set_threads(args.threads)  # and keep freed memory for reuse
     args.out.mkdir(parents=True, exist_ok=True)
 
     from robustreach.grid import Grid, SolverSettings, solve_brt

@@ -79,9 +79,10 @@ def peak_rss_mib() -> float:
 def child(args) -> None:
     """One stage in this process; prints one JSON line."""
     import numpy as np
-    import torch
 
-    torch.set_num_threads(args.threads)
+    from robustreach.runtime import set_threads
+
+    set_threads(args.threads)  # and keep freed memory for reuse
     from robustreach.ensemble import load_ensemble
     from robustreach.experiments.turtlebot import GridSolve, fit_neural, set_agreement, solve_on_grid
     from robustreach.grid import Grid

@@ -21,7 +21,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from robustreach.ensemble import load_ensemble
 from robustreach.experiments.gym_config import GymStudyConfig
@@ -45,7 +44,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    from robustreach.runtime import set_threads
+
+    set_threads(args.threads)  # and keep freed memory for reuse
     run = Path(args.run)
     saved = json.loads((run / "study_config.json").read_text())  # the run's settings (study.reuse's record)
     cfg = GymStudyConfig(env=saved["env"], system=saved.get("system"), calibration_level=saved["calibration_level"],

@@ -63,7 +63,9 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", help="also write the figures here")
     args = p.parse_args(argv)
-    torch.set_num_threads(args.threads)
+    from robustreach.runtime import set_threads
+
+    set_threads(args.threads)  # and keep freed memory for reuse
     from robustreach.checkpoints import load_value
 
     key = int(args.dims) if args.dims.isdigit() else args.dims

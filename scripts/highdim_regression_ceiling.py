@@ -46,7 +46,9 @@ def main() -> None:
     from robustreach.neural.validation import safe_set_metrics
     from robustreach.systems.edges import head_parts, part_count
 
-    torch.set_num_threads(args.threads)
+    from robustreach.runtime import set_threads
+
+    set_threads(args.threads)  # and keep freed memory for reuse
     torch.manual_seed(args.seed)
     key = int(args.dims) if args.dims.isdigit() else args.dims
     system, _, ref = product_problem(key)

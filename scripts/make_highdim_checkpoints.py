@@ -54,14 +54,15 @@ def main() -> None:
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="ValueTrainingConfig overrides (JSON)")
     args = parser.parse_args()
 
-    import torch
 
     from highdim_problems import HORIZON, filter_latency_us, product_problem, recipe, score, scoring_sets
 
     from robustreach.config import quiet_lightning
     from robustreach.neural import CertificationConfig, certify, fit_value
 
-    torch.set_num_threads(args.threads)
+    from robustreach.runtime import set_threads
+
+    set_threads(args.threads)  # and keep freed memory for reuse
     quiet_lightning()
     system, model, reference = product_problem("pendulum_x3")
     sets = scoring_sets(reference, 1_000_000, 100_000, 0.05)

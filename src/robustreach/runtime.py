@@ -77,12 +77,44 @@ def quiet_lightning() -> None:
     warnings.filterwarnings("ignore", message=r".*does not have many workers.*")
 
 
+# glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+
+
+def keep_freed_memory(mmap_threshold_mib: int = 256, trim_threshold_mib: int = 512, top_pad_mib: int = 64) -> bool:
+    """Make glibc's malloc keep freed blocks for reuse instead of handing them back to the kernel.
+
+    By default glibc serves blocks above a few MiB with ``mmap`` and unmaps them on ``free``, and trims the heap's
+    free top. A training step's temporaries (a few MiB each, torch's CPU allocator does not cache) then fault in
+    fresh zeroed pages at every step: on the TurtleBot fit 8.3 million page faults and 22 s of system time in 600
+    steps (``scripts/bench_turtlebot.py --steps 600``). With blocks up to ``mmap_threshold_mib`` taken from the heap
+    and up to ``trim_threshold_mib`` of free top kept, freed memory is reused; the cost is that much more resident
+    memory at most. Returns whether the settings took (glibc only; elsewhere nothing changes). The environment
+    variable ``ROBUSTREACH_MALLOC=default`` leaves the allocator alone.
+    """
+    if os.environ.get("ROBUSTREACH_MALLOC", "").lower() == "default":
+        return False
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (AttributeError, OSError):  # not glibc (macOS, musl without mallopt, Windows)
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    settings = ((_M_MMAP_THRESHOLD, mmap_threshold_mib), (_M_TRIM_THRESHOLD, trim_threshold_mib),
+                (_M_TOP_PAD, top_pad_mib))
+    return all(mallopt(param, mib << 20) == 1 for param, mib in settings)
+
+
 def set_threads(threads: int | None = None) -> int:
-    """Use every core for intra-op work and one inter-op thread; returns the count.
+    """Use every core for intra-op work and one inter-op thread, and keep freed memory for reuse
+    (:func:`keep_freed_memory`); returns the thread count.
 
     ``threads`` wins, then the ``ROBUSTREACH_THREADS`` environment variable, then ``os.cpu_count()``.
     """
     import torch
+
+    keep_freed_memory()
 
     n = threads or int(os.environ.get("ROBUSTREACH_THREADS", 0) or 0) or (os.cpu_count() or 1)
     torch.set_num_threads(n)
@@ -93,4 +125,5 @@ def set_threads(threads: int | None = None) -> int:
     return n
 
 
-__all__ = ["LoggerSettings", "TrainerSettings", "make_logger", "trainer_kwargs", "quiet_lightning", "set_threads"]
+__all__ = ["LoggerSettings", "TrainerSettings", "make_logger", "trainer_kwargs", "quiet_lightning", "keep_freed_memory",
+           "set_threads"]
