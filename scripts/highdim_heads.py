@@ -8,6 +8,7 @@ estimates ``V_i(x_i)`` (floored like the network). This script loads a saved fit
 - on the bench's scoring sets (the same seeded draws), the error of the copy's heads where ``|V_i| < 0.05``
   and the other copies are safe (so the copy decides the product's sign), its sign errors there, and which
   copies the false-safe and missed states blame;
+- the copy's own IoU where the other copies are exactly safe (where its sign is the product's);
 - the cross-talk: at states on the copy's own boundary (``|V_i| < 0.02``), the spread of its heads over
   other copies' coordinates drawn where those copies are safe. ``V_i`` does not depend on them, so the
   spread is fit error of a kind a 2-D fit does not have.
@@ -89,7 +90,14 @@ def main(argv=None) -> int:
             others_safe = np.delete(exact, c, 1).min(1) > 0.05
             decides = (np.abs(exact[:, c]) < 0.05) & others_safe
             err = heads[decides, c] - np.maximum(exact[decides, c], -floor)
-            rows.append({"copy": c, "deciding_states": int(decides.sum()),
+            # The copy's own set, where the product's sign is its sign (the other copies exactly safe): a product
+            # of k copies at IoU q each scores about r / (2 - r), r = (2q / (1 + q))^k (equal set sizes), so the
+            # product's IoU needs each copy's to be higher still (6-D, 0.97: each about 0.99).
+            own = np.delete(exact, c, 1).min(1) > 0
+            mine, true = heads[own, c] > 0, exact[own, c] > 0
+            union = int(np.sum(mine | true))
+            rows.append({"copy": c, "iou_where_others_safe": float(np.sum(mine & true) / union) if union else None,
+                         "deciding_states": int(decides.sum()),
                          "mean_error": float(err.mean()) if err.size else None,
                          "median_abs_error": float(np.median(np.abs(err))) if err.size else None,
                          "sign_errors": int(np.sum((heads[decides, c] > 0) != (exact[decides, c] > 0))),
@@ -101,7 +109,9 @@ def main(argv=None) -> int:
         for r in rows:
             errors = (f"error mean {r['mean_error']:+.4f} |median| {r['median_abs_error']:.4f}"
                       if r["deciding_states"] else "no error figures")
-            print(f"  copy {r['copy']}: {r['deciding_states']} deciding, {errors}, {r['sign_errors']} sign errors; "
+            iou = "n/a" if r["iou_where_others_safe"] is None else f"{r['iou_where_others_safe']:.4f}"
+            print(f"  copy {r['copy']}: IoU {iou} where the others are safe; {r['deciding_states']} deciding, {errors}, "
+                  f"{r['sign_errors']} sign errors; "
                   f"blamed for {r['blamed_false_safe']} false safe, {r['blamed_missed']} missed")
     g = torch.Generator().manual_seed(1)
     xb = torch.as_tensor(sets["boundary"].states, dtype=torch.float32)
