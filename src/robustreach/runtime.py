@@ -88,10 +88,11 @@ def keep_freed_memory(mmap_threshold_mib: int = 256, trim_threshold_mib: int = 5
     free top. A training step's temporaries (a few MiB each, torch's CPU allocator does not cache) then fault in
     fresh zeroed pages at every step: on the TurtleBot fit 8.3 million page faults and 22 s of system time in 600
     steps (``scripts/bench_turtlebot.py --steps 600``). With blocks up to ``mmap_threshold_mib`` taken from the heap
-    and up to ``trim_threshold_mib`` of free top kept, freed memory is reused (the same 600 steps: 0.76 million faults, 2.6 s;
-    the whole 4,000-step fit 13% faster). The cost is resident memory, since freed blocks stay mapped: up to 0.6 GiB more peak in the
-    runs measured (README, Benchmarks). Returns whether the settings took (glibc only; elsewhere nothing changes).
-    The environment variable ``ROBUSTREACH_MALLOC=default`` leaves the allocator alone.
+    and up to ``trim_threshold_mib`` of free top kept, freed memory is reused (the same 600 steps: 0.76 million
+    faults, 2.6 s; the whole 4,000-step fit 13% faster). The cost is resident memory, since freed blocks stay
+    mapped: up to 0.6 GiB more peak in the runs measured (README, Benchmarks). Returns whether the settings took
+    (glibc only; elsewhere nothing changes). ``ROBUSTREACH_MALLOC=default`` in the environment leaves the
+    allocator alone.
     """
     if os.environ.get("ROBUSTREACH_MALLOC", "").lower() == "default":
         return False
