@@ -110,9 +110,9 @@ def main(argv=None) -> int:
             errors = (f"error mean {r['mean_error']:+.4f} |median| {r['median_abs_error']:.4f}"
                       if r["deciding_states"] else "no error figures")
             iou = "n/a" if r["iou_where_others_safe"] is None else f"{r['iou_where_others_safe']:.4f}"
-            print(f"  copy {r['copy']}: IoU {iou} where the others are safe; {r['deciding_states']} deciding, {errors}, "
-                  f"{r['sign_errors']} sign errors; "
-                  f"blamed for {r['blamed_false_safe']} false safe, {r['blamed_missed']} missed")
+            print(f"  copy {r['copy']}: IoU {iou} where the others are safe; {r['deciding_states']} deciding, "
+                  f"{errors}, {r['sign_errors']} sign errors; blamed for {r['blamed_false_safe']} false safe, "
+                  f"{r['blamed_missed']} missed")
     g = torch.Generator().manual_seed(1)
     xb = torch.as_tensor(sets["boundary"].states, dtype=torch.float32)
     vb = reference.factor_values(xb)
