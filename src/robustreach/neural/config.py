@@ -102,6 +102,10 @@ class ValueTrainingConfig:
     Measured (README, session 17): on the learned pendulum (14 holds) IoU with the backup's fixed point 0.99
     against 0.85-0.87, with 0.15-0.18% of the set outside it against 12-14%; on the cart-pole (75 holds) the
     greedy held strategies fall from most states and the fit collapses to an empty set, so it is opt-in.
+    Weight averaging: ``average_decay > 0`` (0 = off) keeps an exponential average of the network's weights with
+    this decay a step, from ``average_from`` of the steps on, and the fit ends with the average as its network
+    (before the last validation). A resumed fit starts the average afresh. Session 20 (a script outside the
+    solver, 6-D, decay 0.998 from half-way): false-safe 0.406% -> 0.250% at IoU 0.9568 -> 0.9594.
     """
 
     network: str = "siren"
@@ -155,6 +159,8 @@ class ValueTrainingConfig:
     rollout_from: float = 0.0
     rollout_band: float = 0.15
     rollout_pessimism: float = 0.5
+    average_decay: float = 0.0
+    average_from: float = 0.5
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -187,6 +193,10 @@ class ValueTrainingConfig:
         if not self.hold >= 0 or self.hold == float("inf") or self.hold_substeps < 1 or self.hold_controls < 2:
             raise ValueError(f"need hold >= 0 (0 = continuous time), hold_substeps >= 1 and hold_controls >= 2, got "
                              f"{self.hold}, {self.hold_substeps}, {self.hold_controls}")
+        if not 0.0 <= self.average_decay < 1.0:
+            raise ValueError(f"average_decay must lie in [0, 1), got {self.average_decay}")
+        if not 0.0 <= self.average_from < 1.0:
+            raise ValueError(f"average_from must lie in [0, 1), got {self.average_from}")
         if not 0.0 <= self.hold_target_decay < 1.0:
             raise ValueError(f"hold_target_decay must lie in [0, 1), got {self.hold_target_decay}")
         if self.hold > 0 and (self.heads != "single" or self.sampling == "residual"):

@@ -81,6 +81,7 @@ class ValueModule(L.LightningModule):
         # so neither the checkpoint nor the optimiser sees it); made in on_fit_start, from the weights the
         # fit starts with (a resumed fit's restored ones), on their device and dtype.
         self._target: list[ValueNetwork | None] = [None]
+        self._average: list[ValueNetwork | None] = [None]  # config.average_decay's average (a list, as above)
         self._rollouts: RolloutTargets | None = None  # the last refresh's rollout targets (not checkpointed)
         self._rollout_generator = torch.Generator().manual_seed(config.seed + 104729)
         compiled = config.compile and self._held is None
@@ -222,6 +223,8 @@ class ValueModule(L.LightningModule):
             with torch.no_grad():
                 for pt, p in zip(self._target[0].parameters(), self.net.parameters()):
                     pt.lerp_(p.detach(), 1.0 - cfg.hold_target_decay)
+        if cfg.average_decay and step >= cfg.average_from * cfg.steps:
+            self.average_weights(last=step >= cfg.steps)
         data = self.trainer.datamodule
         if data is None:
             raise RuntimeError("ValueModule trains on a CollocationData data module: trainer.fit(module, datamodule=...)")
@@ -231,6 +234,18 @@ class ValueModule(L.LightningModule):
             data.refresh(self.score, self.tau_max())
         if cfg.rollout_weight and step % cfg.rollout_every == 0 and step >= cfg.rollout_from * cfg.steps:
             self.refresh_rollouts(data)
+
+    @torch.no_grad()
+    def average_weights(self, last: bool) -> None:
+        """Fold the current weights into their exponential average; with ``last``, the network takes the average."""
+        if self._average[0] is None:
+            self._average[0] = copy.deepcopy(self.net).requires_grad_(False)
+        else:
+            for pa, p in zip(self._average[0].parameters(), self.net.parameters()):
+                pa.lerp_(p, 1.0 - self.config.average_decay)
+        if last:
+            for p, pa in zip(self.net.parameters(), self._average[0].parameters()):
+                p.copy_(pa)
 
     # ---- validation against references -------------------------------------------------------------
     @torch.no_grad()
