@@ -39,6 +39,13 @@ STATE_KEY = "robustreach_value_module"
 VALIDATION_CHUNK = 65536
 
 
+@torch.no_grad()
+def follow(average: torch.nn.Module, net: torch.nn.Module, decay: float) -> None:
+    """One step of an exponential average of ``net``'s weights: ``average <- decay average + (1 - decay) net``."""
+    for pa, p in zip(average.parameters(), net.parameters()):
+        pa.lerp_(p, 1.0 - decay)
+
+
 def slope_weight(l: Tensor, grad_l: Tensor) -> Tensor:
     """``1 + |grad l|`` a point ``(B,)``; for failure parts ``l (B, K)``, ``grad_l (B, K, n)``, the slope of the
     smallest part (the one ``l = min_k l_k`` follows there).
@@ -220,9 +227,7 @@ class ValueModule(L.LightningModule):
     def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
         cfg, step = self.config, self.global_step  # global_step already counts the finished step
         if self._target[0] is not None:
-            with torch.no_grad():
-                for pt, p in zip(self._target[0].parameters(), self.net.parameters()):
-                    pt.lerp_(p.detach(), 1.0 - cfg.hold_target_decay)
+            follow(self._target[0], self.net, cfg.hold_target_decay)
         if cfg.average_decay and step >= cfg.average_from * cfg.steps:
             self.average_weights(last=step >= cfg.steps)
         data = self.trainer.datamodule
@@ -241,8 +246,7 @@ class ValueModule(L.LightningModule):
         if self._average[0] is None:
             self._average[0] = copy.deepcopy(self.net).requires_grad_(False)
         else:
-            for pa, p in zip(self._average[0].parameters(), self.net.parameters()):
-                pa.lerp_(p, 1.0 - self.config.average_decay)
+            follow(self._average[0], self.net, self.config.average_decay)
         if last:
             for p, pa in zip(self.net.parameters(), self._average[0].parameters()):
                 p.copy_(pa)
