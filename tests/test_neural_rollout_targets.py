@@ -119,3 +119,30 @@ def test_targets_without_marked_starts_are_drawn_from_anywhere():
     t = RolloutTargets(torch.arange(10.0).unsqueeze(1), torch.zeros(10), torch.zeros(10), torch.zeros(10))
     drawn = t.draw(500, torch.Generator().manual_seed(0))
     assert drawn.size == 500 and set(drawn.x[:, 0].tolist()) == set(range(10))
+
+
+def test_a_compiled_rollout_step_labels_as_the_eager_one(one_thread):
+    from robustreach.neural.rollout_targets import saddle_step
+
+    system, model = _problem()
+    parts = head_parts(system.failure, system.domain)
+    net = _network(system, parts(system.domain.sample(1)).shape[-1], 0.3)
+    x0 = system.domain.sample(64, torch.Generator().manual_seed(4))
+    eager = saddle_rollout_targets(net, model, system.controls, system.failure, x0, 0.5, 0.05, parts)
+    step = torch.compile(saddle_step(net, model, system.controls, system.failure, parts))
+    for tau0 in (0.5, 0.3):  # another time-to-go reuses the compiled step (dt is a tensor argument)
+        compiled = saddle_rollout_targets(net, model, system.controls, system.failure, x0, tau0, 0.05, parts, step)
+        if tau0 == 0.5:
+            assert torch.allclose(compiled.x, eager.x, atol=1e-4) and torch.allclose(compiled.target, eager.target, atol=1e-4)
+        assert compiled.size == 64 * round(tau0 / 0.05)
+
+
+@pytest.mark.parametrize("steps,every,start", [(16000, 50, 0.0), (500, 100, 0.0), (1000, 100, 0.5), (1000, 100, 0.55),
+                                               (99, 100, 0.0), (1000, 7, 0.33)])
+def test_the_refresh_count_is_the_number_of_steps_that_refresh(steps, every, start):
+    from robustreach.neural.module import rollout_refreshes
+
+    cfg = ValueTrainingConfig(steps=steps, rollout_weight=1.0, rollout_every=every, rollout_from=start)
+    # the module refreshes after step s (1-based) when s % every == 0 and s >= rollout_from * steps
+    assert rollout_refreshes(cfg) == sum(1 for s in range(1, steps + 1) if s % every == 0 and s >= start * steps)
+    assert rollout_refreshes(ValueTrainingConfig(steps=steps, rollout_every=every)) == 0

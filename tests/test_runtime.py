@@ -1,4 +1,4 @@
-"""Process-wide runtime settings: the allocator keeps freed memory for reuse."""
+"""Process-wide runtime settings: the allocator keeps freed memory for reuse; a compiled helper falls back to eager."""
 from __future__ import annotations
 
 import os
@@ -45,3 +45,43 @@ def test_kept_memory_is_reused_without_page_faults_and_the_default_faults_every_
     assert not left_alone
     assert kept < 0.05 * PAGES_PER_CYCLE  # the settled cycles reuse the pages they freed
     assert default > 9 * PAGES_PER_CYCLE  # glibc's default maps fresh zeroed pages every cycle
+
+
+def test_a_helper_whose_compilation_fails_runs_eagerly_with_a_warning(monkeypatch):
+    import torch
+
+    from robustreach.runtime import compiled_or_eager
+
+    calls = []
+
+    def broken_compile(fn, **kw):
+        def compiled(*args):
+            calls.append("compiled")
+            raise RuntimeError("inductor cannot lower this")
+        return compiled
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    double = compiled_or_eager(lambda x: 2 * x, "doubler")
+    with pytest.warns(UserWarning, match="doubler failed"):
+        assert double(torch.tensor(3.0)) == 6.0
+    assert double(torch.tensor(4.0)) == 8.0 and calls == ["compiled"]  # the compiled form is not tried again
+
+
+def test_a_helper_that_compiles_keeps_running_compiled(monkeypatch):
+    import torch
+
+    from robustreach.runtime import compiled_or_eager
+
+    calls = []
+
+    def counting_compile(fn, **kw):
+        def compiled(*args):
+            calls.append("compiled")
+            return fn(*args)
+        return compiled
+
+    monkeypatch.setattr(torch, "compile", counting_compile)
+    f = compiled_or_eager(lambda x: torch.sin(x) * 2, "sine")
+    x = torch.linspace(0, 1, 5)
+    assert torch.allclose(f(x), torch.sin(x) * 2) and torch.allclose(f(x + 1), torch.sin(x + 1) * 2)
+    assert calls == ["compiled", "compiled"]

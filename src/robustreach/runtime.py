@@ -127,5 +127,34 @@ def set_threads(threads: int | None = None) -> int:
     return n
 
 
+def compiled_or_eager(fn: Any, what: str) -> Any:
+    """``torch.compile(fn)``, falling back to ``fn`` itself (with a warning) if its first call fails to compile.
+
+    For helpers whose compiled form is only a speed-up: a user's failure function or model that dynamo or inductor
+    cannot handle then costs time, not the run.
+    """
+    import warnings
+
+    import torch
+
+    compiled = torch.compile(fn)
+    state = {"fn": None}
+
+    def call(*args: Any) -> Any:
+        if state["fn"] is not None:
+            return state["fn"](*args)
+        try:
+            out = compiled(*args)
+        except Exception as err:  # noqa: BLE001  (dynamo and inductor raise many types)
+            warnings.warn(f"torch.compile of the {what} failed ({type(err).__name__}: {err}); running it eagerly")
+            state["fn"] = fn
+            return fn(*args)
+        state["fn"] = compiled
+        return out
+
+    return call
+
+
 __all__ = ["LoggerSettings", "TrainerSettings", "make_logger", "trainer_kwargs", "quiet_lightning", "keep_freed_memory",
+           "compiled_or_eager",
            "set_threads"]

@@ -24,6 +24,7 @@ from lightning.pytorch.callbacks import Timer
 from torch import Tensor
 
 from ..grid.discrete_boxes import candidate_controls
+from ..runtime import compiled_or_eager
 from ..systems.edges import EdgeFoldedFailure, head_parts, part_count
 from ..uncertainty.model import UncertainModel
 from .config import ValueTrainingConfig
@@ -31,12 +32,23 @@ from .networks import ValueNetwork, smallest_part
 from .held_residual import held_residual
 from .residual import hji_residual
 from .held_rollout_targets import held_rollout_targets
-from .rollout_targets import RolloutTargets, saddle_rollout_targets
+from .rollout_targets import RolloutTargets, saddle_rollout_targets, saddle_step
 from .sampling import PointBatch
 from .validation import Reference, as_references, safe_set_metrics, zero_level_figure
 
 STATE_KEY = "robustreach_value_module"
 VALIDATION_CHUNK = 65536
+# With ``compile``, the saddle rollouts' step is compiled too from this many refreshes a fit on: compiling costs
+# about 8 s a process, and saves about 0.9 s of a 6-D refresh (1,024 rollouts of 70 steps: 1.4 s eager, 0.5 s).
+COMPILE_ROLLOUTS_FROM = 100
+
+
+def rollout_refreshes(config: ValueTrainingConfig) -> int:
+    """How many times a fit with ``config`` rolls its starts out (0 without rollout targets)."""
+    if not config.rollout_weight:
+        return 0
+    first = max(1, math.ceil(config.rollout_from * config.steps))  # the steps refreshing: multiples of rollout_every
+    return max(0, config.steps // config.rollout_every - (first - 1) // config.rollout_every)
 
 
 @torch.no_grad()
@@ -96,6 +108,9 @@ class ValueModule(L.LightningModule):
         # The rollout targets' loss is a second network pass a step (4,096 points on the TurtleBot): eager it
         # was about a fifth of the step there.
         self._rollout_fn = torch.compile(self.rollout_error) if compiled else self.rollout_error
+        self._saddle_step = saddle_step(self.net, model, model.controls, failure, self.parts)
+        if compiled and config.rollout_weight and rollout_refreshes(config) >= COMPILE_ROLLOUTS_FROM:
+            self._saddle_step = compiled_or_eager(self._saddle_step, "saddle rollout step")
 
     # ---- set-up ----------------------------------------------------------------------------------
     def setup(self, stage: str) -> None:
@@ -222,7 +237,7 @@ class ValueModule(L.LightningModule):
                                                   cfg.hold, self._held.to(self.device), cfg.hold_substeps)
             return
         self._rollouts = saddle_rollout_targets(self.net, self.model, self.model.controls, self.failure, starts,
-                                                self.tau_max(), cfg.rollout_dt, self.parts)
+                                                self.tau_max(), cfg.rollout_dt, self.parts, self._saddle_step)
 
     def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
         cfg, step = self.config, self.global_step  # global_step already counts the finished step

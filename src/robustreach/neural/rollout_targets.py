@@ -63,31 +63,50 @@ def later_minimum(values: Tensor) -> Tensor:
     return torch.flip(torch.cummin(torch.flip(values, [1]), 1).values, [1])
 
 
+SaddleStep = Callable[[Tensor, Tensor, Tensor], tuple[Tensor, Tensor]]
+
+
+def saddle_step(net: ValueNetwork, model: UncertainModel, controls: ControlBox, failure: Failure,
+                parts: Failure | None = None) -> SaddleStep:
+    """One step of a saddle rollout, ``(x, tau, dt) -> (l(x) or its parts, x after dt)``: both players'
+    inputs at ``p = grad V(x, tau)`` held over one RK4 step. A plain function of tensors, so a caller can
+    ``torch.compile`` it once for many rollouts (:class:`~robustreach.neural.module.ValueModule` does)."""
+    domain = model.domain
+
+    def step(x: Tensor, tau: Tensor, dt: Tensor) -> tuple[Tensor, Tensor]:
+        l, grad_l = parts_with_gradient(parts, x) if parts is not None else failure_with_gradient(failure, x)
+        _, p, _ = net.value_and_derivatives(x, tau, l, grad_l)
+        sol = model.fields(x).game(p, controls)
+        return l, domain.wrap(rk4_step(lambda z: model.fields(z).played(sol), x, dt)).to(torch.float32)
+
+    return step
+
+
 @torch.no_grad()
 def saddle_rollout_targets(net: ValueNetwork, model: UncertainModel, controls: ControlBox, failure: Failure,
-                           x0: Tensor, tau0: float, dt: float, parts: Failure | None = None) -> RolloutTargets:
+                           x0: Tensor, tau0: float, dt: float, parts: Failure | None = None,
+                           step: SaddleStep | None = None) -> RolloutTargets:
     """Roll ``x0`` out over ``tau0`` under the network's saddle strategies and label every point passed.
 
     Both players' inputs are held over each RK4 step of length ``tau0 / ceil(tau0 / dt)`` (as the
     certification's rollouts), at ``p = grad V(x, tau0 - t)``. ``failure``: the fit's ``l`` (its edges
     folded in, so leaving the box fails); ``parts``: its parts, for a network with heads. Targets are
     floored like the network (``max(J, -c)``). The end points (``tau = 0``, where ``V = l`` exactly) are
-    left out.
+    left out. ``step``: :func:`saddle_step` of the same arguments, possibly compiled (built here if None).
     """
+    step = step or saddle_step(net, model, controls, failure, parts)
     steps = max(1, math.ceil(tau0 / dt - 1e-9))
     dt = tau0 / steps
-    domain = model.domain
     x = x0.to(torch.float32)
+    dt_t = torch.tensor(dt, dtype=x.dtype, device=x.device)  # a tensor: a compiled step does not recompile per dt
     states, taus, ls = [], [], []
     for k in range(steps):
         tau = torch.full((x.shape[0],), tau0 - k * dt, dtype=x.dtype, device=x.device)
-        l, grad_l = parts_with_gradient(parts, x) if parts is not None else failure_with_gradient(failure, x)
-        _, p, _ = net.value_and_derivatives(x, tau, l, grad_l)
-        sol = model.fields(x).game(p, controls)
+        l, x_next = step(x, tau, dt_t)
         states.append(x)
         taus.append(tau)
         ls.append(l)
-        x = domain.wrap(rk4_step(lambda z: model.fields(z).played(sol), x, dt)).to(torch.float32)
+        x = x_next
     path = torch.stack(states + [x], 1)  # (B, steps + 1, n)
     outcome = later_minimum(failure(path.reshape(-1, path.shape[-1])).reshape(path.shape[:2]))[:, :steps]
     if net.floor is not None:
@@ -95,4 +114,4 @@ def saddle_rollout_targets(net: ValueNetwork, model: UncertainModel, controls: C
     return RolloutTargets(torch.cat(states), torch.cat(taus), torch.cat(ls), outcome.T.reshape(-1), x0.shape[0])
 
 
-__all__ = ["RolloutTargets", "later_minimum", "saddle_rollout_targets"]
+__all__ = ["RolloutTargets", "SaddleStep", "later_minimum", "saddle_rollout_targets", "saddle_step"]
