@@ -39,7 +39,8 @@ from .validation import Reference, as_references, safe_set_metrics, zero_level_f
 STATE_KEY = "robustreach_value_module"
 VALIDATION_CHUNK = 65536
 # With ``compile``, the saddle rollouts' step is compiled too from this many refreshes a fit on: compiling costs
-# about 8 s a process, and saves about 0.9 s of a 6-D refresh (1,024 rollouts of 70 steps: 1.4 s eager, 0.5 s).
+# about 9 s a process (30 s with a cold inductor cache) and takes a 6-D refresh (1,024 rollouts of 70 steps) from
+# 1.1-1.8 s to 0.28-0.50 s; 6-D, 1,000 steps with 100 refreshes: 204 s eager, 102 s compiled.
 COMPILE_ROLLOUTS_FROM = 100
 
 

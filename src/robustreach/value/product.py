@@ -41,10 +41,12 @@ def _distinct_fields(model: UncertainModel, x: Tensor) -> ModelFields:
 
     Rows are told apart by one float64 projection each (a 1-D sort: ``torch.unique(x, dim=0)`` sorted rows
     lexicographically and took 40% of a 4-D rollout on random states, which repeat none); the grouping is
-    used only if the representatives reproduce ``x`` exactly, so a projection collision cannot mix rows.
+    used only if the representatives reproduce ``x`` exactly, so a projection collision cannot mix rows. Not
+    under ``torch.compile``: its data-dependent sizes would break the graph where a compiled caller (the
+    saddle rollouts' step) passes distinct states anyway.
     """
     n = x.shape[0]
-    if n > 1:
+    if n > 1 and not torch.compiler.is_compiling():
         weights = torch.arange(1, x.shape[1] + 1, dtype=torch.float64, device=x.device).add_(1).sqrt_()
         keys, inverse = torch.unique(x.double() @ weights, return_inverse=True)
         if keys.shape[0] < n // 2:
