@@ -38,10 +38,12 @@ from .validation import Reference, as_references, safe_set_metrics, zero_level_f
 
 STATE_KEY = "robustreach_value_module"
 VALIDATION_CHUNK = 65536
-# With ``compile``, the saddle rollouts' step is compiled too from this many refreshes a fit on: compiling costs
-# about 9 s a process (30 s with a cold inductor cache) and takes a 6-D refresh (1,024 rollouts of 70 steps) from
-# 1.1-1.8 s to 0.28-0.50 s; 6-D, 1,000 steps with 100 refreshes: 204 s eager, 102 s compiled.
-COMPILE_ROLLOUTS_FROM = 100
+# With ``compile``, the saddle rollouts' step is compiled too when a fit's rollouts take at least this many
+# state-steps (refreshes x steps a rollout x starts; an upper bound, the curriculum shortens the early ones).
+# Eager, a state-step costs about 15 us at 6-D (a refresh of 1,024 rollouts of 70 steps: 1.1-1.8 s), compiled
+# about 4 us (0.28-0.50 s); compiling costs about 9 s a process (30 s with a cold inductor cache), the saving of
+# 0.8-2.7 million state-steps. 6-D, 1,000 steps with 100 refreshes (7 million): 204 s eager, 102 s compiled.
+COMPILE_ROLLOUTS_FROM = 2_000_000
 
 
 def rollout_refreshes(config: ValueTrainingConfig) -> int:
@@ -110,7 +112,8 @@ class ValueModule(L.LightningModule):
         # was about a fifth of the step there.
         self._rollout_fn = torch.compile(self.rollout_error) if compiled else self.rollout_error
         self._saddle_step = saddle_step(self.net, model, model.controls, failure, self.parts)
-        if compiled and config.rollout_weight and rollout_refreshes(config) >= COMPILE_ROLLOUTS_FROM:
+        rollout_work = rollout_refreshes(config) * math.ceil(horizon / config.rollout_dt) * config.rollout_starts
+        if compiled and rollout_work >= COMPILE_ROLLOUTS_FROM:
             self._saddle_step = compiled_or_eager(self._saddle_step, "saddle rollout step")
 
     # ---- set-up ----------------------------------------------------------------------------------
