@@ -71,7 +71,9 @@ class ValueTrainingConfig:
     filter use), so an ensemble model is evaluated on the table's nodes only, not on every pool state
     (pendulum: 2.4 s for the 201^2 table and 0.1 s for a 200,000-state pool, against 10.6 s).
     Speed: ``compile`` wraps the loss (network, input gradient, Hamiltonian, residual) in ``torch.compile``
-    (fuses the elementwise work; ~2-15 s to compile once a process); ``bf16_hidden`` runs the hidden
+    (fuses the elementwise work; ~2-15 s to compile once a process), and the saddle rollouts' step too when
+    the rollouts are long enough to repay its ~9 s (``neural.module.COMPILE_ROLLOUTS_FROM``: the 6-D and
+    TurtleBot recipes, not the pendulum's 500 steps); ``bf16_hidden`` runs the hidden
     128-wide matmuls in bfloat16 (fast on CPUs with AMX and on GPUs) while the input layer, the
     Hamiltonian and the residual stay in float32.
     Sample and hold: ``hold > 0`` (seconds) fits the discrete-time robust value of a plant that holds each
