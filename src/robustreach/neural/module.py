@@ -201,9 +201,16 @@ class ValueModule(L.LightningModule):
         loss = self._loss_fn(batch.with_times(batch.tau * tau_max), lo, hi)
         if self._rollouts is not None:
             loss = loss + self.config.rollout_weight * self.rollout_loss()
-        self.log("train/loss", loss, prog_bar=True, batch_size=1)
-        self.log("train/tau_max", tau_max, batch_size=1)
+        if self._logging_step():
+            self.log("train/loss", loss, prog_bar=True, batch_size=1)
+            self.log("train/tau_max", tau_max, batch_size=1)
         return loss
+
+    def _logging_step(self) -> bool:
+        """Whether the trainer writes this step's logs (every ``log_every_n_steps``): Lightning's ``log`` costs
+        about 0.6 ms a call, 3% of a 6-D step, and the values of other steps would be dropped anyway."""
+        trainer = self._trainer
+        return trainer is None or (self.global_step + 1) % max(1, trainer.log_every_n_steps) == 0
 
     def rollout_loss(self) -> Tensor:
         """Mean error (the ``loss`` norm, weighted by ``rollout_pessimism``) of the raw ``V`` against a batch of the
@@ -211,7 +218,8 @@ class ValueModule(L.LightningModule):
         assert self._rollouts is not None
         t = self._rollouts.draw(self.config.rollout_batch, self._rollout_generator).to(self.device)
         loss = self._rollout_fn(t.x, t.tau, t.l, t.target)
-        self.log("train/rollout_loss", loss, batch_size=1)
+        if self._logging_step():
+            self.log("train/rollout_loss", loss, batch_size=1)
         return loss
 
     def rollout_error(self, x: Tensor, tau: Tensor, l: Tensor, target: Tensor) -> Tensor:

@@ -51,7 +51,8 @@ class RolloutTargets:
         if self.starts:
             n_start = count // 2
             pick[:n_start] = torch.randint(0, self.starts, (n_start,), generator=generator)
-        return RolloutTargets(self.x[pick], self.tau[pick], self.l[pick], self.target[pick])
+        take = lambda t: t.index_select(0, pick)  # noqa: E731  (a third of advanced indexing's time here)
+        return RolloutTargets(take(self.x), take(self.tau), take(self.l), take(self.target))
 
     def to(self, device: torch.device | str) -> "RolloutTargets":
         return RolloutTargets(self.x.to(device), self.tau.to(device), self.l.to(device), self.target.to(device),

@@ -15,6 +15,7 @@ fields are evaluated only for the perturbed states that are kept.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -56,12 +57,39 @@ class PointBatch:
         return PointBatch(self.x, tau, self.l, self.grad_l, self.fields)
 
 
+class PackedRows:
+    """Tensors that share their first axis, stored side by side as one row a point, so that drawing points is
+    one gather of whole rows. Read at random rows of a large pool, separate tensors cost a cache miss for each
+    tensor and point: a 6-D batch of 4,096 from a pool of 200,000 took 2.3 ms of a 66 ms step that way, and
+    0.3 ms as rows. The rows duplicate the tensors (the pool's memory twice); the parts come back contiguous.
+    """
+
+    def __init__(self, rows: Tensor, shapes: list[tuple[int, ...]]) -> None:
+        self.rows, self.shapes = rows, shapes
+        self.widths = [math.prod(shape) for shape in shapes]
+
+    @classmethod
+    def of(cls, tensors: list[Tensor]) -> "PackedRows | None":
+        """The rows of ``tensors``; None where they cannot share one (dtypes or devices differ)."""
+        first = tensors[0]
+        if any(t.dtype != first.dtype or t.device != first.device or t.shape[0] != first.shape[0] for t in tensors):
+            return None
+        return cls(torch.cat([t.reshape(t.shape[0], -1) for t in tensors], 1), [tuple(t.shape[1:]) for t in tensors])
+
+    def take(self, index: Tensor) -> list[Tensor]:
+        """Every tensor at the rows ``index``, each contiguous."""
+        picked = self.rows.index_select(0, index)
+        return [part.contiguous().view(-1, *shape) for part, shape in zip(picked.split(self.widths, 1), self.shapes)]
+
+
 class PointSet:
     """States with their failure values, failure gradients and model fields (evaluated once, on the CPU)."""
 
     def __init__(self, x: Tensor, l: Tensor, grad_l: Tensor, fields: ModelFields) -> None:
         self.x, self.l, self.grad_l = x, l, grad_l
         self.fields = fields.map(lambda t: t.detach().to(torch.float32))
+        self._rows = PackedRows.of([self.x, self.l, self.grad_l, self.fields.f1, self.fields.f2, self.fields.D1,
+                                    self.fields.D2])
 
     @classmethod
     def evaluate(cls, model: UncertainModel, failure: Failure, x: Tensor, chunk: int = FIELD_CHUNK,
@@ -77,7 +105,10 @@ class PointSet:
 
     def batch(self, index: Tensor, tau: Tensor) -> PointBatch:
         """The entries ``index`` paired with times-to-go (or unit times) ``tau``."""
-        return PointBatch(self.x[index], tau, self.l[index], self.grad_l[index], self.fields.map(lambda t: t[index]))
+        if self._rows is None:
+            return PointBatch(self.x[index], tau, self.l[index], self.grad_l[index], self.fields.map(lambda t: t[index]))
+        x, l, grad_l, f1, f2, d1, d2 = self._rows.take(index)
+        return PointBatch(x, tau, l, grad_l, ModelFields(f1, f2, d1, d2))
 
     def take(self, index: Tensor) -> "PointSet":
         return PointSet(self.x[index], self.l[index], self.grad_l[index], self.fields.map(lambda t: t[index]))
@@ -132,7 +163,7 @@ class PointPool(PointSet):
         ``{l > -0.05}`` left the network optimistic (4-D product: IoU 0.11 against 0.57 uniform, 400 steps).
         """
         fresh = PointSet.evaluate(self.model, self.failure, self._draw_states(), parts=self.parts)
-        self.x, self.l, self.grad_l, self.fields = fresh.x, fresh.l, fresh.grad_l, fresh.fields
+        PointSet.__init__(self, fresh.x, fresh.l, fresh.grad_l, fresh.fields)
 
     def random_indices(self, count: int) -> Tensor:
         return torch.randint(0, self.size, (count,), generator=self.generator)
