@@ -61,7 +61,7 @@ class PackedRows:
     """Tensors that share their first axis, stored side by side as one row a point, so that drawing points is
     one gather of whole rows. Read at random rows of a large pool, separate tensors cost a cache miss for each
     tensor and point: a 6-D batch of 4,096 from a pool of 200,000 took 2.3 ms of a 66 ms step that way, and
-    0.3 ms as rows. The rows duplicate the tensors (the pool's memory twice); the parts come back contiguous.
+    0.5 ms as rows. The rows duplicate the tensors (the pool's memory twice); the parts come back contiguous.
     """
 
     def __init__(self, rows: Tensor, shapes: list[tuple[int, ...]]) -> None:
