@@ -32,7 +32,7 @@ from .networks import ValueNetwork, smallest_part
 from .held_residual import held_residual
 from .residual import hji_residual
 from .held_rollout_targets import held_rollout_targets
-from .rollout_targets import RolloutTargets, saddle_rollout_targets, saddle_step
+from .rollout_targets import RolloutTargets, rollout_steps, saddle_rollout_targets, saddle_step
 from .sampling import PointBatch
 from .validation import Reference, as_references, safe_set_metrics, zero_level_figure
 
@@ -112,7 +112,7 @@ class ValueModule(L.LightningModule):
         # was about a fifth of the step there.
         self._rollout_fn = torch.compile(self.rollout_error) if compiled else self.rollout_error
         self._saddle_step = saddle_step(self.net, model, model.controls, failure, self.parts)
-        rollout_work = rollout_refreshes(config) * math.ceil(horizon / config.rollout_dt) * config.rollout_starts
+        rollout_work = rollout_refreshes(config) * rollout_steps(horizon, config.rollout_dt) * config.rollout_starts
         if compiled and rollout_work >= COMPILE_ROLLOUTS_FROM:
             self._saddle_step = compiled_or_eager(self._saddle_step, "saddle rollout step")
 

@@ -67,6 +67,11 @@ def later_minimum(values: Tensor) -> Tensor:
 SaddleStep = Callable[[Tensor, Tensor, Tensor], tuple[Tensor, Tensor]]
 
 
+def rollout_steps(tau0: float, dt: float) -> int:
+    """RK4 steps of a saddle rollout over ``tau0``: the fewest of length at most ``dt`` (at least one)."""
+    return max(1, math.ceil(tau0 / dt - 1e-9))
+
+
 def saddle_step(net: ValueNetwork, model: UncertainModel, controls: ControlBox, failure: Failure,
                 parts: Failure | None = None) -> SaddleStep:
     """One step of a saddle rollout, ``(x, tau, dt) -> (l(x) or its parts, x after dt)``: both players'
@@ -96,7 +101,7 @@ def saddle_rollout_targets(net: ValueNetwork, model: UncertainModel, controls: C
     left out. ``step``: :func:`saddle_step` of the same arguments, possibly compiled (built here if None).
     """
     step = step or saddle_step(net, model, controls, failure, parts)
-    steps = max(1, math.ceil(tau0 / dt - 1e-9))
+    steps = rollout_steps(tau0, dt)
     dt = tau0 / steps
     x = x0.to(torch.float32)
     dt_t = torch.tensor(dt, dtype=x.dtype, device=x.device)  # a tensor: a compiled step does not recompile per dt
@@ -115,4 +120,4 @@ def saddle_rollout_targets(net: ValueNetwork, model: UncertainModel, controls: C
     return RolloutTargets(torch.cat(states), torch.cat(taus), torch.cat(ls), outcome.T.reshape(-1), x0.shape[0])
 
 
-__all__ = ["RolloutTargets", "SaddleStep", "later_minimum", "saddle_rollout_targets", "saddle_step"]
+__all__ = ["RolloutTargets", "SaddleStep", "later_minimum", "rollout_steps", "saddle_rollout_targets", "saddle_step"]

@@ -103,15 +103,20 @@ class PointSet:
     def size(self) -> int:
         return int(self.x.shape[0])
 
+    def _entries(self, index: Tensor) -> tuple[Tensor, Tensor, Tensor, ModelFields]:
+        """``x, l, grad_l, fields`` at the rows ``index`` (from the packed rows where there are)."""
+        if self._rows is None:
+            return self.x[index], self.l[index], self.grad_l[index], self.fields.map(lambda t: t[index])
+        x, l, grad_l, f1, f2, d1, d2 = self._rows.take(index)
+        return x, l, grad_l, ModelFields(f1, f2, d1, d2)
+
     def batch(self, index: Tensor, tau: Tensor) -> PointBatch:
         """The entries ``index`` paired with times-to-go (or unit times) ``tau``."""
-        if self._rows is None:
-            return PointBatch(self.x[index], tau, self.l[index], self.grad_l[index], self.fields.map(lambda t: t[index]))
-        x, l, grad_l, f1, f2, d1, d2 = self._rows.take(index)
-        return PointBatch(x, tau, l, grad_l, ModelFields(f1, f2, d1, d2))
+        x, l, grad_l, fields = self._entries(index)
+        return PointBatch(x, tau, l, grad_l, fields)
 
     def take(self, index: Tensor) -> "PointSet":
-        return PointSet(self.x[index], self.l[index], self.grad_l[index], self.fields.map(lambda t: t[index]))
+        return PointSet(*self._entries(index))
 
     @staticmethod
     def concat(sets: list["PointSet"]) -> "PointSet":
