@@ -6,8 +6,8 @@ horizon 0.7 s): pass ``--ensemble PATH`` for a trained ensemble checkpoint, or l
 synthetic`` uses the true pendulum with state-dependent boxes instead, ``--model truth`` no uncertainty.
 
 The recipe is the pendulum study's (``experiments.pendulum.pendulum_value``: 500 steps with rollout
-targets, the fields tabulated first, compiled); ``--recipe defaults`` starts from ``ValueTrainingConfig()``
-instead (the residual alone), and ``--set`` overrides either. For each step budget in ``--steps`` (default:
+targets, the fields tabulated first, compiled only from 1,500 steps); ``--recipe defaults`` starts from
+``ValueTrainingConfig()`` instead (the residual alone), and ``--set`` overrides either. For each step budget in ``--steps`` (default:
 the recipe's) the network is fitted from scratch (each budget its own learning-rate
 schedule), validated against the grid along the way, and its final accuracy reported against its
 training time: the curve (time, IoU, false-safe). The largest fit is then certified (worst-case rollouts
@@ -71,7 +71,8 @@ def main() -> None:
     parser.add_argument("--batch-points", type=int, default=None, help="points a step (default: the recipe's)")
     parser.add_argument("--validation-interval", type=int, default=500)
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
-                        help="torch.compile the loss (about 1.4x faster a step; default: the recipe's)")
+                        help="torch.compile the loss (about 1.3x faster a step, 13-43 s to compile; "
+                             "default: the recipe's, auto)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--grid", type=int, default=201)
     parser.add_argument("--certify-samples", type=int, default=10_000, help="0 skips certification")

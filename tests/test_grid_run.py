@@ -94,14 +94,6 @@ def test_auto_picks_the_backend_by_device_compiler_and_cost(monkeypatch):
     assert pick("auto", 10, "cuda").compile_at == math.inf and pick("auto", 10**5, "cuda").compile_at == 0
 
 
-def test_persistent_inductor_cache_respects_the_users_choice(monkeypatch, tmp_path):
-    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "mine"))
-    assert steppers.use_persistent_inductor_cache() == str(tmp_path / "mine")
-    monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR")
-    monkeypatch.setenv("ROBUSTREACH_CACHE_DIR", str(tmp_path / "rr"))
-    assert steppers.use_persistent_inductor_cache() == str(tmp_path / "rr" / "inductor")
-
-
 def test_settings_validate_names_resolve_once_and_presets_never_override_explicit_choices():
     from robustreach.commands.solve_grid import resolve_accuracy
     from robustreach.grid.derivatives import SCHEMES as UPWIND

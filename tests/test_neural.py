@@ -456,3 +456,25 @@ def test_falsifying_proposals_find_a_thin_failing_patch_that_uniform_and_shell_t
     assert falsified.delta < top + 1e-3 and top - falsified.delta < 0.2 * (top - plain.delta)
     with pytest.raises(ValueError, match="tune_falsify"):
         CertificationConfig(tune_falsify=-1)
+
+
+def test_auto_compiles_exactly_the_fits_long_enough_to_repay_a_cold_compile(monkeypatch):
+    from robustreach.neural import ValueTrainingConfig
+    from robustreach.neural.config import COMPILE_STEPS_FROM
+    from robustreach.neural.module import ValueModule
+
+    auto = ValueTrainingConfig(steps=COMPILE_STEPS_FROM - 1, hidden=(4,))
+    assert auto.compile == "auto" and not auto.compiles()
+    assert ValueTrainingConfig(steps=COMPILE_STEPS_FROM).compiles()
+    assert ValueTrainingConfig(steps=10, compile=True).compiles()
+    assert not ValueTrainingConfig(steps=10**5, compile=False).compiles()
+    assert not ValueTrainingConfig(steps=10**5, hold=0.1).compiles()  # the held backup never compiles
+    with pytest.raises(ValueError, match="compile"):
+        ValueTrainingConfig(compile="sometimes")
+    compiled = []
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: compiled.append(fn) or fn)
+    model, _ = _drift_problem(0.8)
+    ValueModule(model, lambda x: x[:, 0], 1.0, auto)
+    assert compiled == []
+    ValueModule(model, lambda x: x[:, 0], 1.0, ValueTrainingConfig(steps=COMPILE_STEPS_FROM, hidden=(4,)))
+    assert len(compiled) == 2  # the residual loss and the rollout loss

@@ -85,3 +85,19 @@ def test_a_helper_that_compiles_keeps_running_compiled(monkeypatch):
     x = torch.linspace(0, 1, 5)
     assert torch.allclose(f(x), torch.sin(x) * 2) and torch.allclose(f(x + 1), torch.sin(x + 1) * 2)
     assert calls == ["compiled", "compiled"]
+
+
+def test_persistent_inductor_cache_respects_the_users_choice_and_serves_every_compiled_helper(monkeypatch, tmp_path):
+    import torch
+
+    from robustreach.runtime import compiled_or_eager, use_persistent_inductor_cache
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "mine"))
+    assert use_persistent_inductor_cache() == str(tmp_path / "mine")
+    monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR")
+    monkeypatch.setenv("ROBUSTREACH_CACHE_DIR", str(tmp_path / "rr"))
+    assert use_persistent_inductor_cache() == str(tmp_path / "rr" / "inductor")
+    monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR")
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: fn)
+    compiled_or_eager(lambda x: x, "identity")  # a neural loss or rollout step, not only a grid step
+    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(tmp_path / "rr" / "inductor")

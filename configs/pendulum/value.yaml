@@ -20,7 +20,7 @@ value:
   fields_from_table: true    # train on the fields the checkpoint stores (the ensemble evaluated on 201^2 nodes only)
   rollout_weight: 2.0        # the network's own saddle rollouts as targets: IoU 0.99 in 500 steps, not 1,200
   rollout_every: 100
-  compile: true
+  compile: auto              # eager at 500 steps: compiling costs more than it saves here (COMPILE_STEPS_FROM)
   seed: 0
 trainer:
   accelerator: cpu

@@ -127,6 +127,24 @@ def set_threads(threads: int | None = None) -> int:
     return n
 
 
+def cache_dir() -> Path:
+    """robustreach's per-user cache directory (compiled kernels, the inductor cache): ``ROBUSTREACH_CACHE_DIR``,
+    else ``$XDG_CACHE_HOME/robustreach``, else ``~/.cache/robustreach``."""
+    if os.environ.get("ROBUSTREACH_CACHE_DIR"):
+        return Path(os.environ["ROBUSTREACH_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "robustreach"
+
+
+def use_persistent_inductor_cache() -> str:
+    """Point inductor's cache at ``<robustreach cache>/inductor`` unless the user chose one (the default
+    lives in /tmp, which a reboot empties: every boot would pay the cold compile again). Every compile in
+    robustreach (grid steps, the neural losses and rollouts) goes through here."""
+    if "TORCHINDUCTOR_CACHE_DIR" not in os.environ:
+        os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(cache_dir() / "inductor")
+    return os.environ["TORCHINDUCTOR_CACHE_DIR"]
+
+
 def compiled_or_eager(fn: Any, what: str) -> Any:
     """``torch.compile(fn)``, falling back to ``fn`` itself (with a warning) if its first call fails to compile.
 
@@ -137,6 +155,7 @@ def compiled_or_eager(fn: Any, what: str) -> Any:
 
     import torch
 
+    use_persistent_inductor_cache()
     compiled = torch.compile(fn)
     state = {"fn": None}
 
@@ -156,5 +175,5 @@ def compiled_or_eager(fn: Any, what: str) -> Any:
 
 
 __all__ = ["LoggerSettings", "TrainerSettings", "make_logger", "trainer_kwargs", "quiet_lightning", "keep_freed_memory",
-           "compiled_or_eager",
+           "compiled_or_eager", "cache_dir", "use_persistent_inductor_cache",
            "set_threads"]

@@ -40,9 +40,11 @@ def pendulum_value() -> ValueTrainingConfig:
     Measured (``scripts/bench_neural.py``, one thread, quiet, against the 201^2 grid): IoU 0.992 in 19.7 s of
     fitting (seeds 1 / 2: 0.989 / 0.989), where the residual alone reached 0.962 after 500 steps and 0.985 after
     1,200 (30.6 s) in the same sitting. The fields are tabulated first (the table the checkpoint stores), so
-    the ensemble is evaluated on its 201^2 nodes only.
+    the ensemble is evaluated on its 201^2 nodes only. ``compile="auto"`` runs these 500 steps eagerly: 35.1 s
+    of fitting against 34.0 s compiled with a warm inductor cache and 64.2 s with a cold one (session 26, IoU
+    0.9893 / 0.9905 / 0.9905), since compiling costs more than 500 steps save (``COMPILE_STEPS_FROM``).
     """
-    return ValueTrainingConfig(steps=500, compile=True, fields_from_table=True, rollout_weight=2.0,
+    return ValueTrainingConfig(steps=500, compile="auto", fields_from_table=True, rollout_weight=2.0,
                                rollout_every=100)
 
 

@@ -26,6 +26,7 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
+from ..runtime import cache_dir
 from .fused_source import source
 
 SCHEME_IDS = {"first_order": 0, "eno2": 1, "eno3": 2, "weno3": 3, "weno5": 4}
@@ -41,14 +42,6 @@ MAX_DIMS = 16
 POINTS_PER_THREAD = 50_000
 _LOCK = threading.Lock()
 _LOADED: dict[str, ctypes.CDLL] = {}
-
-
-def cache_dir() -> Path:
-    """robustreach's per-user cache directory (compiled kernels, the inductor cache)."""
-    if os.environ.get("ROBUSTREACH_CACHE_DIR"):
-        return Path(os.environ["ROBUSTREACH_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "robustreach"
 
 
 def _compiler() -> str | None:

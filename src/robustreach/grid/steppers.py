@@ -20,7 +20,6 @@ and largest change of V. The choice for ``SolverSettings.compile = "auto"`` foll
 from __future__ import annotations
 
 import math
-import os
 import time
 import warnings
 from typing import Callable
@@ -28,6 +27,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from ..runtime import use_persistent_inductor_cache
 from . import fused
 from .grid import Grid
 from .settings import SolverSettings
@@ -44,14 +44,6 @@ CUDA_COMPILE_STAGES = 4000
 # Eager mode: below this many grid points op overhead dominates and stacking the stencils wins; above
 # it the copies into the stacks cost more than the ops they save (measured, 2-core CPU).
 STACK_BELOW_POINTS = 10_000
-
-
-def use_persistent_inductor_cache() -> str:
-    """Point inductor's cache at ``<robustreach cache>/inductor`` unless the user chose one (the default
-    lives in /tmp, which a reboot empties: every boot would pay the cold compile again)."""
-    if "TORCHINDUCTOR_CACHE_DIR" not in os.environ:
-        os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(fused.cache_dir() / "inductor")
-    return os.environ["TORCHINDUCTOR_CACHE_DIR"]
 
 
 def eager_estimate(num_points: int, dims: int, stages: int) -> float:

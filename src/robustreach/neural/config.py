@@ -2,12 +2,20 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Literal, Union
 
 from ..systems.edges import EDGE_BAND, EDGE_RULES
 from .networks import NetworkConfig
 from .trunks import TRUNK_KINDS
 
 SAMPLING = ("uniform", "residual", "level", "boundary", "safe")
+# ``compile="auto"`` compiles a fit of at least this many steps. The pendulum recipe (4,096 points a step, SIREN
+# 3 x 128, one thread; scripts/bench_neural.py): compiled, a step costs about 28 ms less (1,500 steps: 95 s
+# against 124 s eager), and compiling costs about 13 s a process with a warm inductor cache and 43 s with a cold
+# one; 500 steps took 34.0 s warm and 64.2 s cold against 35.1 s eager. So a fit pays for a cold compile from
+# about 1,500 steps, and a user's first run is a cold one.
+COMPILE_STEPS_FROM = 1500
+CompileFlag = Union[bool, Literal["auto"]]
 HEADS = ("single", "parts")
 
 
@@ -71,9 +79,11 @@ class ValueTrainingConfig:
     filter use), so an ensemble model is evaluated on the table's nodes only, not on every pool state
     (pendulum: 2.4 s for the 201^2 table and 0.1 s for a 200,000-state pool, against 10.6 s).
     Speed: ``compile`` wraps the loss (network, input gradient, Hamiltonian, residual) in ``torch.compile``
-    (fuses the elementwise work; ~2-15 s to compile once a process), and the saddle rollouts' step too when
-    the rollouts are long enough to repay its ~9 s (``neural.module.COMPILE_ROLLOUTS_FROM``: the 6-D and
-    TurtleBot recipes, not the pendulum's 500 steps); ``bf16_hidden`` runs the hidden
+    (fuses the elementwise work; ~13 s to compile once a process, ~43 s with a cold inductor cache; a loss
+    that fails to compile runs eagerly, with a warning); ``auto`` (default) compiles a fit of at least
+    ``COMPILE_STEPS_FROM`` steps, the ones that repay a cold compile (:meth:`compiles`). The saddle
+    rollouts' step is compiled too when the rollouts are long enough to repay its ~9 s
+    (``neural.module.COMPILE_ROLLOUTS_FROM``: the 6-D and TurtleBot recipes); ``bf16_hidden`` runs the hidden
     128-wide matmuls in bfloat16 (fast on CPUs with AMX and on GPUs) while the input layer, the
     Hamiltonian and the residual stay in float32.
     Sample and hold: ``hold > 0`` (seconds) fits the discrete-time robust value of a plant that holds each
@@ -146,7 +156,7 @@ class ValueTrainingConfig:
     edge_band: float = EDGE_BAND
     edge_smooth: float = 0.0
     table_resolution: int = 201
-    compile: bool = False
+    compile: CompileFlag = "auto"
     fields_from_table: bool = False
     bf16_hidden: bool = False
     hold: float = 0.0
@@ -167,6 +177,8 @@ class ValueTrainingConfig:
 
     def __post_init__(self) -> None:
         self.hidden = tuple(int(h) for h in self.hidden)
+        if self.compile not in (True, False, "auto"):
+            raise ValueError(f"compile must be True, False or 'auto', got {self.compile!r}")
         if self.sampling not in SAMPLING:
             raise ValueError(f"sampling must be one of {', '.join(SAMPLING)}, got {self.sampling!r}")
         if not (0.0 <= self.residual_fraction <= 1.0 and 0.0 <= self.proposal_fraction <= 1.0):
@@ -217,6 +229,13 @@ class ValueTrainingConfig:
         if not 0.0 <= self.curriculum_fraction <= 1.0:
             raise ValueError(f"curriculum_fraction must be in [0, 1], got {self.curriculum_fraction}")
         self.network_config()  # validate the architecture early
+
+    def compiles(self) -> bool:
+        """Whether the fit compiles its loss: ``compile`` itself, or for ``auto`` whether it runs at least
+        ``COMPILE_STEPS_FROM`` steps. A sample-and-hold fit (``hold > 0``) never does."""
+        if self.hold > 0:
+            return False
+        return self.steps >= COMPILE_STEPS_FROM if self.compile == "auto" else bool(self.compile)
 
     def network_config(self, heads: int = 1) -> NetworkConfig:
         """The architecture, with ``heads`` outputs (the number of failure parts when ``heads="parts"``)."""

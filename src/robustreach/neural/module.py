@@ -106,11 +106,11 @@ class ValueModule(L.LightningModule):
         self._average: list[ValueNetwork | None] = [None]  # config.average_decay's average (a list, as above)
         self._rollouts: RolloutTargets | None = None  # the last refresh's rollout targets (not checkpointed)
         self._rollout_generator = torch.Generator().manual_seed(config.seed + 104729)
-        compiled = config.compile and self._held is None
-        self._loss_fn = torch.compile(self.residual_loss) if compiled else self.residual_loss
+        compiled = config.compiles()
+        self._loss_fn = compiled_or_eager(self.residual_loss, "residual loss") if compiled else self.residual_loss
         # The rollout targets' loss is a second network pass a step (4,096 points on the TurtleBot): eager it
         # was about a fifth of the step there.
-        self._rollout_fn = torch.compile(self.rollout_error) if compiled else self.rollout_error
+        self._rollout_fn = compiled_or_eager(self.rollout_error, "rollout loss") if compiled else self.rollout_error
         self._saddle_step = saddle_step(self.net, model, model.controls, failure, self.parts)
         rollout_work = rollout_refreshes(config) * rollout_steps(horizon, config.rollout_dt) * config.rollout_starts
         if compiled and rollout_work >= COMPILE_ROLLOUTS_FROM:
