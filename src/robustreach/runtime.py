@@ -109,8 +109,9 @@ def keep_freed_memory(mmap_threshold_mib: int = 256, trim_threshold_mib: int = 5
 
 
 def set_threads(threads: int | None = None) -> int:
-    """Use every core for intra-op work and one inter-op thread, and keep freed memory for reuse
-    (:func:`keep_freed_memory`); returns the thread count.
+    """Use every core for intra-op work and one inter-op thread, keep freed memory for reuse
+    (:func:`keep_freed_memory`) and take the faster float32 matmul (:func:`fast_fp32_matmul`); returns the
+    thread count.
 
     ``threads`` wins, then the ``ROBUSTREACH_THREADS`` environment variable, then ``os.cpu_count()``.
     """
@@ -124,7 +125,63 @@ def set_threads(threads: int | None = None) -> int:
         torch.set_num_interop_threads(1)
     except RuntimeError:  # already set once in this process
         pass
+    fast_fp32_matmul()
     return n
+
+
+_MATMUL_CHOICE: dict[str, bool] = {}
+
+
+def fast_fp32_matmul() -> bool:
+    """Run float32 CPU matmuls through oneDNN where that is float32-exact and faster than the default BLAS;
+    returns whether it does. Once a process (later calls return the first answer).
+
+    torch sends a float32 CPU matmul to oneDNN only when ``torch.backends.mkldnn.matmul.fp32_precision`` is
+    ``"bf16"``; oneDNN may then compute in bfloat16 (CPUs with AMX do), or keep float32 (this project's AMD
+    EPYC, avx512_bf16 without AMX: relative error 2.0e-7 both ways). So the switch is probed, not assumed: it
+    is kept only if a probe product stays within 1e-5 of float64 (bfloat16 is off by ~3e-3) and runs at least
+    10% faster than the BLAS one. Measured on that EPYC, two threads: a 4,096 x 128 by 128 x 128 product
+    1.23 ms with MKL against 0.56 ms with oneDNN; a 4 x 128 MLP step with its input gradient and the double
+    backward 45.7 against 29.4 ms, gradients equal to 8e-7. ``ROBUSTREACH_FP32_MATMUL=blas`` keeps the BLAS.
+    """
+    if "on" in _MATMUL_CHOICE:
+        return _MATMUL_CHOICE["on"]
+    import time
+
+    import torch
+
+    _MATMUL_CHOICE["on"] = False
+    backend = getattr(torch.backends, "mkldnn", None)
+    if (os.environ.get("ROBUSTREACH_FP32_MATMUL", "auto") == "blas" or backend is None
+            or not backend.is_available() or not hasattr(backend, "matmul")):
+        return False
+    g = torch.Generator().manual_seed(0)
+    a, w = torch.randn(2048, 128, generator=g), torch.randn(128, 128, generator=g)
+    exact = a.double() @ w.double()
+
+    def error_and_time() -> tuple[float, float]:
+        out = a @ w
+        best = float("inf")
+        for _ in range(5):
+            start = time.perf_counter()
+            for _ in range(8):
+                a @ w
+            best = min(best, time.perf_counter() - start)
+        return float((out.double() - exact).norm() / exact.norm()), best
+
+    before = backend.matmul.fp32_precision
+    _, blas_s = error_and_time()
+    try:
+        backend.matmul.fp32_precision = "bf16"
+        error, onednn_s = error_and_time()
+    except (RuntimeError, ValueError):  # a build or CPU that refuses the mode
+        backend.matmul.fp32_precision = before
+        return False
+    if not (error < 1e-5 and onednn_s < 0.9 * blas_s):
+        backend.matmul.fp32_precision = before
+        return False
+    _MATMUL_CHOICE["on"] = True
+    return True
 
 
 def cache_dir() -> Path:
@@ -175,5 +232,5 @@ def compiled_or_eager(fn: Any, what: str) -> Any:
 
 
 __all__ = ["LoggerSettings", "TrainerSettings", "make_logger", "trainer_kwargs", "quiet_lightning", "keep_freed_memory",
-           "compiled_or_eager", "cache_dir", "use_persistent_inductor_cache",
+           "compiled_or_eager", "cache_dir", "use_persistent_inductor_cache", "fast_fp32_matmul",
            "set_threads"]
