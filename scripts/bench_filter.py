@@ -78,7 +78,7 @@ def bench(label: str, path: Path, kind: str, repeats: int, batch: int) -> list[t
     f = SafetyFilter.from_checkpoint(path)
     smooth = SafetyFilter.from_checkpoint(path, mode="smooth", margin=1.0)
     m = f.value_function.controls.dim
-    x_in, x_out = states_in_and_out(f, 4096)
+    x_in, x_out = states_in_and_out(f, 200_000)  # a 6-D certified set holds ~0.1% of the box
     u = np.zeros(m)
     xt, ut = torch.tensor(x_in), torch.zeros(m)
     target = TARGETS[kind]

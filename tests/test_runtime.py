@@ -101,3 +101,33 @@ def test_persistent_inductor_cache_respects_the_users_choice_and_serves_every_co
     monkeypatch.setattr(torch, "compile", lambda fn, **kw: fn)
     compiled_or_eager(lambda x: x, "identity")  # a neural loss or rollout step, not only a grid step
     assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(tmp_path / "rr" / "inductor")
+
+
+# Takes the matmul choice, then prints it, whether a second call agrees, the precision flag, and the relative errors
+# against float64 of an odd-shaped product and of a linear layer's weight gradient.
+_MATMUL = """
+import torch
+from robustreach.runtime import fast_fp32_matmul
+on = fast_fp32_matmul()
+g = torch.Generator().manual_seed(1)
+a, w = torch.randn(300, 77, generator=g), torch.randn(77, 130, generator=g)
+def rel(x, y):
+    return float((x.double() - y).norm() / y.norm())
+wf = w.clone().requires_grad_(True)
+wd = w.double().requires_grad_(True)
+torch.tanh(a @ wf).sum().backward()
+torch.tanh(a.double() @ wd).sum().backward()
+print(on, fast_fp32_matmul() == on, torch.backends.mkldnn.matmul.fp32_precision, rel(a @ w, a.double() @ w.double()),
+      rel(wf.grad, wd.grad))
+"""
+
+
+@pytest.mark.parametrize("mode", ["auto", "blas"])
+def test_the_onednn_matmul_is_taken_only_where_float32_exact_and_the_blas_when_asked(mode):
+    env = {**os.environ, "ROBUSTREACH_FP32_MATMUL": mode}
+    out = subprocess.run([sys.executable, "-c", _MATMUL], env=env, capture_output=True, text=True, check=True)
+    on, same, precision, product_error, gradient_error = out.stdout.split()
+    assert same == "True" and float(product_error) < 1e-5 and float(gradient_error) < 1e-5
+    assert (on == "True") == (precision == "bf16")  # the flag that sends float32 matmuls to oneDNN
+    if mode == "blas":
+        assert on == "False" and precision == "ieee"
