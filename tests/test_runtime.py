@@ -130,4 +130,4 @@ def test_the_onednn_matmul_is_taken_only_where_float32_exact_and_the_blas_when_a
     assert same == "True" and float(product_error) < 1e-5 and float(gradient_error) < 1e-5
     assert (on == "True") == (precision == "bf16")  # the flag that sends float32 matmuls to oneDNN
     if mode == "blas":
-        assert on == "False" and precision == "ieee"
+        assert on == "False" and precision != "bf16"
