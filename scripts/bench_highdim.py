@@ -30,10 +30,13 @@ sys.path.insert(0, str(HERE))
 from highdim_problems import CERTIFY_SAMPLES, TUNE_FALSIFY, TUNE_PROPOSALS  # noqa: E402
 # 10-D fills its 45 min budget (session 18, one thread beside another run: 32,000 steps IoU 0.628 in 40.6 min,
 # against 0.523 at 16,000 in 18.4 min)
-DEFAULT_STEPS = {2: 3000, 4: 4000, 6: 16000, 10: 32000}
+# 6-D: four layers over 24,000 steps, ending with a weight average, since oneDNN's float32 matmuls (session 26)
+# fit them in about 20 min on 2 cores: IoU 0.9739 with 0.399% false-safe in 19.8 min, and 0.9671 / 0.858% in
+# 20.0 min for the run before it (the recipe's 3 x 128 over 16,000 steps: 0.94-0.95).
+DEFAULT_STEPS = {2: 3000, 4: 4000, 6: 24000, 10: 32000}
 # per-dimension departures from highdim_problems.recipe (under --set). 10-D: the symmetric rollout-target loss
 # (session 16: 16,000 steps IoU 0.306, where pessimism 0.7 over 12,000 kept 1 state of the 10^6, IoU 0.012)
-DEFAULT_SETTINGS = {10: {"rollout_pessimism": 0.5}}
+DEFAULT_SETTINGS = {6: {"hidden": [128, 128, 128, 128], "average_decay": 0.998}, 10: {"rollout_pessimism": 0.5}}
 
 
 def parse(argv=None) -> argparse.Namespace:
