@@ -7,6 +7,7 @@ config module can re-export these names without an import circle.
 """
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 from typing import Any, Protocol
@@ -129,9 +130,7 @@ def set_threads(threads: int | None = None) -> int:
     return n
 
 
-_MATMUL_CHOICE: dict[str, bool] = {}
-
-
+@functools.cache
 def fast_fp32_matmul() -> bool:
     """Run float32 CPU matmuls through oneDNN where that is float32-exact and faster than the default BLAS;
     returns whether it does. Once a process (later calls return the first answer).
@@ -144,13 +143,10 @@ def fast_fp32_matmul() -> bool:
     1.23 ms with MKL against 0.56 ms with oneDNN; a 4 x 128 MLP step with its input gradient and the double
     backward 45.7 against 29.4 ms, gradients equal to 8e-7. ``ROBUSTREACH_FP32_MATMUL=blas`` keeps the BLAS.
     """
-    if "on" in _MATMUL_CHOICE:
-        return _MATMUL_CHOICE["on"]
     import time
 
     import torch
 
-    _MATMUL_CHOICE["on"] = False
     backend = getattr(torch.backends, "mkldnn", None)
     if (os.environ.get("ROBUSTREACH_FP32_MATMUL", "auto") == "blas" or backend is None
             or not backend.is_available() or not hasattr(backend, "matmul")):
@@ -161,8 +157,8 @@ def fast_fp32_matmul() -> bool:
     shapes = [(a, w), (torch.randn(512, 7, generator=g), torch.randn(7, 128, generator=g)), (a.t(), a[:, :64])]
 
     def error_and_time() -> tuple[float, float]:
-        error = max(float(((x @ y).double() - x.double() @ y.double()).norm() / (x.double() @ y.double()).norm())
-                    for x, y in shapes)
+        error = max(float(((x @ y).double() - exact).norm() / exact.norm())
+                    for x, y, exact in ((x, y, x.double() @ y.double()) for x, y in shapes))
         best = float("inf")
         for _ in range(5):
             start = time.perf_counter()
@@ -182,7 +178,6 @@ def fast_fp32_matmul() -> bool:
     if not (error < 1e-5 and onednn_s < 0.9 * blas_s):
         backend.matmul.fp32_precision = before
         return False
-    _MATMUL_CHOICE["on"] = True
     return True
 
 
