@@ -11,7 +11,10 @@ estimates ``V_i(x_i)`` (floored like the network). This script loads a saved fit
 - the copy's own IoU where the other copies are exactly safe (where its sign is the product's);
 - the cross-talk: at states on the copy's own boundary (``|V_i| < 0.02``), the spread of its heads over
   other copies' coordinates drawn where those copies are safe. ``V_i`` does not depend on them, so the
-  spread is fit error of a kind a 2-D fit does not have.
+  spread is fit error of a kind a 2-D fit does not have;
+- with ``--rollouts N``: for ``N`` near-boundary states where the copy decides, the outcome ``J`` of the
+  network's own saddle rollouts (the rollout targets' labels, at the recipe's 0.01 s) and the network's value,
+  each against ``V_ref``: whether the fit is worse than the labels it is given.
 
     python scripts/highdim_heads.py results/bench_highdim/neural_6.ckpt --dims 6
 """
@@ -39,6 +42,28 @@ def copy_heads(value, x: torch.Tensor, owner: list[int], copies: int, chunk: int
     return torch.cat(out).numpy()
 
 
+def rollout_check(value, model, x: torch.Tensor, exact: np.ndarray, count: int) -> list[dict]:
+    """Per copy: mean ``J - V_ref``, mean ``V_net - V_ref`` and the share of ``J`` with ``V_ref``'s sign, over
+    ``count`` states with ``|V_c| < 0.05`` and every other copy safe by more than 0.05."""
+    from robustreach.neural.rollout_targets import saddle_rollout_targets
+
+    rows = []
+    for c in range(exact.shape[1]):
+        pick = np.flatnonzero((np.abs(exact[:, c]) < 0.05) & (np.delete(exact, c, 1).min(1) > 0.05))[:count]
+        if not len(pick):
+            rows.append({"copy": c, "states": 0})
+            continue
+        x0, ref = x[pick], exact[pick].min(1)
+        out = saddle_rollout_targets(value.net, model, model.controls, value.failure, x0, value.horizon, 0.01,
+                                     value._parts if value.net.heads > 1 else None)
+        j = out.target[:len(pick)].numpy()  # the start states come first
+        v = value.value(x0).numpy()
+        rows.append({"copy": c, "states": len(pick), "rollout_minus_reference": float(np.mean(j - ref)),
+                     "value_minus_reference": float(np.mean(v - ref)),
+                     "rollout_sign_agreement": float(np.mean((j > 0) == (ref > 0)))})
+    return rows
+
+
 def part_owners(value, reference, x: torch.Tensor) -> list[int]:
     """The copy whose coordinates each failure part depends on (from the parts' gradients)."""
     from robustreach.neural.networks import parts_with_gradient
@@ -62,6 +87,7 @@ def main(argv=None) -> int:
     p.add_argument("--band-count", type=int, default=100_000)
     p.add_argument("--contexts", type=int, default=256, help="other-copy draws per boundary state (cross-talk)")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--rollouts", type=int, default=0, help="near-boundary states a copy for the rollout check (0: none)")
     p.add_argument("--json", help="also write the figures here")
     args = p.parse_args(argv)
     from robustreach.runtime import set_threads
@@ -70,7 +96,7 @@ def main(argv=None) -> int:
     from robustreach.checkpoints import load_value
 
     key = int(args.dims) if args.dims.isdigit() else args.dims
-    _, _, reference = product_problem(key)
+    _, model, reference = product_problem(key)
     value = load_value(args.checkpoint)
     if value.net.heads < 2:
         raise SystemExit("this fit has one head; the per-copy view needs heads='parts'")
@@ -136,6 +162,13 @@ def main(argv=None) -> int:
         report["cross_talk"].append(row)
         print(f"cross-talk, copy {c}: head spread over other copies' safe coordinates median "
               f"{row['spread_median']:.4f} (p90 {row['spread_p90']:.4f}), mean error median {row['bias_median']:+.4f}")
+    if args.rollouts:
+        xb = torch.as_tensor(sets["boundary"].states, dtype=torch.float32)
+        report["rollouts"] = rollout_check(value, model, xb, reference.factor_values(xb).numpy(), args.rollouts)
+        for r in report["rollouts"]:
+            if r["states"]:
+                print(f"rollouts, copy {r['copy']}: {r['states']} states, J - V_ref {r['rollout_minus_reference']:+.4f} "
+                      f"(sign agrees {r['rollout_sign_agreement']:.3f}), V_net - V_ref {r['value_minus_reference']:+.4f}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=2)
