@@ -139,8 +139,8 @@ def fast_fp32_matmul() -> bool:
     ``"bf16"``; oneDNN may then compute in bfloat16 (CPUs with AMX do), or keep float32 (this project's AMD
     EPYC, avx512_bf16 without AMX: relative error 2.0e-7 both ways). So the switch is probed, not assumed: it
     is kept only if probe products of a network's shapes stay within 1e-5 of float64 (bfloat16 is off by ~3e-3)
-    and the hidden layer's runs at least 10% faster than the BLAS one. Measured on that EPYC, two threads: a 4,096 x 128 by 128 x 128 product
-    1.23 ms with MKL against 0.56 ms with oneDNN; a 4 x 128 MLP step with its input gradient and the double
+    and the hidden layer's runs at least 10% faster than the BLAS one. Measured on that EPYC, two threads: a
+    4,096 x 128 by 128 x 128 product 1.23 ms with MKL against 0.56 ms with oneDNN; a 4 x 128 MLP step with its input gradient and the double
     backward 45.7 against 29.4 ms, gradients equal to 8e-7. ``ROBUSTREACH_FP32_MATMUL=blas`` keeps the BLAS.
     """
     import time
@@ -155,10 +155,10 @@ def fast_fp32_matmul() -> bool:
     a, w = torch.randn(2048, 128, generator=g), torch.randn(128, 128, generator=g)
     # The error is checked on a network's shapes (hidden, a narrow input layer, a weight gradient's long sum).
     shapes = [(a, w), (torch.randn(512, 7, generator=g), torch.randn(7, 128, generator=g)), (a.t(), a[:, :64])]
+    probes = [(x, y, x.double() @ y.double()) for x, y in shapes]  # each float64 product once
 
     def error_and_time() -> tuple[float, float]:
-        error = max(float(((x @ y).double() - exact).norm() / exact.norm())
-                    for x, y, exact in ((x, y, x.double() @ y.double()) for x, y in shapes))
+        error = max(float(((x @ y).double() - exact).norm() / exact.norm()) for x, y, exact in probes)
         best = float("inf")
         for _ in range(5):
             start = time.perf_counter()
