@@ -37,9 +37,11 @@ DEFAULT_STEPS = {2: 3000, 4: 4000, 6: 24000, 10: 32000}
 # per-dimension departures from highdim_problems.recipe (under --set). 10-D: the symmetric rollout-target loss
 # (session 16: 16,000 steps IoU 0.306, where pessimism 0.7 over 12,000 kept 1 state of the 10^6, IoU 0.012), and the
 # rollout labels at four times the weight (session 27, 24,000 steps back to back: IoU 0.609, false-safe 3.6%, band IoU
-# 0.374 against 0.494, 8.3%, 0.343 at weight 2; the fit lies below its own labels, scripts/highdim_heads.py --rollouts)
+# 0.374 against 0.494, 8.3%, 0.343 at weight 2; the fit lies below its own labels, scripts/highdim_heads.py --rollouts),
+# and every head labelled with its own part's rollout outcome (session 28, 24,000 steps: IoU 0.706, false-safe 0%, band
+# IoU 0.394; weight 32 without head labels: 0.533, 9.4%, 0.297)
 DEFAULT_SETTINGS = {6: {"hidden": [128, 128, 128, 128], "average_decay": 0.998},
-                    10: {"rollout_pessimism": 0.5, "rollout_weight": 8.0}}
+                    10: {"rollout_pessimism": 0.5, "rollout_weight": 8.0, "rollout_head_weight": 8.0}}
 
 
 def parse(argv=None) -> argparse.Namespace:

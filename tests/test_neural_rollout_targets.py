@@ -58,12 +58,19 @@ def test_each_target_is_the_outcome_of_a_fresh_rollout_from_its_point(floor, one
     assert (target[:-1] <= target[1:] + 1e-6).all()  # and everything after it: it only rises along a rollout
     assert (target < l - 1e-3).any()  # the check above can fail: outcomes are not just l
     assert torch.allclose(t.l, parts_with_gradient(parts, t.x)[0])
-    # Strategies are feedback on (x, tau): rolling out again from the k-th point reproduces its label.
+    # Each part's own outcome: at most that part here, rising along a rollout, and J is their minimum.
+    part = t.part_target.view(steps, 64, k)
+    l_parts = t.l.view(steps, 64, k) if floor is None else t.l.view(steps, 64, k).clamp(min=-floor)
+    assert (part <= l_parts + 1e-6).all() and (part[:-1] <= part[1:] + 1e-6).all()
+    assert torch.allclose(part.amin(-1), target, atol=1e-6)
+    assert (part.amin(-1) < part.amax(-1) - 1e-2).any()  # the parts' outcomes are not all the same number
+    # Strategies are feedback on (x, tau): rolling out again from the k-th point reproduces its labels.
     for j in (3, 8):
         rows = slice(64 * j, 64 * (j + 1))
         fresh = saddle_rollout_targets(net, model, system.controls, system.failure, t.x[rows], tau0 - j * dt, dt, parts)
         assert fresh.size == 64 * (steps - j)
         assert torch.allclose(fresh.target[:64], t.target[rows], atol=1e-4)
+        assert torch.allclose(fresh.part_target[:64], t.part_target[rows], atol=1e-4)
 
 
 def test_a_fit_with_rollout_targets_trains_on_them(tmp_path, one_thread):
@@ -73,11 +80,13 @@ def test_a_fit_with_rollout_targets_trains_on_them(tmp_path, one_thread):
                 heads="parts", value_floor=0.3)
     kw = {"trainer_kwargs": {"default_root_dir": str(tmp_path)}}
     plain = fit_value(model, system, 0.7, ValueTrainingConfig(**base), **kw)
-    supervised = fit_value(model, system, 0.7, ValueTrainingConfig(**base, rollout_weight=1.0, rollout_every=10,
-                                                                    rollout_starts=64, rollout_batch=128), **kw)
+    rollouts = dict(rollout_weight=1.0, rollout_every=10, rollout_starts=64, rollout_batch=128)
+    supervised = fit_value(model, system, 0.7, ValueTrainingConfig(**base, **rollouts), **kw)
+    heads = fit_value(model, system, 0.7, ValueTrainingConfig(**base, **rollouts, rollout_head_weight=1.0), **kw)
     x = system.domain.sample(2_000, torch.Generator().manual_seed(3))
-    # Same seed, same points: the values differ only through the rollout term.
+    # Same seed, same points: the values differ only through the rollout term, and then through the heads' term.
     assert not torch.allclose(plain.value(x), supervised.value(x), atol=1e-4)
+    assert not torch.allclose(supervised.value(x), heads.value(x), atol=1e-4)
 
 
 def test_rollout_settings_are_checked():
@@ -111,6 +120,44 @@ def test_the_rollout_loss_weighs_values_above_their_targets_by_the_pessimism(pes
     over = (pick.target < module.net.value(pick.x, pick.tau, pick.l, clamp=False).detach()).float()
     expected = (over * 2 * pessimism * 0.1 + (1 - over) * 2 * (1 - pessimism) * 0.3).mean()
     assert loss == pytest.approx(float(expected), rel=1e-4)
+
+
+def test_the_head_loss_fits_each_head_to_its_part_where_it_may_attain_the_minimum():
+    from robustreach.neural.module import ValueModule
+
+    system, model = _problem()
+    config = ValueTrainingConfig(hidden=(16, 16), heads="parts", rollout_weight=1.0, rollout_head_weight=1.0)
+    module = ValueModule(model, system.failure, 0.7, config)
+    x = system.domain.sample(300, torch.Generator().manual_seed(5))
+    tau, l = torch.full((300,), 0.5), head_parts(system.failure, system.domain)(x).detach()
+    with torch.no_grad():
+        heads = module.net.head_values(x, tau, l)
+        target, k = heads.amin(-1), heads.shape[1]
+        cap = target + config.rollout_band
+        value_only = float(module.rollout_error(x, tau, l, target))
+        # Heads on their parts' outcomes add nothing.
+        assert float(module.rollout_error(x, tau, l, target, heads)) == pytest.approx(value_only, abs=1e-7)
+        # A part whose outcome lies far above J + band: its head costs only what it dips below J + band.
+        far = heads.clone()
+        far[:, 0] = target + 10.0
+        dip = (cap - heads[:, 0]).clamp(min=0.0)
+        cost = float(module.rollout_error(x, tau, l, target, far)) - value_only
+        assert cost == pytest.approx(float(dip.mean()) / k, rel=1e-3, abs=1e-7) and (dip > 0).any()
+        # Outcomes below J + band are fitted both ways: a head 0.05 above its part's outcome costs 0.05 there.
+        shifted = heads.clone()
+        shifted[:, 1] = heads[:, 1] - 0.05
+        below = (shifted[:, 1] < cap).float().mean()
+        cost = float(module.rollout_error(x, tau, l, target, shifted)) - value_only
+        assert cost == pytest.approx(0.05 * float(below) / k, rel=1e-3) and float(below) > 0
+
+
+def test_head_labels_need_heads_and_rollouts():
+    with pytest.raises(ValueError, match="rollout_head_weight"):
+        ValueTrainingConfig(rollout_weight=1.0, rollout_head_weight=1.0)  # one head
+    with pytest.raises(ValueError, match="rollout_head_weight"):
+        ValueTrainingConfig(heads="parts", rollout_head_weight=1.0)  # no rollouts
+    with pytest.raises(ValueError, match="rollout_head_weight"):
+        ValueTrainingConfig(heads="parts", rollout_weight=1.0, rollout_head_weight=-1.0)
 
 
 def test_targets_without_marked_starts_are_drawn_from_anywhere():

@@ -111,6 +111,11 @@ class ValueTrainingConfig:
     aims at a lower quantile of the outcomes, since the network's disturbance is not the worst one). With
     ``hold``, the rollouts play the held backup's own strategies hold by hold (the best candidate against the
     gradient-sign adversary; ``rollout_dt`` is then unused: :mod:`robustreach.neural.held_rollout_targets`).
+    ``rollout_head_weight > 0`` (with ``heads="parts"``; 0 = off) adds this weight times the same error, averaged
+    over heads and points, of every head against its own part's outcome on the rollouts (``l_k``'s minimum along
+    the path under the same strategies), where that outcome lies below ``J + rollout_band``; above it, a head is
+    only kept from dipping below ``J + rollout_band``. The value's own loss reaches only the head that attains the
+    minimum, so the others drift where they do not attain it, and a drift below the minimum biases it low.
     Measured (README, session 17): on the learned pendulum (14 holds) IoU with the backup's fixed point 0.99
     against 0.85-0.87, with 0.15-0.18% of the set outside it against 12-14%; on the cart-pole (75 holds) the
     greedy held strategies fall from most states and the fit collapses to an empty set, so it is opt-in.
@@ -171,6 +176,7 @@ class ValueTrainingConfig:
     rollout_from: float = 0.0
     rollout_band: float = 0.15
     rollout_pessimism: float = 0.5
+    rollout_head_weight: float = 0.0
     average_decay: float = 0.0
     average_from: float = 0.5
     seed: int = 0
@@ -224,6 +230,10 @@ class ValueTrainingConfig:
             raise ValueError(f"rollout_band must be positive, got {self.rollout_band}")
         if not 0.5 <= self.rollout_pessimism < 1.0:
             raise ValueError(f"rollout_pessimism must lie in [0.5, 1), got {self.rollout_pessimism}")
+        if not 0.0 <= self.rollout_head_weight < float("inf") or (
+                self.rollout_head_weight and (not self.rollout_weight or self.heads != "parts")):
+            raise ValueError(f"rollout_head_weight must be a finite number >= 0, and above 0 only with "
+                             f"rollout_weight > 0 and heads='parts', got {self.rollout_head_weight}")
         if not 0.0 <= self.rollout_from < 1.0:
             raise ValueError(f"rollout_from must lie in [0, 1), got {self.rollout_from}")
         if not 0.0 <= self.curriculum_fraction <= 1.0:

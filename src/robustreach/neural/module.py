@@ -200,7 +200,7 @@ class ValueModule(L.LightningModule):
         tau_max = self.tau_max()
         loss = self._loss_fn(batch.with_times(batch.tau * tau_max), lo, hi)
         if self._rollouts is not None:
-            loss = loss + self.config.rollout_weight * self.rollout_loss()
+            loss = loss + self.rollout_loss()
         if self._logging_step():
             self.log("train/loss", loss, prog_bar=True, batch_size=1)
             self.log("train/tau_max", tau_max, batch_size=1)
@@ -213,21 +213,35 @@ class ValueModule(L.LightningModule):
         return trainer is None or (self.global_step + 1) % max(1, trainer.log_every_n_steps) == 0
 
     def rollout_loss(self) -> Tensor:
-        """Mean error (the ``loss`` norm, weighted by ``rollout_pessimism``) of the raw ``V`` against a batch of the
-        last saddle-rollout targets."""
+        """``rollout_weight`` times the mean error (the ``loss`` norm, weighted by ``rollout_pessimism``) of the raw
+        ``V`` against a batch of the last saddle-rollout targets, plus ``rollout_head_weight`` times its heads'."""
         assert self._rollouts is not None
         t = self._rollouts.draw(self.config.rollout_batch, self._rollout_generator).to(self.device)
-        loss = self._rollout_fn(t.x, t.tau, t.l, t.target)
+        part = t.part_target if self.config.rollout_head_weight else None
+        loss = self._rollout_fn(t.x, t.tau, t.l, t.target, part)
         if self._logging_step():
             self.log("train/rollout_loss", loss, batch_size=1)
         return loss
 
-    def rollout_error(self, x: Tensor, tau: Tensor, l: Tensor, target: Tensor) -> Tensor:
-        """The weighted mean error of :meth:`rollout_loss` at points ``x, tau`` (with ``l``) against ``target``."""
-        err = self.net.value(x, tau, l, clamp=False) - target
-        # Asymmetric around the target: values above it (optimistic) cost 2 p, below it 2 (1 - p).
+    def _weighted(self, err: Tensor) -> Tensor:
+        """Mean of ``err``'s ``loss`` norm, asymmetric around 0: above (optimistic) costs 2 p, below 2 (1 - p)."""
         weight = torch.where(err > 0, 2.0 * self.config.rollout_pessimism, 2.0 * (1.0 - self.config.rollout_pessimism))
         return (weight * (err.abs() if self.config.loss == "l1" else err.square())).mean()
+
+    def rollout_error(self, x: Tensor, tau: Tensor, l: Tensor, target: Tensor, part_target: Tensor | None = None
+                      ) -> Tensor:
+        """The weighted loss of :meth:`rollout_loss` at points ``x, tau`` (with ``l``) against ``target`` and, if
+        given, the heads against ``part_target`` ``(B, K)``."""
+        cfg = self.config
+        heads = self.net.head_values(x, tau, l)
+        loss = cfg.rollout_weight * self._weighted(heads.amin(-1) - target)
+        if part_target is not None:
+            # A head matters where it may attain the minimum: fit it to its part's outcome below J + band, and
+            # above that only keep it from dipping under J + band.
+            cap = (target + cfg.rollout_band).unsqueeze(-1)
+            err = torch.where(part_target < cap, heads - part_target, (heads - cap).clamp(max=0.0))
+            loss = loss + cfg.rollout_head_weight * self._weighted(err)
+        return loss
 
     @torch.no_grad()
     def near_safe(self, x: Tensor, count: int) -> Tensor:

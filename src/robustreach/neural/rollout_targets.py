@@ -12,6 +12,10 @@ target for every state it passes: the point ``(x_k, tau_0 - k dt)`` gets ``J_k =
 the outcome of the same strategies from there. ``J`` is neither bound on the true value (the network's
 control is not optimal, nor is its disturbance the worst), so it is a target next to the residual, not a
 constraint, and a fit with it is certified like any other.
+
+With failure parts (a network with heads), each point also gets one outcome per part, ``J_k = min_{j >= k}
+l_k(x_j)`` under the same strategies: what the minimum's own strategies do to each part. ``min_k J_k = J``, so
+these label every head, not only the one that attains the minimum (``ValueTrainingConfig.rollout_head_weight``).
 """
 from __future__ import annotations
 
@@ -33,13 +37,15 @@ Failure = Callable[[Tensor], Tensor]
 @dataclass
 class RolloutTargets:
     """Points on saddle rollouts with their outcomes: states ``(N, n)``, times-to-go ``(N,)``, the failure
-    values the network takes ``(N,)`` or parts ``(N, K)``, and targets ``J`` ``(N,)``."""
+    values the network takes ``(N,)`` or parts ``(N, K)``, targets ``J`` ``(N,)``, and with parts each part's
+    own outcome ``part_target`` ``(N, K)`` (None without parts)."""
 
     x: Tensor
     tau: Tensor
     l: Tensor
     target: Tensor
     starts: int = 0  # the first ``starts`` points are the rollouts' start states (at the largest time-to-go)
+    part_target: Tensor | None = None
 
     @property
     def size(self) -> int:
@@ -51,12 +57,15 @@ class RolloutTargets:
         if self.starts:
             n_start = count // 2
             pick[:n_start] = torch.randint(0, self.starts, (n_start,), generator=generator)
-        take = lambda t: t.index_select(0, pick)  # noqa: E731  (a third of advanced indexing's time here)
-        return RolloutTargets(take(self.x), take(self.tau), take(self.l), take(self.target))
+        # index_select: a third of advanced indexing's time here
+        take = lambda t: None if t is None else t.index_select(0, pick)  # noqa: E731
+        return RolloutTargets(take(self.x), take(self.tau), take(self.l), take(self.target),
+                              part_target=take(self.part_target))
 
     def to(self, device: torch.device | str) -> "RolloutTargets":
+        part = None if self.part_target is None else self.part_target.to(device)
         return RolloutTargets(self.x.to(device), self.tau.to(device), self.l.to(device), self.target.to(device),
-                              self.starts)
+                              self.starts, part)
 
 
 def later_minimum(values: Tensor) -> Tensor:
@@ -96,9 +105,9 @@ def saddle_rollout_targets(net: ValueNetwork, model: UncertainModel, controls: C
 
     Both players' inputs are held over each RK4 step of length ``tau0 / ceil(tau0 / dt)`` (as the
     certification's rollouts), at ``p = grad V(x, tau0 - t)``. ``failure``: the fit's ``l`` (its edges
-    folded in, so leaving the box fails); ``parts``: its parts, for a network with heads. Targets are
-    floored like the network (``max(J, -c)``). The end points (``tau = 0``, where ``V = l`` exactly) are
-    left out. ``step``: :func:`saddle_step` of the same arguments, possibly compiled (built here if None).
+    folded in, so leaving the box fails); ``parts``: its parts, for a network with heads (each point then also
+    gets every part's outcome, ``part_target``). Targets are floored like the network (``max(J, -c)``). The
+    end points (``tau = 0``, where ``V = l`` exactly) are left out. ``step``: :func:`saddle_step` of the same arguments, possibly compiled (built here if None).
     """
     step = step or saddle_step(net, model, controls, failure, parts)
     steps = rollout_steps(tau0, dt)
@@ -114,10 +123,17 @@ def saddle_rollout_targets(net: ValueNetwork, model: UncertainModel, controls: C
         ls.append(l)
         x = x_next
     path = torch.stack(states + [x], 1)  # (B, steps + 1, n)
-    outcome = later_minimum(failure(path.reshape(-1, path.shape[-1])).reshape(path.shape[:2]))[:, :steps]
+    flat = path.reshape(-1, path.shape[-1])
+    outcome = later_minimum(failure(flat).reshape(path.shape[:2]))[:, :steps]
+    part_outcome = None
+    if parts is not None:  # (B, steps, K), then in the points' order (step-major, as torch.cat(states))
+        part_outcome = later_minimum(parts(flat).reshape(*path.shape[:2], -1))[:, :steps]
+        part_outcome = part_outcome.transpose(0, 1).reshape(-1, part_outcome.shape[-1])
     if net.floor is not None:
         outcome = outcome.clamp(min=-net.floor)
-    return RolloutTargets(torch.cat(states), torch.cat(taus), torch.cat(ls), outcome.T.reshape(-1), x0.shape[0])
+        part_outcome = None if part_outcome is None else part_outcome.clamp(min=-net.floor)
+    return RolloutTargets(torch.cat(states), torch.cat(taus), torch.cat(ls), outcome.T.reshape(-1), x0.shape[0],
+                          part_outcome)
 
 
 __all__ = ["RolloutTargets", "SaddleStep", "later_minimum", "rollout_steps", "saddle_rollout_targets", "saddle_step"]
