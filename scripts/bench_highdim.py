@@ -39,7 +39,8 @@ DEFAULT_STEPS = {2: 3000, 4: 4000, 6: 24000, 10: 32000}
 # rollout labels at four times the weight (session 27, 24,000 steps back to back: IoU 0.609, false-safe 3.6%, band IoU
 # 0.374 against 0.494, 8.3%, 0.343 at weight 2; the fit lies below its own labels, scripts/highdim_heads.py --rollouts),
 # and every head labelled with its own part's rollout outcome (session 28, 24,000 steps: IoU 0.706, false-safe 0%, band
-# IoU 0.394; weight 32 without head labels: 0.533, 9.4%, 0.297)
+# IoU 0.394; over the default 32,000 steps 0.586, 3.8%, 0.380 in 34.6 min; value weight 32 without head labels: 0.533,
+# 9.4%, 0.297). The head labels halve the heads' cross-talk; their gain in the scores is within one run's variation.
 DEFAULT_SETTINGS = {6: {"hidden": [128, 128, 128, 128], "average_decay": 0.998},
                     10: {"rollout_pessimism": 0.5, "rollout_weight": 8.0, "rollout_head_weight": 8.0}}
 
