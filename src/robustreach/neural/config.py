@@ -115,7 +115,8 @@ class ValueTrainingConfig:
     over heads and points, of every head against its own part's outcome on the rollouts (``l_k``'s minimum along
     the path under the same strategies), where that outcome lies below ``J + rollout_band``; above it, a head is
     only kept from dipping below ``J + rollout_band``. The value's own loss reaches only the head that attains the
-    minimum, so the others drift where they do not attain it, and a drift below the minimum biases it low.
+    minimum, so the others drift where they do not attain it, and a drift below the minimum biases it low. (A
+    failure function of one part gets one head, whose label is the value's own: the term then adds nothing.)
     Measured on the 10-D product (session 28, weight 8 beside value weight 8): the heads' spread over other copies'
     coordinates halved (0.03-0.05 -> 0.02-0.03); IoU 0.706 / 0.586 at 24,000 / 32,000 steps against 0.609 without.
     Measured (README, session 17): on the learned pendulum (14 holds) IoU with the backup's fixed point 0.99
