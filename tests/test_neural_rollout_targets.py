@@ -44,7 +44,7 @@ def test_each_target_is_the_outcome_of_a_fresh_rollout_from_its_point(floor, one
     x0 = system.domain.sample(64, torch.Generator().manual_seed(1))
     tau0, steps = 0.6, 12
     dt = tau0 / steps
-    t = saddle_rollout_targets(net, model, system.controls, system.failure, x0, tau0, dt, parts)
+    t = saddle_rollout_targets(net, model, system.controls, system.failure, x0, tau0, dt, parts, part_labels=True)
     assert t.size == 64 * steps and t.starts == 64 and torch.equal(t.x[:64], x0)
     drawn = t.draw(100, torch.Generator().manual_seed(2))
     assert (drawn.tau[:50] == tau0).all()  # half of a draw is start states, at the time-to-go that is scored
@@ -67,7 +67,8 @@ def test_each_target_is_the_outcome_of_a_fresh_rollout_from_its_point(floor, one
     # Strategies are feedback on (x, tau): rolling out again from the k-th point reproduces its labels.
     for j in (3, 8):
         rows = slice(64 * j, 64 * (j + 1))
-        fresh = saddle_rollout_targets(net, model, system.controls, system.failure, t.x[rows], tau0 - j * dt, dt, parts)
+        fresh = saddle_rollout_targets(net, model, system.controls, system.failure, t.x[rows], tau0 - j * dt, dt, parts,
+                                       part_labels=True)
         assert fresh.size == 64 * (steps - j)
         assert torch.allclose(fresh.target[:64], t.target[rows], atol=1e-4)
         assert torch.allclose(fresh.part_target[:64], t.part_target[rows], atol=1e-4)

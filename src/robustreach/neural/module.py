@@ -217,8 +217,7 @@ class ValueModule(L.LightningModule):
         ``V`` against a batch of the last saddle-rollout targets, plus ``rollout_head_weight`` times its heads'."""
         assert self._rollouts is not None
         t = self._rollouts.draw(self.config.rollout_batch, self._rollout_generator).to(self.device)
-        part = t.part_target if self.config.rollout_head_weight else None
-        loss = self._rollout_fn(t.x, t.tau, t.l, t.target, part)
+        loss = self._rollout_fn(t.x, t.tau, t.l, t.target, t.part_target)
         if self._logging_step():
             self.log("train/rollout_loss", loss, batch_size=1)
         return loss
@@ -263,7 +262,8 @@ class ValueModule(L.LightningModule):
                                                   cfg.hold, self._held.to(self.device), cfg.hold_substeps)
             return
         self._rollouts = saddle_rollout_targets(self.net, self.model, self.model.controls, self.failure, starts,
-                                                self.tau_max(), cfg.rollout_dt, self.parts, self._saddle_step)
+                                                self.tau_max(), cfg.rollout_dt, self.parts, self._saddle_step,
+                                                part_labels=cfg.rollout_head_weight > 0)
 
     def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
         cfg, step = self.config, self.global_step  # global_step already counts the finished step

@@ -100,14 +100,15 @@ def saddle_step(net: ValueNetwork, model: UncertainModel, controls: ControlBox, 
 @torch.no_grad()
 def saddle_rollout_targets(net: ValueNetwork, model: UncertainModel, controls: ControlBox, failure: Failure,
                            x0: Tensor, tau0: float, dt: float, parts: Failure | None = None,
-                           step: SaddleStep | None = None) -> RolloutTargets:
+                           step: SaddleStep | None = None, part_labels: bool = False) -> RolloutTargets:
     """Roll ``x0`` out over ``tau0`` under the network's saddle strategies and label every point passed.
 
     Both players' inputs are held over each RK4 step of length ``tau0 / ceil(tau0 / dt)`` (as the
     certification's rollouts), at ``p = grad V(x, tau0 - t)``. ``failure``: the fit's ``l`` (its edges
-    folded in, so leaving the box fails); ``parts``: its parts, for a network with heads (each point then also
-    gets every part's outcome, ``part_target``). Targets are floored like the network (``max(J, -c)``). The
-    end points (``tau = 0``, where ``V = l`` exactly) are left out. ``step``: :func:`saddle_step` of the same arguments, possibly compiled (built here if None).
+    folded in, so leaving the box fails); ``parts``: its parts, for a network with heads; ``part_labels`` (with
+    ``parts``): also give each point every part's outcome, ``part_target``. Targets are floored like the network
+    (``max(J, -c)``). The end points (``tau = 0``, where ``V = l`` exactly) are left out. ``step``:
+    :func:`saddle_step` of the same arguments, possibly compiled (built here if None).
     """
     step = step or saddle_step(net, model, controls, failure, parts)
     steps = rollout_steps(tau0, dt)
@@ -126,7 +127,7 @@ def saddle_rollout_targets(net: ValueNetwork, model: UncertainModel, controls: C
     flat = path.reshape(-1, path.shape[-1])
     outcome = later_minimum(failure(flat).reshape(path.shape[:2]))[:, :steps]
     part_outcome = None
-    if parts is not None:  # (B, steps, K), then in the points' order (step-major, as torch.cat(states))
+    if part_labels and parts is not None:  # (B, steps, K), then in the points' order (step-major, as torch.cat)
         part_outcome = later_minimum(parts(flat).reshape(*path.shape[:2], -1))[:, :steps]
         part_outcome = part_outcome.transpose(0, 1).reshape(-1, part_outcome.shape[-1])
     if net.floor is not None:
