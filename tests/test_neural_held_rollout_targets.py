@@ -8,7 +8,8 @@ from discrete_problems import keep_in, single_integrator
 
 from robustreach.grid.discrete_boxes import candidate_controls
 from robustreach.neural import ValueTrainingConfig, fit_value
-from robustreach.neural.held_rollout_targets import held_rollout_targets, hold_schedule
+from robustreach.neural.held_residual import held_backup
+from robustreach.neural.held_rollout_targets import bootstrapped_held_targets, held_rollout_targets, hold_schedule
 from robustreach.neural.networks import NetworkConfig, ValueNetwork
 from robustreach.neural.synthetic import synthetic_robust_model
 from robustreach.systems import DoubleIntegrator
@@ -78,6 +79,63 @@ def test_each_held_target_is_the_outcome_of_a_fresh_held_rollout_from_its_point(
         fresh = held_rollout_targets(net, model, failure, t.x[rows], 0.9 - 0.2 * k, 0.2, cand, 2)
         assert fresh.size == 64 * (holds - k)
         assert torch.allclose(fresh.target[:64], t.target[rows], atol=1e-5)
+
+
+def _perturbed_problem(floor=None):
+    system = DoubleIntegrator()
+    model = synthetic_robust_model(system, d1=0.4, d2=0.2)
+
+    def failure(x):
+        return torch.minimum(1.0 - x[:, 0].abs(), 2.0 - x[:, 1].abs())
+
+    torch.manual_seed(0)
+    net = ValueNetwork(NetworkConfig("siren", (32, 32)), system.domain, 1.0, floor=floor)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.3 * torch.randn(p.shape))
+    return system, model, failure, net
+
+
+@pytest.mark.parametrize("floor", [None, 0.3])
+def test_a_one_hold_bootstrapped_target_is_the_held_backup_itself(floor, one_thread):
+    system, model, failure, net = _perturbed_problem(floor)
+    x0 = system.domain.sample(64, torch.Generator().manual_seed(1))
+    cand = candidate_controls(model.controls, 5).float()
+    t = bootstrapped_held_targets(net, model, failure, x0, 0.9, 0.2, cand, 2, 1, torch.Generator().manual_seed(2))
+    assert t.size == 64 and t.starts == 0 and torch.equal(t.x, x0)
+    assert (t.tau > 0).all() and (t.tau <= 0.9).all() and t.tau.std() > 0.1  # every time-to-go, not one
+    backup = held_backup(net, model, failure, x0, t.tau, failure(x0), 0.2, cand, 2)
+    if floor is not None:  # targets are floored like the network; the backup's values are not
+        backup = backup.clamp(min=-floor)
+    assert torch.allclose(t.target, backup, atol=1e-5)
+
+
+def test_bootstrapped_targets_over_the_whole_time_to_go_are_the_full_rollouts_outcomes(one_thread):
+    # With more holds than the time-to-go has, the path ends at tau = 0, where V = l: the label is the
+    # whole-horizon outcome; points at tau = 0 are not labelled.
+    system, model, failure, net = _perturbed_problem()
+    x0 = system.domain.sample(16, torch.Generator().manual_seed(4))
+    cand = candidate_controls(model.controls, 5).float()
+    t = bootstrapped_held_targets(net, model, failure, x0, 0.9, 0.2, cand, 2, 8, torch.Generator().manual_seed(5))
+    assert (t.tau > 0).all()
+    taus0 = t.tau[:16]  # the first hold of every row comes first (row-major: one row's holds together)
+    row_starts = torch.nonzero(torch.isin(t.x, x0).all(1)).flatten()
+    assert row_starts.numel() == 16
+    checked = 0
+    for i in range(16):
+        k = int(row_starts[i])
+        full = held_rollout_targets(net, model, failure, t.x[k:k + 1], float(t.tau[k]), 0.2, cand, 2)
+        assert full.size == len(hold_schedule(float(t.tau[k]), 0.2))
+        assert torch.allclose(t.target[k:k + full.size], full.target, atol=1e-5)
+        checked += full.size
+    assert checked == t.size and taus0.numel() == 16
+
+
+def test_bootstrapped_targets_need_a_hold_fit():
+    with pytest.raises(ValueError, match="rollout_holds"):
+        ValueTrainingConfig(rollout_holds=3)
+    with pytest.raises(ValueError, match="rollout_holds"):
+        ValueTrainingConfig(hold=0.1, rollout_holds=-1)
 
 
 def test_a_held_fit_with_rollout_targets_trains_on_them(tmp_path, one_thread):

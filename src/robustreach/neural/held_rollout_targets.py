@@ -14,6 +14,14 @@ against the backup's gradient-sign adversary, and goes on from that next state. 
 ``(x_k, tau_k)``, gets ``J_k = min_{j >= k} l(x_j)``: the failure function at the sample times, as the
 backup reads it. ``J`` is no bound on the value (neither player is optimal), so it is a target next to the
 residual; the fit is certified afterwards like any other.
+
+Bootstrapped targets (``holds > 0``, :func:`bootstrapped_held_targets`): over many holds the greedy strategies
+of an approximate value fall (the cart-pole's 75 holds: even the grid's own value, read at one time-to-go, kept
+only 31-36% of its set up), so whole-horizon outcomes are low everywhere. Each start then plays only ``holds``
+holds from its own time-to-go, and the path ends on the network's value there:
+``J_k = min(l(x_k), ..., l(x_{n-1}), V(x_n, tau_n))``, the n-step target of reinforcement learning. The control
+is still chosen by the network's one-hold values, but the value the target takes is read once, holds later, so
+the best-of-noisy-estimates bias of the one-hold backup is not taken at every hold.
 """
 from __future__ import annotations
 
@@ -68,4 +76,38 @@ def held_rollout_targets(net: ValueNetwork, model: UncertainModel, failure: Fail
     return RolloutTargets(torch.cat(states), torch.cat(taus), torch.cat(ls), outcome.T.reshape(-1), B)
 
 
-__all__ = ["hold_schedule", "held_rollout_targets"]
+@torch.no_grad()
+def bootstrapped_held_targets(net: ValueNetwork, model: UncertainModel, failure: Failure, x0: Tensor, tau_max: float,
+                              dt: float, candidates: Tensor, substeps: int, holds: int,
+                              generator: torch.Generator | None = None) -> RolloutTargets:
+    """``holds``-hold rollouts of ``x0`` ``(B, n)`` under the held backup's strategies, each from its own
+    time-to-go drawn uniformly in ``(0, tau_max]``, labelled with the n-step outcome (module docstring).
+
+    A row whose time-to-go reaches 0 stops there (``V(x, 0) = l(x)``); only points with time-to-go above 0 are
+    labelled. Targets are floored like the network. No start states are singled out (``starts = 0``): the
+    points cover every time-to-go, not only the scored one.
+    """
+    if holds < 1 or not (dt > 0 and tau_max > 0):
+        raise ValueError(f"need holds >= 1, dt > 0 and tau_max > 0, got {holds}, {dt}, {tau_max}")
+    B = x0.shape[0]
+    x = x0.to(torch.float32)
+    tau = tau_max * (1.0 - torch.rand(B, generator=generator)).to(x)
+    rows = torch.arange(B, device=x.device)
+    states, taus, ls = [], [], []
+    for _ in range(holds):
+        nxt, v = held_candidates(net, model, failure, x, tau, dt, candidates, substeps)
+        states.append(x)
+        taus.append(tau)
+        ls.append(failure(x))
+        x = nxt[rows, v.argmax(1)].to(torch.float32)
+        tau = tau - torch.clamp(tau, max=dt)
+    end = net.value(x, tau, failure(x), clamp=True)
+    outcome = later_minimum(torch.stack(ls + [end], 1))[:, :-1]  # (B, holds)
+    if net.floor is not None:
+        outcome = outcome.clamp(min=-net.floor)
+    keep = torch.stack(taus, 1) > 0
+    pick = lambda items: torch.stack(items, 1)[keep]  # noqa: E731 - (B, holds, ...) -> kept points
+    return RolloutTargets(pick(states), pick(taus), pick(ls), outcome[keep], 0)
+
+
+__all__ = ["hold_schedule", "held_rollout_targets", "bootstrapped_held_targets"]

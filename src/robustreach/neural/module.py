@@ -31,7 +31,7 @@ from .config import ValueTrainingConfig
 from .networks import ValueNetwork, smallest_part
 from .held_residual import held_residual
 from .residual import hji_residual
-from .held_rollout_targets import held_rollout_targets
+from .held_rollout_targets import bootstrapped_held_targets, held_rollout_targets
 from .rollout_targets import RolloutTargets, rollout_steps, saddle_rollout_targets, saddle_step
 from .sampling import PointBatch
 from .validation import Reference, as_references, safe_set_metrics, zero_level_figure
@@ -257,6 +257,11 @@ class ValueModule(L.LightningModule):
         ``hold`` the held backup's)."""
         cfg = self.config
         starts = self.near_safe(data.rollout_starts(8 * cfg.rollout_starts).to(self.device), cfg.rollout_starts)
+        if self._held is not None and cfg.rollout_holds:  # n holds from every time-to-go, then the network
+            self._rollouts = bootstrapped_held_targets(self.net, self.model, self.failure, starts, self.tau_max(),
+                                                       cfg.hold, self._held.to(self.device), cfg.hold_substeps,
+                                                       cfg.rollout_holds, self._rollout_generator)
+            return
         if self._held is not None:  # the held backup's own strategies, hold by hold
             self._rollouts = held_rollout_targets(self.net, self.model, self.failure, starts, self.tau_max(),
                                                   cfg.hold, self._held.to(self.device), cfg.hold_substeps)
