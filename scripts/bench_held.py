@@ -46,6 +46,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--skip-base", action="store_true", help="fit the --variant settings only")
     p.add_argument("--json", help="write the results here")
+    p.add_argument("--save", type=Path, help="save each fit here as NAME_seedS.ckpt")
     return p.parse_args(argv)
 
 
@@ -115,6 +116,8 @@ def main(argv=None) -> int:
         points = grid.points()
     print(f"reference: safe share {(fixed > 0).mean():.2%} of {fixed.size} nodes", flush=True)
     rows = []
+    if args.save:
+        args.save.mkdir(parents=True, exist_ok=True)
     fits = variants(args.variant)
     if args.skip_base and args.variant:
         del fits["base"]
@@ -130,6 +133,8 @@ def main(argv=None) -> int:
             row = {"variant": name, "seed": seed, "overrides": variant, "fit_s": wall, "iou": m["iou"],
                    "outside_share_of_fit": m["false_safe"], "missed_share_of_fixed_point": 1.0 - m["recovered"],
                    "safe_share": float((v > 0).mean())}
+            if args.save:
+                row["checkpoint"] = str(value.save(args.save / f"{name}_seed{seed}.ckpt"))
             rows.append(row)
             print(json.dumps(row), flush=True)
     if args.json:

@@ -140,3 +140,46 @@ def test_reserves_certify_a_hold_on_a_shorter_horizon_where_the_final_value_cert
         for longer, other in reserves:
             if longer > t and rows.any():
                 assert (other.best(x[rows])[1] <= 0).all()
+
+
+class _ClockedValue:
+    """A value of the single integrator with a time-to-go argument that records the times it is read at."""
+
+    def __init__(self, model, horizon: float) -> None:
+        self.domain, self.state_dim, self.horizon, self.level = model.domain, 2, horizon, 0.0
+        self.grad_taus: list = []
+
+    def solved_box(self):
+        return self.domain.lo, self.domain.hi
+
+    def value(self, x, tau=None):
+        return 1.0 - x[:, 0].abs()
+
+    def gradient(self, x, tau=None):
+        self.grad_taus.append(tau)
+        return torch.stack([-torch.sign(x[:, 0]), torch.zeros_like(x[:, 0])], -1)
+
+
+def test_a_time_varying_certificate_reads_the_value_at_the_time_to_go_left():
+    from discrete_problems import single_integrator
+
+    model = single_integrator(d=0.5)  # the control wins: pushing back keeps |x| from growing
+    value, seen = _ClockedValue(model, horizon=0.3), []
+
+    def policy(x, tau_next):
+        seen.append(tau_next)
+        return -torch.sign(x[:, :1])
+
+    starts = torch.tensor([[0.4, 0.0], [-0.6, 0.0]])
+    cert = certify_sample_and_hold(value, model, 0.1, starts, steps=5, substeps=2, levels=[0.0], require="failure",
+                                   failure=lambda x: 1.0 - x[:, 0].abs(), policy=policy, time_varying=True)
+    assert cert.certified and cert.time_varying and "time-to-go left" in cert.describe()
+    assert seen == pytest.approx([0.2, 0.1, 0.0, 0.0, 0.0])  # the next sample's time-to-go, 0 past the horizon
+    assert value.grad_taus == pytest.approx([0.3, 0.25, 0.2, 0.15, 0.1, 0.05] + [0.0] * 4)  # each sub-step's own
+    # Read at the horizon throughout (the default), the policy takes the state alone and the gradient no time.
+    value.grad_taus.clear()
+    plain = certify_sample_and_hold(value, model, 0.1, starts, steps=5, substeps=2, levels=[0.0], require="failure",
+                                    failure=lambda x: 1.0 - x[:, 0].abs(), policy=lambda x: -torch.sign(x[:, :1]))
+    assert plain.certified and not plain.time_varying and set(value.grad_taus) == {None}
+    with pytest.raises(ValueError, match="time-varying"):
+        certify_sample_and_hold(value, model, 0.1, starts, steps=5, time_varying=True)

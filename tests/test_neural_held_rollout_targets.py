@@ -131,9 +131,7 @@ def test_bootstrapped_targets_over_the_whole_time_to_go_are_the_full_rollouts_ou
     assert checked == t.size and taus0.numel() == 16
 
 
-def test_bootstrapped_targets_need_a_hold_fit():
-    with pytest.raises(ValueError, match="rollout_holds"):
-        ValueTrainingConfig(rollout_holds=3)
+def test_bootstrapped_targets_take_a_count_of_holds():
     with pytest.raises(ValueError, match="rollout_holds"):
         ValueTrainingConfig(hold=0.1, rollout_holds=-1)
 

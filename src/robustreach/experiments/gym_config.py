@@ -43,8 +43,12 @@ def _default_ensemble() -> EnsembleConfig:
 
 
 def _default_value() -> ValueTrainingConfig:
-    return ValueTrainingConfig(steps=4000, batch_points=8192, pool_size=200_000, validation_interval=1000,
-                               table_resolution=31)
+    """The cart-pole's held fit (the study sets ``hold`` to the env's dt): 5 held controls, 1 RK4 sub-step, and
+    10-hold bootstrapped rollout targets, which took the quick run's fit from IoU 0.34 with the discrete-time
+    grid (66% of its set outside it) to 0.69 (26%) (README, session 29)."""
+    return ValueTrainingConfig(steps=3000, batch_points=2048, pool_size=200_000, validation_interval=1000,
+                               table_resolution=21, fields_from_table=True, hold_controls=5, hold_substeps=1,
+                               value_floor=0.3, rollout_weight=2.0, rollout_every=100, rollout_holds=10)
 
 
 def _double_pendulum_profile() -> dict:
@@ -97,8 +101,11 @@ class GymStudyConfig:
             measured: no fewer failures, larger checkpoints, so off by default).
         continuous_horizon, accuracy: the continuous-time grid solve shown for comparison.
         neural: also solve ours with the neural solver (certified for the hold); value: its training.
-        certify_samples: starts of the neural value's sample-and-hold certification and of its margin (the
-            no-grid study draws them uniform in the fitted set ``V > 0``, the cart-pole's from the box).
+        neural_hold: the neural row fits the discrete-time recursion (``value.hold`` = the env's dt), certified
+            with the policy reading the value at the time-to-go left; False: the continuous-time fit over
+            ``continuous_horizon`` with a held certificate (fails at the cart-pole's hold, README).
+        certify_samples: starts of the neural value's sample-and-hold certification (uniform in the fitted set
+            ``V > 0`` for a held fit; from the box for the continuous-time one) and of its margin.
         certify_holds: holds each certification rollout lasts (0: ``holds``; the double pendulum: its 5 s episode).
         slice_dims: the two states of the sets' slice figure (the others at 0).
         episodes, steps: closed loop per policy and filter (the env's own dt per step).
@@ -129,8 +136,9 @@ class GymStudyConfig:
     continuous_horizon: float = 1.0
     accuracy: str = "high"
     neural: bool = True
+    neural_hold: bool = True
     value: ValueTrainingConfig = field(default_factory=_default_value)
-    certify_samples: int = 2000
+    certify_samples: int = 200
     certify_holds: int = 0
     slice_dims: list[int] = field(default_factory=lambda: [0, 1])
     episodes: int = 200
@@ -170,7 +178,7 @@ class GymStudyConfig:
         v = self.value
         # The no-grid study's certificate rolls out every start (see its profile): 100 starts there.
         return replace(self, grid_shape=[21] * len(self.grid_shape), episodes=50,
-                       certify_samples=min(self.certify_samples, 500 if self.grid_shape else 100),
+                       certify_samples=min(self.certify_samples, 100),
                        ensemble=replace(self.ensemble, max_epochs=30),
                        value=replace(v, steps=min(v.steps, 1500), batch_points=min(v.batch_points, 4096),
                                      pool_size=min(v.pool_size, 50_000), validation_interval=500,

@@ -25,29 +25,37 @@ NEURAL_SETS = {"ours_neural": ("ours", "robust_neural.ckpt", "ours_neural_filter
                "mean_neural": ("mean", "mean_neural.ckpt", "mean_filter")}
 
 
+def held_set(model, system, cfg: GymStudyConfig, dt: float, reference=None):
+    """``(value, filter, record)``: one held neural fit of ``model`` over ``cfg.holds`` holds, its level certified
+    for ``cfg.certify_holds`` holds (0: the fit's own horizon, where the certificate's policy reads the value at
+    the time-to-go left, the strategy a finite-horizon value promises; beyond it, as the double pendulum's 5 s
+    episode over a 1 s value, the filter's own look-ahead at the horizon). ``reference``: a value the fit
+    validates against (the cart-pole's discrete-time grid)."""
+    from ..neural.fit import fit_value
+
+    holds = cfg.certify_holds or cfg.holds
+    neural = fit_value(model, system, cfg.holds * dt, replace(cfg.value, hold=dt), reference=reference,
+                       trainer_kwargs=device_arguments(cfg.trainer), system=system.describe())
+    cert, filt, record = certify_held_neural(neural, model, dt, system.failure, cfg.certify_samples, holds, cfg.seed,
+                                             cfg.controls_per_axis, cfg.substeps, time_varying=holds <= cfg.holds)
+    record = {**record, "train_time_s": neural.info.get("train_time_s"),
+              "filter": "one-hold look-ahead on the neural value (gradient-sign adversary)"}
+    return neural, filt, record
+
+
 def neural_sets(models: dict, system, cfg: GymStudyConfig, dt: float, out: Path, metrics: dict, lap, log):
     """``(values, filters)`` of ours and mean dynamics by the held neural fit (module docstring); writes their
     checkpoints into ``out`` and each certificate into ``metrics["neural"][set]``; ``lap(name, since)``
     records a stage's wall time."""
-    from ..neural.fit import fit_value
-
-    training = replace(cfg.value, hold=dt)
-    horizon = cfg.holds * dt
     values, filters = {}, {}
     metrics["neural"] = {}
     for name, (kind, file, filter_name) in NEURAL_SETS.items():
         started = time.perf_counter()
-        neural = fit_value(models[kind], system, horizon, training, trainer_kwargs=device_arguments(cfg.trainer),
-                           system=system.describe())
-        cert, filt, record = certify_held_neural(neural, models[kind], dt, system.failure, cfg.certify_samples,
-                                                 cfg.certify_holds or cfg.holds, cfg.seed, cfg.controls_per_axis,
-                                                 cfg.substeps)
+        neural, filt, record = held_set(models[kind], system, cfg, dt)
         neural.save(out / file)
         values[name], filters[filter_name] = neural, filt
-        metrics["neural"][name] = {**record, "train_time_s": neural.info.get("train_time_s"),
-                                   "wall_s": time.perf_counter() - started,
-                                   "filter": "one-hold look-ahead on the neural value (gradient-sign adversary)"}
-        log(f"{name}: held neural fit over {cfg.holds} holds; {cert.describe()}")
+        metrics["neural"][name] = {**record, "wall_s": time.perf_counter() - started}
+        log(f"{name}: held neural fit over {cfg.holds} holds; {record['certificate']}")
         lap(f"{name}_s", started)
     return values, filters
 
@@ -57,4 +65,4 @@ def share_points(system, count: int, seed: int) -> torch.Tensor:
     return system.domain.sample(count, generator=torch.Generator().manual_seed(seed + 11))
 
 
-__all__ = ["NEURAL_SETS", "neural_sets", "share_points"]
+__all__ = ["NEURAL_SETS", "held_set", "neural_sets", "share_points"]

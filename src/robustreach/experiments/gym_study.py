@@ -47,7 +47,7 @@ from .common import calibration_entry, device_arguments, load_solve, plain_confi
 from .gym_config import GymStudyConfig
 from .gym_episodes import BatchPolicy, run_episodes
 from .gym_figures import plot_episode_pair, plot_set_slice
-from .gym_neural import neural_sets, share_points
+from .gym_neural import held_set, neural_sets, share_points
 
 FILTERS = ("mean_filter", "ours_grid_filter", "ours_neural_filter", "ours_continuous_filter", "calibrated_grid_filter")
 
@@ -182,7 +182,9 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
 def _grid_sets(models: dict, system, grid: Grid, cfg: GymStudyConfig, dt: float, out: Path, reused: set, metrics: dict,
                lap, log) -> tuple[dict, dict]:
     """The discrete-time grid sets (ours, the recommended one; mean; calibrated), the continuous-time grid set
-    and, with ``cfg.neural``, ours by the neural solver (continuous time, level certified for the hold)."""
+    and, with ``cfg.neural``, ours by the neural solver: the held fit of the discrete-time recursion, validated
+    against ours' grid (``cfg.neural_hold``, :func:`~.gym_neural.held_set`), or the continuous-time fit with its
+    level certified for the hold (:func:`_neural`)."""
     t = time.perf_counter()
     values = {}
     for name, kind in (("ours_grid", "ours"), ("mean_grid", "mean"), ("calibrated_grid", "calibrated")):
@@ -209,8 +211,13 @@ def _grid_sets(models: dict, system, grid: Grid, cfg: GymStudyConfig, dt: float,
                "calibrated_grid_filter": DiscreteSafetyFilter(values["calibrated_grid"], **held),
                "ours_continuous_filter": SafetyFilter(values["ours_continuous"], outside="safe")}
     if cfg.neural:
-        neural, filters["ours_neural_filter"] = _neural(models["ours"], system, cfg, dt, values["ours_continuous"], grid,
-                                                        metrics, log)
+        if cfg.neural_hold:
+            neural, filters["ours_neural_filter"], metrics["neural"] = held_set(models["ours"], system, cfg, dt,
+                                                                                reference=values["ours_grid"])
+            log(f"neural: held fit over {cfg.holds} holds; {metrics['neural']['certificate']}")
+        else:
+            neural, filters["ours_neural_filter"] = _neural(models["ours"], system, cfg, dt, values["ours_continuous"],
+                                                            grid, metrics, log)
         neural.save(out / "robust_neural.ckpt")
         values["ours_neural"] = neural
         t = lap("neural_s", t)
@@ -271,7 +278,9 @@ def _starts(safety_filter, count: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def _neural(model, system, cfg: GymStudyConfig, dt: float, reference, grid: Grid, metrics: dict, log):
-    """Ours with the neural solver (continuous time), its level certified for the hold, and its filter.
+    """Ours with the neural solver in continuous time (``neural_hold=False``), its level certified for the hold,
+    and its filter. Measured on the cart-pole (README): no level is certified, and the filter fails 97-98% of
+    episodes; no continuous-time value works at this hold, not even the grid's.
 
     The level: raised until held-control worst-case rollouts on the learned model (the value's own safety
     controller held for ``dt``) avoid the failure set for ``cfg.holds`` holds from every tested start above
@@ -283,7 +292,7 @@ def _neural(model, system, cfg: GymStudyConfig, dt: float, reference, grid: Grid
     from ..grid.discrete_certify import certify_sample_and_hold
     from ..neural.fit import fit_value
 
-    neural = fit_value(model, system, cfg.continuous_horizon, cfg.value, reference=reference,
+    neural = fit_value(model, system, cfg.continuous_horizon, replace(cfg.value, rollout_holds=0), reference=reference,
                        trainer_kwargs=device_arguments(cfg.trainer), system=system.describe())
     cert = certify_sample_and_hold(neural, model, dt, cfg.certify_samples, steps=cfg.holds, substeps=cfg.substeps,
                                    require="failure", failure=system.failure, seed=cfg.seed)

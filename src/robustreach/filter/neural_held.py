@@ -33,21 +33,23 @@ class NeuralHeldStep:
         self.candidates = np.asarray(candidates, np.float64).reshape(-1, value.controls.dim)
         self.model = model if model is not None else value.as_uncertain_model()
 
-    def worst_next(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """``(B,)`` float64: the worst next value of each row's control ``u`` held from ``x``."""
+    def worst_next(self, x: np.ndarray, u: np.ndarray, tau_next: float | None = None) -> np.ndarray:
+        """``(B,)`` float64: the worst next value of each row's control ``u`` held from ``x``, read at the
+        time-to-go ``tau_next`` (default: the full horizon, as the filter reads it)."""
         xs = torch.as_tensor(np.asarray(x), dtype=torch.float32)
         us = torch.as_tensor(np.asarray(u), dtype=torch.float32).reshape(xs.shape[0], -1)
         B = xs.shape[0]
         hold = torch.full((B,), self.dt)
-        tau = torch.full((B,), float(self.value.horizon))
+        tau = torch.full((B,), float(self.value.horizon if tau_next is None else tau_next))
         v = worst_held_values(self.value.net, self.model, self.value.failure, xs, us, hold, tau, self.substeps)
         return v.double().numpy()
 
-    def best(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(u (B, m), W (B,))``: the candidate with the highest worst next value, and that value."""
+    def best(self, x: np.ndarray, tau_next: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(u (B, m), W (B,))``: the candidate with the highest worst next value (at ``tau_next``, default the
+        horizon), and that value."""
         x = np.asarray(x, np.float64)
         B, C = x.shape[0], self.candidates.shape[0]
-        w = self.worst_next(np.repeat(x, C, 0), np.tile(self.candidates, (B, 1))).reshape(B, C)
+        w = self.worst_next(np.repeat(x, C, 0), np.tile(self.candidates, (B, 1)), tau_next).reshape(B, C)
         k = w.argmax(1)
         return self.candidates[k], w[np.arange(B), k]
 

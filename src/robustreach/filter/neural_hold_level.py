@@ -50,9 +50,14 @@ def held_filter(value: Any, model: UncertainModel | None, dt: float, controls_pe
 
 def certify_held_neural(value: Any, model: UncertainModel | None, dt: float, failure: Callable[[Tensor], Tensor],
                         starts: int, holds: int, seed: int = 0, controls_per_axis: int = 9,
-                        substeps: int = 4) -> tuple[HoldCertificate, DiscreteSafetyFilter, dict]:
+                        substeps: int = 4, time_varying: bool = False
+                        ) -> tuple[HoldCertificate, DiscreteSafetyFilter, dict]:
     """``(certificate, filter, record)``: the level at which ``holds`` worst-case held-control rollouts on
     ``model`` under the filter's best control avoid ``failure`` from ``starts`` states uniform in the set.
+
+    ``time_varying``: the rollouts' control is the same look-ahead read at the time-to-go left (``V(., T - (k + 1)
+    dt)`` after hold ``k``), the strategy a finite-horizon value promises
+    (:func:`~robustreach.grid.discrete_certify.certify_sample_and_hold`); the filter itself reads ``V(., T)``.
 
     Sets ``value.level`` to the certificate's level and adds the certificate, with the filter it was checked under
     (``filter_controls_per_axis``, ``filter_substeps``: what :func:`~robustreach.filter.load_filter` rebuilds), to
@@ -60,10 +65,12 @@ def certify_held_neural(value: Any, model: UncertainModel | None, dt: float, fai
     certificate's figures for a report.
     """
     filt = held_filter(value, model, dt, controls_per_axis, substeps)
-    policy = lambda x, s=filt.step: torch.as_tensor(s.best(x.double().numpy())[0])  # noqa: E731
+    def policy(x: Tensor, tau_next: float | None = None) -> Tensor:
+        return torch.as_tensor(filt.step.best(x.double().numpy(), tau_next)[0])
+
     xs, proposals = starts_in_set(value, starts, seed)
     cert = certify_sample_and_hold(value, model, dt, xs, steps=holds, substeps=substeps, require="failure",
-                                   failure=failure, policy=policy, seed=seed)
+                                   failure=failure, policy=policy, seed=seed, time_varying=time_varying)
     value.level = cert.level
     value.info["sample_and_hold"] = {**value.info.get("sample_and_hold", {}), "dt": dt,
                                      "certificate": cert.describe(), "certified": cert.certified,
@@ -71,6 +78,7 @@ def certify_held_neural(value: Any, model: UncertainModel | None, dt: float, fai
     record = {"certificate": cert.describe(), "level": cert.level, "certified": cert.certified,
               "levels": cert.levels, "starts_above": cert.starts_above, "refuted": cert.refuted,
               "certify_starts": int(xs.shape[0]), "certify_proposals": proposals, "holds": holds,
+              "time_varying": time_varying,
               "controls": int(np.asarray(filt.step.candidates).shape[0])}
     return cert, filt, record
 

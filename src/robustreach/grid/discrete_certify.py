@@ -14,6 +14,15 @@ finitely many adversaries. What it checks, per start ``x0`` with ``V(x0) > level
 ``require="set"``: every sample state stays in ``{V > level}``; ``"failure"``: no sub-step state enters
 the failure set ``{l < 0}``. Leaving the domain through a non-periodic edge always refutes. The level
 returned is the lowest tested level that no rollout refuted.
+
+``time_varying``: a value of a finite-horizon problem promises, from ``V(x0, T) > 0``, a strategy that reads
+the value at the time-to-go left, ``V(., T - k dt)`` at hold ``k``. Read at ``T`` throughout instead, a set that
+still shrinks with the horizon is not invariant, and the check refutes even the rigorous grid value: the quick
+cart-pole run's 75-hold discrete-time grid, under its own box-enclosing best control, had 28 of 50 starts
+uniform in its set refuted at level 0 (session 29). With ``time_varying`` the policy is called as
+``policy(x, tau_next)`` with the time-to-go at the next sample, the gradient adversary reads ``grad V(., tau)``
+at the sub-step's own time-to-go, and ``require="set"`` checks ``V(x_k, T - k dt)``. It needs a value with a
+time-to-go argument (a :class:`~robustreach.neural.value.NeuralValue`). Past the horizon the time-to-go stays 0.
 """
 from __future__ import annotations
 
@@ -52,11 +61,14 @@ class HoldCertificate:
     adversaries: tuple[str, ...]
     rollouts_per_start: int
     info: dict = field(default_factory=dict)
+    time_varying: bool = False
 
     def describe(self) -> str:
+        policy = ", the policy reading the value at the time-to-go left" if self.time_varying else ""
         return (f"sample-and-hold level {self.level:.4g} ({'certified' if self.certified else 'NOT certified'}): "
                 f"{self.rollouts_per_start} worst-case rollouts a start ({', '.join(self.adversaries)}), "
-                f"{self.steps} holds of {self.dt:g} s ({self.substeps} RK4 sub-steps each), require={self.require}")
+                f"{self.steps} holds of {self.dt:g} s ({self.substeps} RK4 sub-steps each), require={self.require}"
+                f"{policy}")
 
 
 def _failure_of(value: ValueFunction) -> Callable[[Tensor], Tensor]:
@@ -86,13 +98,14 @@ def certify_sample_and_hold(value: ValueFunction, model: UncertainModel | None, 
                             failure: Callable[[Tensor], Tensor] | None = None,
                             policy: Callable[[Tensor], Tensor] | None = None,
                             adversaries: Sequence[str] = ADVERSARIES, corner_rollouts: int = 2,
-                            seed: int = 0) -> HoldCertificate:
+                            seed: int = 0, time_varying: bool = False) -> HoldCertificate:
     """Raise ``value``'s level until worst-case held-control rollouts on ``model`` stay inside (module docstring).
 
     model: the learned uncertain model (None: the value's own ``fields``). samples: start states ``(B, n)``
     or a count drawn uniformly from the solved box. levels: explicit levels, or a count (``value.level``
     and quantiles of ``V`` over the starts above it). policy: the held control at a sample state (default:
-    the discrete solver's best control for a discrete grid value, else ``value.safe_control``).
+    the discrete solver's best control for a discrete grid value, else ``value.safe_control``; with
+    ``time_varying``, required, and called as ``policy(x, tau_next)``: module docstring).
     Returns a :class:`HoldCertificate`; it does not change ``value.level`` (set it from ``.level``).
     """
     if not (dt > 0 and steps >= 1 and substeps >= 1):
@@ -102,6 +115,9 @@ def certify_sample_and_hold(value: ValueFunction, model: UncertainModel | None, 
     bad = [a for a in adversaries if a not in ADVERSARIES]
     if bad or not adversaries:
         raise ValueError(f"adversaries must be a non-empty selection of {ADVERSARIES}, got {tuple(adversaries)}")
+    if time_varying and (policy is None or getattr(value, "horizon", None) is None):
+        raise ValueError("a time-varying certificate needs a policy(x, tau_next) and a value with a horizon "
+                         "and a time-to-go argument (a NeuralValue)")
     gen = torch.Generator().manual_seed(seed)
     domain, n = value.domain, value.state_dim
     lo, hi = (torch.as_tensor(b, dtype=torch.float64) for b in value.solved_box())
@@ -136,10 +152,19 @@ def certify_sample_and_hold(value: ValueFunction, model: UncertainModel | None, 
     worst = torch.full((x.shape[0],), float("inf"), dtype=torch.float64)  # min V (set) or min l (failure)
     left = torch.zeros(x.shape[0], dtype=torch.bool)
     h = dt / substeps
-    for _ in range(steps if x.shape[0] else 0):  # no start above the lowest level: nothing to roll out
-        u = act(clamp(x).float()).double().reshape(x.shape[0], -1)
-        for _ in range(substeps):
-            p = value.gradient(clamp(x).float()).double()
+    horizon = float(getattr(value, "horizon", 0.0) or 0.0)
+
+    def left_at(t: float) -> float:  # the time-to-go after t seconds of the rollout
+        return max(horizon - t, 0.0)
+
+    def grad(z: Tensor, t: float) -> Tensor:
+        return (value.gradient(z, left_at(t)) if time_varying else value.gradient(z)).double()
+
+    for k in range(steps if x.shape[0] else 0):  # no start above the lowest level: nothing to roll out
+        xs = clamp(x).float()
+        u = (act(xs, left_at((k + 1) * dt)) if time_varying else act(xs)).double().reshape(x.shape[0], -1)
+        for j in range(substeps):
+            p = grad(clamp(x).float(), k * dt + j * h)
             s1 = torch.where(corner[:, None], torch.randint(0, 2, p.shape, generator=gen).double() * 2 - 1, -torch.sign(p))
             pu = p[:, :, None] * u[:, None, :]
             s2 = torch.where(corner[:, None, None], torch.randint(0, 2, pu.shape, generator=gen).double() * 2 - 1,
@@ -153,7 +178,9 @@ def certify_sample_and_hold(value: ValueFunction, model: UncertainModel | None, 
             if require == "failure":
                 worst = torch.minimum(worst, fail(clamp(x).float()).double())
         if require == "set":
-            worst = torch.minimum(worst, value.value(clamp(x).float()).double())
+            z = clamp(x).float()
+            v_next = value.value(z, left_at((k + 1) * dt)) if time_varying else value.value(z)
+            worst = torch.minimum(worst, v_next.double())
     worst = torch.where(left, torch.full_like(worst, -float("inf")), worst).reshape(R, -1).amin(0)
 
     counts, refuted = [], []
@@ -166,7 +193,7 @@ def certify_sample_and_hold(value: ValueFunction, model: UncertainModel | None, 
     pick = ok[0] if ok else len(cand) - 1
     return HoldCertificate(level=cand[pick], certified=bool(ok), levels=cand, starts_above=counts, refuted=refuted,
                            dt=float(dt), substeps=int(substeps), steps=int(steps), require=require,
-                           adversaries=tuple(adversaries), rollouts_per_start=R)
+                           adversaries=tuple(adversaries), rollouts_per_start=R, time_varying=time_varying)
 
 
 __all__ = ["certify_sample_and_hold", "HoldCertificate", "ADVERSARIES"]

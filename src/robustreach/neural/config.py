@@ -111,8 +111,11 @@ class ValueTrainingConfig:
     aims at a lower quantile of the outcomes, since the network's disturbance is not the worst one). With
     ``hold``, the rollouts play the held backup's own strategies hold by hold (the best candidate against the
     gradient-sign adversary; ``rollout_dt`` is then unused: :mod:`robustreach.neural.held_rollout_targets`).
-    ``rollout_holds > 0`` (with ``hold``; 0 = the whole horizon): each start plays that many holds from a
-    time-to-go drawn in ``(0, tau_max]`` and its path ends on the network's value (n-step targets).
+    ``rollout_holds > 0`` (a held fit only; continuous time ignores it; 0 = the whole horizon): each start plays
+    that many holds from a time-to-go drawn in ``(0, tau_max]`` and its path ends on the network's value (n-step
+    targets, :func:`~robustreach.neural.held_rollout_targets.bootstrapped_held_targets`). Measured on the quick
+    cart-pole run (75 holds, session 29): IoU with the discrete-time grid 0.34 residual alone, 0.61 / 0.69 / 0.66
+    with 5 / 10 / 20 holds.
     ``rollout_head_weight > 0`` (with ``heads="parts"``; 0 = off) adds this weight times the same error, averaged
     over heads and points, of every head against its own part's outcome on the rollouts (``l_k``'s minimum along
     the path under the same strategies), where that outcome lies below ``J + rollout_band``; above it, a head is
@@ -240,9 +243,8 @@ class ValueTrainingConfig:
                 self.rollout_head_weight and (not self.rollout_weight or self.heads != "parts")):
             raise ValueError(f"rollout_head_weight must be a finite number >= 0, and above 0 only with "
                              f"rollout_weight > 0 and heads='parts', got {self.rollout_head_weight}")
-        if self.rollout_holds < 0 or (self.rollout_holds and not self.hold > 0):
-            raise ValueError(f"rollout_holds must be >= 0 (0 = whole horizon), and above 0 only with hold > 0, got "
-                             f"{self.rollout_holds}")
+        if self.rollout_holds < 0:
+            raise ValueError(f"rollout_holds must be >= 0 (0 = the whole horizon), got {self.rollout_holds}")
         if not 0.0 <= self.rollout_from < 1.0:
             raise ValueError(f"rollout_from must lie in [0, 1), got {self.rollout_from}")
         if not 0.0 <= self.curriculum_fraction <= 1.0:
