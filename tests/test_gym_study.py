@@ -23,17 +23,21 @@ from robustreach.neural.config import ValueTrainingConfig  # noqa: E402
 from robustreach.systems import make_system  # noqa: E402
 
 
+def tiny_gym_config(**kw) -> GymStudyConfig:
+    """The cart-pole study on a budget of seconds (``kw``: further GymStudyConfig settings)."""
+    base = GymStudyConfig(**kw)
+    return replace(base, collection=GymCollectConfig(samples=1500, hold=2, run_steps=10, labels="central"),
+                   calibration_samples=300, ensemble=EnsembleConfig(hidden=[32, 32], lr=3e-3, max_epochs=8),
+                   grid_shape=[11, 11, 11, 11], holds=3, controls_per_axis=3, continuous_horizon=0.1,
+                   certify_samples=16, episodes=6, steps=15,
+                   value=replace(base.value, steps=20, batch_points=256, pool_size=2000, validation_interval=10,
+                                 table_resolution=9, compile=False))
+
+
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("gym")
-    base = GymStudyConfig()
-    cfg = replace(base, collection=GymCollectConfig(samples=1500, hold=2, run_steps=10, labels="central"),
-                  calibration_samples=300, ensemble=EnsembleConfig(hidden=[32, 32], lr=3e-3, max_epochs=8),
-                  grid_shape=[11, 11, 11, 11], holds=3, controls_per_axis=3, continuous_horizon=0.1,
-                  certify_samples=16, episodes=6, steps=15,
-                  value=replace(base.value, steps=20, batch_points=256, pool_size=2000, validation_interval=10,
-                                table_resolution=9, compile=False))
-    metrics = run_gym_study(cfg, out, log=lambda *_: None)
+    metrics = run_gym_study(tiny_gym_config(), out, log=lambda *_: None)
     return json.loads((out / "metrics.json").read_text()), metrics, out
 
 

@@ -43,9 +43,14 @@ def _default_ensemble() -> EnsembleConfig:
 
 
 def _default_value() -> ValueTrainingConfig:
-    """The cart-pole's held fit (the study sets ``hold`` to the env's dt): 5 held controls, 1 RK4 sub-step, and
-    10-hold bootstrapped rollout targets, which took the quick run's fit from IoU 0.34 with the discrete-time
-    grid (66% of its set outside it) to 0.69 (26%) (README, session 29)."""
+    return ValueTrainingConfig(steps=4000, batch_points=8192, pool_size=200_000, validation_interval=1000,
+                               table_resolution=31)
+
+
+def _held_value() -> ValueTrainingConfig:
+    """The cart-pole's held fit with ``neural_hold`` (the study sets ``hold`` to the env's dt): 5 held controls,
+    1 RK4 sub-step, and 10-hold bootstrapped rollout targets, which took the quick run's fit from IoU 0.34 with
+    the discrete-time grid (66% of its set outside it) to 0.69 (26%) (README, session 29)."""
     return ValueTrainingConfig(steps=3000, batch_points=2048, pool_size=200_000, validation_interval=1000,
                                table_resolution=21, fields_from_table=True, hold_controls=5, hold_substeps=1,
                                value_floor=0.3, rollout_weight=2.0, rollout_every=100, rollout_holds=10)
@@ -101,9 +106,12 @@ class GymStudyConfig:
             measured: no fewer failures, larger checkpoints, so off by default).
         continuous_horizon, accuracy: the continuous-time grid solve shown for comparison.
         neural: also solve ours with the neural solver (certified for the hold); value: its training.
-        neural_hold: the neural row fits the discrete-time recursion (``value.hold`` = the env's dt), certified
-            with the policy reading the value at the time-to-go left; False: the continuous-time fit over
-            ``continuous_horizon`` with a held certificate (fails at the cart-pole's hold, README).
+        neural_hold: the neural row fits the discrete-time recursion (``value.hold`` = the env's dt; a ``value``
+            and ``certify_samples`` left at their defaults become the held recipe's, 3,000 steps and 200 starts),
+            certified with the policy reading the value at the time-to-go left. Default False: the
+            continuous-time fit over ``continuous_horizon`` with a held certificate. Measured on the quick run
+            (README, session 29): neither is certified; the held row fails 40% / 48% of episodes against 98%,
+            and makes the quick run 17.9 min instead of 4.9.
         certify_samples: starts of the neural value's sample-and-hold certification (uniform in the fitted set
             ``V > 0`` for a held fit; from the box for the continuous-time one) and of its margin.
         certify_holds: holds each certification rollout lasts (0: ``holds``; the double pendulum: its 5 s episode).
@@ -136,9 +144,9 @@ class GymStudyConfig:
     continuous_horizon: float = 1.0
     accuracy: str = "high"
     neural: bool = True
-    neural_hold: bool = True
+    neural_hold: bool = False
     value: ValueTrainingConfig = field(default_factory=_default_value)
-    certify_samples: int = 200
+    certify_samples: int = 2000
     certify_holds: int = 0
     slice_dims: list[int] = field(default_factory=lambda: [0, 1])
     episodes: int = 200
@@ -150,16 +158,20 @@ class GymStudyConfig:
 
     def __post_init__(self) -> None:
         """Apply the env's :data:`PROFILES` entry to every setting still at its cart-pole default (so
-        ``--env InvertedDoublePendulum-v5`` alone runs the double pendulum's study)."""
+        ``--env InvertedDoublePendulum-v5`` alone runs the double pendulum's study), then, with ``neural_hold``
+        on a grid study, the held recipe to a ``value`` and ``certify_samples`` still at theirs."""
         make = PROFILES.get(self.env)
-        if make is None:
-            return
-        profile = make()
+        profile = make() if make is not None else {}
         for f in fields(self):
             value = profile.get(f.name, MISSING)
             default = f.default if f.default is not MISSING else f.default_factory()  # type: ignore[misc]
             if value is not MISSING and getattr(self, f.name) == default:
                 setattr(self, f.name, value)
+        if self.neural_hold and self.grid_shape:
+            if self.value == _default_value():
+                self.value = _held_value()
+            if self.certify_samples == 2000:
+                self.certify_samples = 200
 
     def declaration(self) -> dict:
         if isinstance(self.system, str):
@@ -178,7 +190,7 @@ class GymStudyConfig:
         v = self.value
         # The no-grid study's certificate rolls out every start (see its profile): 100 starts there.
         return replace(self, grid_shape=[21] * len(self.grid_shape), episodes=50,
-                       certify_samples=min(self.certify_samples, 100),
+                       certify_samples=min(self.certify_samples, 500 if self.grid_shape and not self.neural_hold else 100),
                        ensemble=replace(self.ensemble, max_epochs=30),
                        value=replace(v, steps=min(v.steps, 1500), batch_points=min(v.batch_points, 4096),
                                      pool_size=min(v.pool_size, 50_000), validation_interval=500,

@@ -1,0 +1,43 @@
+"""The cart-pole study's held neural row (``neural_hold``): the discrete-time recursion fitted by the neural
+solver, its level certified with the policy reading the value at the time-to-go left."""
+import json
+
+import pytest
+
+pytest.importorskip("gymnasium")
+pytest.importorskip("mujoco")
+
+from test_gym_study import tiny_gym_config  # noqa: E402
+
+from robustreach.checkpoints import load_value  # noqa: E402
+from robustreach.experiments.gym_config import GymStudyConfig  # noqa: E402
+from robustreach.experiments.gym_study import run_gym_study  # noqa: E402
+from robustreach.neural.config import ValueTrainingConfig  # noqa: E402
+
+
+def test_the_held_row_takes_the_held_recipe_unless_the_user_set_one():
+    held = GymStudyConfig(neural_hold=True)
+    assert held.value.rollout_holds > 0 and held.value.hold_controls == 5 and held.certify_samples == 200
+    assert GymStudyConfig().value.rollout_holds == 0 and GymStudyConfig().certify_samples == 2000
+    mine = ValueTrainingConfig(steps=7)
+    assert GymStudyConfig(neural_hold=True, value=mine, certify_samples=9).value is mine
+    assert GymStudyConfig(neural_hold=True).quick().certify_samples == 100
+    # The double pendulum's own profile (no grid) is not replaced by the cart-pole's held recipe.
+    dp = GymStudyConfig(env="InvertedDoublePendulum-v5", neural_hold=True)
+    assert dp.value.batch_points == 512 and dp.value.rollout_holds == 0
+
+
+def test_the_held_neural_row_is_a_held_fit_with_a_time_varying_certificate(tmp_path):
+    metrics = run_gym_study(tiny_gym_config(neural_hold=True), tmp_path, log=lambda *_: None)
+    on_disk = json.loads((tmp_path / "metrics.json").read_text())
+    record = on_disk["neural"]
+    assert record["time_varying"] is True and record["holds"] == 3
+    assert record["certificate"].endswith("the policy reading the value at the time-to-go left")
+    neural = load_value(tmp_path / "robust_neural.ckpt")
+    assert neural.info["sample_and_hold"]["dt"] == pytest.approx(on_disk["dt"])
+    assert neural.level == pytest.approx(record["level"])
+    assert neural.info["training"]["rollout_holds"] > 0
+    for policy in ("random", "push"):
+        assert on_disk["policies"][policy]["failure_rate"]["ours_neural_filter"] is not None or \
+            on_disk["starts"]["ours_neural_filter"] == 0
+    assert metrics["safe_share"]["ours_neural"] == pytest.approx(on_disk["safe_share"]["ours_neural"])
