@@ -178,6 +178,7 @@ def test_fit_value_with_a_hold_is_levelled_for_its_hold_and_loads_with_the_held_
     held = f.value_function.info["sample_and_hold"]
     assert isinstance(f, DiscreteSafetyFilter) and f.dt == pytest.approx(0.1)
     assert "4 holds of 0.1 s" in held["certificate"] and isinstance(held["certified"], bool)
+    assert held["certificate"].endswith("the time-to-go left")  # over its own horizon: the finite-horizon policy
     assert f"level {f.level:.4g}" in held["certificate"]  # the stored level is the certificate's
 
 

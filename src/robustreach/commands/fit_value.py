@@ -56,8 +56,9 @@ def fit_value_command(system: SystemConfig, model: BoundsConfig, value, trainer:
         from ..filter.neural_hold_level import certify_held_neural
         from ..grid.discrete import hold_count
 
+        # over the value's own horizon, so with the policy that reads it at the time-to-go left
         cert, _, _ = certify_held_neural(neural, uncertain, value.hold, plant.failure, certify,
-                                         hold_count(horizon, value.hold), seed=value.seed)
+                                         hold_count(horizon, value.hold), seed=value.seed, time_varying=True)
         print(cert.describe())
         if not cert.certified:
             warnings.warn("fit-value: no tested level survived the held-control rollouts; the stored level is the "

@@ -190,7 +190,8 @@ class GymStudyConfig:
         v = self.value
         # The no-grid study's certificate rolls out every start (see its profile): 100 starts there.
         return replace(self, grid_shape=[21] * len(self.grid_shape), episodes=50,
-                       certify_samples=min(self.certify_samples, 500 if self.grid_shape and not self.neural_hold else 100),
+                       certify_samples=min(self.certify_samples,
+                                           500 if self.grid_shape and not self.neural_hold else 100),
                        ensemble=replace(self.ensemble, max_epochs=30),
                        value=replace(v, steps=min(v.steps, 1500), batch_points=min(v.batch_points, 4096),
                                      pool_size=min(v.pool_size, 50_000), validation_interval=500,
