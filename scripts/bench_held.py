@@ -4,7 +4,8 @@ The held fit (``ValueTrainingConfig.hold``) estimates the discrete-time robust v
 and fitted value iteration drifts optimistic (README, sessions 8-9). This bench fits it on a problem where a grid
 still fits, iterates the same one-hold backup on the grid's nodes
 (:func:`robustreach.neural.held_fixed_point.held_fixed_point`) and scores the fit's set against that fixed
-point: IoU and the share of the fit's set outside it (optimism), for each ``--set`` variant side by side.
+point: IoU and the share of the fit's set outside it (optimism), for each ``--variant`` side by side
+(``--set``: overrides of the base every fit starts from).
 
 Default problem: the shipped robust pendulum (``checkpoints/pendulum/ensemble.ckpt``, ours alpha = gamma = 3),
 holds of 0.05 s over 0.7 s (14 holds), 9 held controls, a 201^2 grid. ``--variant NAME:KEY=VALUE,...``
@@ -12,8 +13,8 @@ adds a fit; ``base`` is the script's defaults (session 9's setting: 1,500 steps 
 
 ``--run DIR``: a gym study's run instead (``robustreach reproduce gym ... --out DIR``): its ensemble (ours),
 its declared system, hold and horizon, scored against the run's own discrete-time grid (``robust_grid.npz``,
-the rigorous box recursion, whose set lies inside the backup's fixed point) on that grid's nodes; no fixed
-point is iterated (at 4-D it takes about 20 min on 15^4 nodes).
+the rigorous box recursion; on the pendulum its set lies inside the backup's fixed point, session 9) on that
+grid's nodes; no fixed point is iterated (at 4-D it takes about 20 min on 15^4 nodes).
 
     python scripts/bench_held.py --threads 1
     python scripts/bench_held.py --variant 'targets:rollout_weight=2.0,rollout_every=100'
