@@ -48,8 +48,7 @@ def test_against_a_stronger_disturbance_the_held_strategies_lose_the_closed_form
     assert torch.allclose(t.l, keep_in(t.x))
 
 
-@pytest.mark.parametrize("floor", [None, 0.3])
-def test_each_held_target_is_the_outcome_of_a_fresh_held_rollout_from_its_point(floor, one_thread):
+def _perturbed_problem(floor=None):
     system = DoubleIntegrator()
     model = synthetic_robust_model(system, d1=0.4, d2=0.2)
 
@@ -61,6 +60,12 @@ def test_each_held_target_is_the_outcome_of_a_fresh_held_rollout_from_its_point(
     with torch.no_grad():  # a correction far from zero, so the strategies depend on the network
         for p in net.parameters():
             p.add_(0.3 * torch.randn(p.shape))
+    return system, model, failure, net
+
+
+@pytest.mark.parametrize("floor", [None, 0.3])
+def test_each_held_target_is_the_outcome_of_a_fresh_held_rollout_from_its_point(floor, one_thread):
+    system, model, failure, net = _perturbed_problem(floor)
     x0 = system.domain.sample(64, torch.Generator().manual_seed(1))
     cand = candidate_controls(model.controls, 5).float()
     t = held_rollout_targets(net, model, failure, x0, 0.9, 0.2, cand, 2)
@@ -79,21 +84,6 @@ def test_each_held_target_is_the_outcome_of_a_fresh_held_rollout_from_its_point(
         fresh = held_rollout_targets(net, model, failure, t.x[rows], 0.9 - 0.2 * k, 0.2, cand, 2)
         assert fresh.size == 64 * (holds - k)
         assert torch.allclose(fresh.target[:64], t.target[rows], atol=1e-5)
-
-
-def _perturbed_problem(floor=None):
-    system = DoubleIntegrator()
-    model = synthetic_robust_model(system, d1=0.4, d2=0.2)
-
-    def failure(x):
-        return torch.minimum(1.0 - x[:, 0].abs(), 2.0 - x[:, 1].abs())
-
-    torch.manual_seed(0)
-    net = ValueNetwork(NetworkConfig("siren", (32, 32)), system.domain, 1.0, floor=floor)
-    with torch.no_grad():
-        for p in net.parameters():
-            p.add_(0.3 * torch.randn(p.shape))
-    return system, model, failure, net
 
 
 @pytest.mark.parametrize("floor", [None, 0.3])
@@ -118,17 +108,14 @@ def test_bootstrapped_targets_over_the_whole_time_to_go_are_the_full_rollouts_ou
     cand = candidate_controls(model.controls, 5).float()
     t = bootstrapped_held_targets(net, model, failure, x0, 0.9, 0.2, cand, 2, 8, torch.Generator().manual_seed(5))
     assert (t.tau > 0).all()
-    taus0 = t.tau[:16]  # the first hold of every row comes first (row-major: one row's holds together)
-    row_starts = torch.nonzero(torch.isin(t.x, x0).all(1)).flatten()
-    assert row_starts.numel() == 16
-    checked = 0
+    k = 0  # points come row by row: each start, then the rest of its own path
     for i in range(16):
-        k = int(row_starts[i])
+        assert torch.equal(t.x[k], x0[i])
         full = held_rollout_targets(net, model, failure, t.x[k:k + 1], float(t.tau[k]), 0.2, cand, 2)
         assert full.size == len(hold_schedule(float(t.tau[k]), 0.2))
         assert torch.allclose(t.target[k:k + full.size], full.target, atol=1e-5)
-        checked += full.size
-    assert checked == t.size and taus0.numel() == 16
+        k += full.size
+    assert k == t.size
 
 
 def test_bootstrapped_targets_take_a_count_of_holds():

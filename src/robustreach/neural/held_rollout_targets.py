@@ -57,23 +57,33 @@ def held_rollout_targets(net: ValueNetwork, model: UncertainModel, failure: Fail
     controls and RK4 sub-steps. Targets are floored like the network (``max(J, -c)``). Points are ordered
     hold by hold (the first ``B`` are the start states at ``tau0``).
     """
-    B = x0.shape[0]
-    x = x0.to(torch.float32)
-    states, taus, ls = [], [], []
-    for tau in hold_schedule(tau0, dt):
-        t = torch.full((B,), tau, dtype=x.dtype, device=x.device)
-        nxt, v = held_candidates(net, model, failure, x, t, dt, candidates, substeps)
-        states.append(x)
-        taus.append(t)
-        ls.append(failure(x))
-        x = nxt[torch.arange(B, device=x.device), v.argmax(1)].to(torch.float32)
-    if not states:
+    count = len(hold_schedule(tau0, dt))
+    if not count:
         raise ValueError(f"a rollout needs tau0 > 0, got {tau0}")
-    path = torch.stack(states + [x], 1)  # (B, holds + 1, n)
-    outcome = later_minimum(failure(path.reshape(-1, path.shape[-1])).reshape(path.shape[:2]))[:, :-1]
+    tau = torch.full((x0.shape[0],), float(tau0), dtype=torch.float32, device=x0.device)
+    states, taus, ls, end, _ = _held_path(net, model, failure, x0, tau, dt, candidates, substeps, count)
+    outcome = later_minimum(torch.stack(ls + [failure(end)], 1))[:, :-1]  # (B, holds)
     if net.floor is not None:
         outcome = outcome.clamp(min=-net.floor)
-    return RolloutTargets(torch.cat(states), torch.cat(taus), torch.cat(ls), outcome.T.reshape(-1), B)
+    return RolloutTargets(torch.cat(states), torch.cat(taus), torch.cat(ls), outcome.T.reshape(-1), x0.shape[0])
+
+
+def _held_path(net: ValueNetwork, model: UncertainModel, failure: Failure, x: Tensor, tau: Tensor, dt: float,
+               candidates: Tensor, substeps: int, holds: int) -> tuple[list, list, list, Tensor, Tensor]:
+    """``holds`` holds of the held backup's strategies from ``x`` ``(B, n)`` at times-to-go ``tau`` ``(B,)``: the
+    states, times-to-go and failure values at each hold's start, and the state and time-to-go after the last.
+    Each hold lasts ``min(tau, dt)``, so a row stops at time-to-go 0."""
+    x = x.to(torch.float32)
+    rows = torch.arange(x.shape[0], device=x.device)
+    states, taus, ls = [], [], []
+    for _ in range(holds):
+        nxt, v = held_candidates(net, model, failure, x, tau, dt, candidates, substeps)
+        states.append(x)
+        taus.append(tau)
+        ls.append(failure(x))
+        x = nxt[rows, v.argmax(1)].to(torch.float32)
+        tau = tau - torch.clamp(tau, max=dt)
+    return states, taus, ls, x, tau
 
 
 @torch.no_grad()
@@ -89,18 +99,8 @@ def bootstrapped_held_targets(net: ValueNetwork, model: UncertainModel, failure:
     """
     if holds < 1 or not (dt > 0 and tau_max > 0):
         raise ValueError(f"need holds >= 1, dt > 0 and tau_max > 0, got {holds}, {dt}, {tau_max}")
-    B = x0.shape[0]
-    x = x0.to(torch.float32)
-    tau = tau_max * (1.0 - torch.rand(B, generator=generator)).to(x)
-    rows = torch.arange(B, device=x.device)
-    states, taus, ls = [], [], []
-    for _ in range(holds):
-        nxt, v = held_candidates(net, model, failure, x, tau, dt, candidates, substeps)
-        states.append(x)
-        taus.append(tau)
-        ls.append(failure(x))
-        x = nxt[rows, v.argmax(1)].to(torch.float32)
-        tau = tau - torch.clamp(tau, max=dt)
+    tau = tau_max * (1.0 - torch.rand(x0.shape[0], generator=generator)).to(x0.device, torch.float32)
+    states, taus, ls, x, tau = _held_path(net, model, failure, x0, tau, dt, candidates, substeps, holds)
     end = net.value(x, tau, failure(x), clamp=True)
     outcome = later_minimum(torch.stack(ls + [end], 1))[:, :-1]  # (B, holds)
     if net.floor is not None:
