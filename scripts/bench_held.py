@@ -5,7 +5,9 @@ and fitted value iteration drifts optimistic (README, sessions 8-9). This bench 
 still fits, iterates the same one-hold backup on the grid's nodes
 (:func:`robustreach.neural.held_fixed_point.held_fixed_point`) and scores the fit's set against that fixed
 point: IoU and the share of the fit's set outside it (optimism), for each ``--variant`` side by side
-(``--set``: overrides of the base every fit starts from).
+(``--set``: overrides of the base every fit starts from). ``one_step_violations``: the share of states uniform in the
+fit's set from which the deployed one-hold look-ahead filter finds no candidate keeping the worst next value in the
+set (:func:`robustreach.filter.neural_hold_level.one_step_violations`; 0 for an invariant set).
 
 Default problem: the shipped robust pendulum (``checkpoints/pendulum/ensemble.ckpt``, ours alpha = gamma = 3),
 holds of 0.05 s over 0.7 s (14 holds), 9 held controls, a 201^2 grid. ``--variant NAME:KEY=VALUE,...``
@@ -48,6 +50,9 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--skip-base", action="store_true", help="fit the --variant settings only")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--save", type=Path, help="save each fit here as NAME_seedS.ckpt")
+    p.add_argument("--invariance", type=int, default=4000, metavar="N",
+                   help="one-step violations of each fit's set on N states uniform in it, under the filter's "
+                        "one-hold look-ahead (9 candidates a control, 4 RK4 sub-steps; 0: off)")
     return p.parse_args(argv)
 
 
@@ -72,6 +77,15 @@ def gym_run_problem(run: Path):
     grid_value = load_value(run / "robust_grid.npz")
     points = grid_value.grid.points()
     return system, model, float(metrics["dt"]), int(config["holds"]), points, grid_value.value(points).numpy()
+
+
+def invariance(value, model, dt: float, states: int, seed: int) -> float:
+    """:func:`~robustreach.filter.neural_hold_level.one_step_violations` of ``value``'s set at level 0 on ``states``
+    states uniform in it, under the study's filter setting (9 candidates a control, 4 sub-steps)."""
+    from robustreach.filter.neural_hold_level import held_filter, one_step_violations, starts_in_set
+
+    value.level = 0.0
+    return one_step_violations(held_filter(value, model, dt, 9, 4), starts_in_set(value, states, seed)[0])
 
 
 def variants(specs: list[str]) -> dict[str, dict]:
@@ -134,6 +148,8 @@ def main(argv=None) -> int:
             row = {"variant": name, "seed": seed, "overrides": variant, "fit_s": wall, "iou": m["iou"],
                    "outside_share_of_fit": m["false_safe"], "missed_share_of_fixed_point": 1.0 - m["recovered"],
                    "safe_share": float((v > 0).mean())}
+            if args.invariance:
+                row["one_step_violations"] = invariance(value, model, dt, args.invariance, seed)
             if args.save:
                 row["checkpoint"] = str(value.save(args.save / f"{name}_seed{seed}.ckpt"))
             rows.append(row)

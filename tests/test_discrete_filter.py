@@ -183,3 +183,23 @@ def test_a_time_varying_certificate_reads_the_value_at_the_time_to_go_left():
     assert plain.certified and not plain.time_varying and set(value.grad_taus) == {None}
     with pytest.raises(ValueError, match="time-varying"):
         certify_sample_and_hold(value, model, 0.1, starts, steps=5, time_varying=True)
+
+
+def test_one_step_violations_find_the_short_horizon_set_not_invariant_and_the_converged_one_invariant():
+    from robustreach.filter.neural_hold_level import one_step_violations
+
+    rng = np.random.default_rng(5)
+    shares = {}
+    for name, steps in (("converged", None), ("two holds", 2)):
+        value, _ = solve_pendulum(steps=steps, tolerance=1e-3)
+        filt = DiscreteSafetyFilter(value)
+        x = rng.uniform([-1.5, -3], [1.5, 3], (6000, 2))
+        x = x[value.value_np(x) > filt.level][:1500]
+        shares[name] = one_step_violations(filt, torch.as_tensor(x), batch=700)
+        # The same count, state by state: no candidate's worst next value stays above the level.
+        best = filt.step.best(x)[1]
+        assert shares[name] == pytest.approx(float(np.mean(best <= filt.level)))
+    # States that survive two holds but not more sit inside the two-hold set: it is not invariant.
+    assert shares["two holds"] > 0.05
+    assert shares["converged"] <= 0.01
+    assert one_step_violations(filt, torch.zeros(0, 2)) is None

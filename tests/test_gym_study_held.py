@@ -41,3 +41,8 @@ def test_the_held_neural_row_is_a_held_fit_with_a_time_varying_certificate(tmp_p
         assert on_disk["policies"][policy]["failure_rate"]["ours_neural_filter"] is not None or \
             on_disk["starts"]["ours_neural_filter"] == 0
     assert metrics["safe_share"]["ours_neural"] == pytest.approx(on_disk["safe_share"]["ours_neural"])
+    # Every sample-and-hold set's invariance under its filter is measured; the held fit's record has its own.
+    assert {"ours_grid_filter", "ours_neural_filter"} <= set(on_disk["one_step_violations"]) <= set(on_disk["starts"])
+    shares = [*on_disk["one_step_violations"].values(), record["one_step_violations"]]
+    assert all(v is None or 0.0 <= v <= 1.0 for v in shares)
+    assert (record["one_step_violations"] is None) == (record["invariance_states"] == 0)

@@ -182,3 +182,27 @@ def test_the_held_backups_fixed_point_is_the_exact_discrete_time_kernel_of_the_d
     boxes = solve_discrete(model, failure, grid, DiscreteSettings(dt=dt, substeps=8, controls_per_axis=9), steps=holds,
                            device="cpu").value.reshape(-1).numpy() > 0
     assert not (boxes & ~safe).any()
+
+
+def test_the_held_loss_weighs_values_above_their_backup_by_the_pessimism():
+    import pytest
+
+    from robustreach.neural.fit import build_module
+
+    model = single_integrator()
+    x = model.domain.sample(400, torch.Generator().manual_seed(6))
+    batch = PointBatch(x, torch.full((400,), 0.5), keep_in(x), failure_with_gradient(keep_in, x)[1], None)
+    losses = {}
+    for p in (0.5, 0.9):
+        cfg = ValueTrainingConfig(network="mlp", hidden=(8,), hold=0.1, hold_controls=3, hold_pessimism=p,
+                                  edges="extrapolate", seed=1)
+        module = build_module(model, keep_in, 1.0, cfg)
+        lo, hi = model.controls.tensors("cpu")
+        r, _ = held_residual(module.net, batch, model, keep_in, 0.1, module._held, cfg.hold_substeps)
+        r = r.detach()
+        assert (r > 0).any() and (r < 0).any()  # both signs occur, so the weights are exercised
+        expected = torch.where(r > 0, 2 * p, 2 * (1 - p)) * r.abs()
+        losses[p] = float(module.residual_loss(batch, lo, hi))
+        assert losses[p] == pytest.approx(float(expected.mean()), rel=1e-5)
+    with pytest.raises(ValueError, match="hold_pessimism"):
+        ValueTrainingConfig(hold=0.1, hold_pessimism=0.4)

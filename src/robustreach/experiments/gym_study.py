@@ -31,6 +31,7 @@ from ..files import write_json
 from ..filter import SafetyFilter
 from ..filter.discrete import DiscreteSafetyFilter
 from ..filter.hold_margin import hold_margin
+from ..filter.neural_hold_level import one_step_violations, starts_in_set
 from ..grid import Grid
 from ..grid.value import GridValue
 from ..grid.discrete import DiscreteSettings, solve_discrete
@@ -129,6 +130,11 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     metrics["start_rule"] = ("uniform in the box, kept where V > level and, for a sample-and-hold filter, some "
                              "candidate keeps the worst-case next box above the level")
     metrics["start_states"] = {name: np.asarray(s).tolist() for name, s in starts.items()}
+    metrics["one_step_violations"] = {name: one_step_violations(f, starts_in_set(f.value_function, 2000, cfg.seed + 5)[0])
+                                      for name, f in filters.items() if isinstance(f, DiscreteSafetyFilter)}
+    metrics["one_step_rule"] = ("share of 2,000 states uniform in each set from which no candidate held control keeps "
+                                "the model's worst next value above the level (0: the set is invariant under its "
+                                "filter on the learned model; a filter deployed beyond the horizon needs that)")
     main = "ours_grid_filter" if "ours_grid_filter" in filters else "ours_neural_filter"  # the recommended set's
     unfiltered_from = next((n for n in (main, *filters) if len(starts[n])), None)
     metrics["unfiltered_starts_from"] = unfiltered_from

@@ -48,9 +48,24 @@ def held_filter(value: Any, model: UncertainModel | None, dt: float, controls_pe
     return DiscreteSafetyFilter(value, outside="safe", dt=dt, candidates=candidates, substeps=substeps, model=model)
 
 
+def one_step_violations(filt: DiscreteSafetyFilter, states: Tensor, batch: int = 2000) -> float | None:
+    """The share of ``states`` (``(N, n)``, in the filter's set) from which no candidate held control keeps the worst
+    next value above the filter's level: where ``{V > level}`` is not invariant under the filter's one-hold
+    look-ahead (0 for an invariant set; None for no states).
+
+    The rollout certificate checks a finite number of holds from tested starts; a filter deployed for longer than
+    that keeps its promise only where its set is invariant, which this measures on the learned model.
+    """
+    x = states.double().numpy()
+    if not len(x):
+        return None
+    best = np.concatenate([filt.step.best(x[i:i + batch])[1] for i in range(0, len(x), batch)])
+    return float(np.mean(~(best > filt.level)))
+
+
 def certify_held_neural(value: Any, model: UncertainModel | None, dt: float, failure: Callable[[Tensor], Tensor],
                         starts: int, holds: int, seed: int = 0, controls_per_axis: int = 9,
-                        substeps: int = 4, time_varying: bool = False
+                        substeps: int = 4, time_varying: bool = False, invariance_states: int = 2000
                         ) -> tuple[HoldCertificate, DiscreteSafetyFilter, dict]:
     """``(certificate, filter, record)``: the level at which ``holds`` worst-case held-control rollouts on
     ``model`` under the filter's best control avoid ``failure`` from ``starts`` states uniform in the set.
@@ -62,7 +77,9 @@ def certify_held_neural(value: Any, model: UncertainModel | None, dt: float, fai
     Sets ``value.level`` to the certificate's level and adds the certificate, with the filter it was checked under
     (``filter_controls_per_axis``, ``filter_substeps``: what :func:`~robustreach.filter.load_filter` rebuilds), to
     ``value.info["sample_and_hold"]`` (kept beside what the fit recorded of the hold). ``record``: the
-    certificate's figures for a report.
+    certificate's figures for a report, with ``one_step_violations`` (:func:`one_step_violations` on
+    ``invariance_states`` states uniform in the certified set; 0 = not measured): whether the filter, read at ``V(., T)``
+    as deployed, can keep the set beyond the certified holds.
     """
     filt = held_filter(value, model, dt, controls_per_axis, substeps)
     def policy(x: Tensor, tau_next: float | None = None) -> Tensor:
@@ -72,15 +89,19 @@ def certify_held_neural(value: Any, model: UncertainModel | None, dt: float, fai
     cert = certify_sample_and_hold(value, model, dt, xs, steps=holds, substeps=substeps, require="failure",
                                    failure=failure, policy=policy, seed=seed, time_varying=time_varying)
     value.level = cert.level
+    inside = starts_in_set(value, invariance_states, seed + 1)[0] if invariance_states > 0 else None
+    violations = one_step_violations(filt, inside) if inside is not None else None
     value.info["sample_and_hold"] = {**value.info.get("sample_and_hold", {}), "dt": dt,
                                      "certificate": cert.describe(), "certified": cert.certified,
-                                     "filter_controls_per_axis": controls_per_axis, "filter_substeps": substeps}
+                                     "filter_controls_per_axis": controls_per_axis, "filter_substeps": substeps,
+                                     "one_step_violations": violations}
     record = {"certificate": cert.describe(), "level": cert.level, "certified": cert.certified,
               "levels": cert.levels, "starts_above": cert.starts_above, "refuted": cert.refuted,
               "certify_starts": int(xs.shape[0]), "certify_proposals": proposals, "holds": holds,
-              "time_varying": time_varying,
+              "time_varying": time_varying, "one_step_violations": violations,
+              "invariance_states": 0 if inside is None else int(inside.shape[0]),
               "controls": int(np.asarray(filt.step.candidates).shape[0])}
     return cert, filt, record
 
 
-__all__ = ["certify_held_neural", "held_filter", "starts_in_set"]
+__all__ = ["certify_held_neural", "held_filter", "one_step_violations", "starts_in_set"]

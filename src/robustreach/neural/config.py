@@ -96,7 +96,11 @@ class ValueTrainingConfig:
     cart-pole (3,000 steps) IoU with the discrete-time grid 0.47 against 0.32 without (fitted value
     iteration's optimism, the best of noisy estimates, is smaller on an averaged copy), but 0.33 after
     6,000 steps; on the double integrator's 600-step test 0.88 against 0.96 (the copy lags a short fit); on the
-    learned pendulum (1,500 steps) 0.52 against 0.90, scored against the backup's own fixed point. An estimate of
+    learned pendulum (1,500 steps) 0.52 against 0.90, scored against the backup's own fixed point.
+    ``hold_pessimism`` ``p`` in ``[0.5, 1)``: a value above its one-hold backup costs ``2 p`` times its residual, one
+    below it ``2 (1 - p)`` (0.5: symmetric). A value never above its own backup, ``V <= min(l, max_u min_d V(next))``,
+    makes every level set ``{V >= c}`` invariant under the one-hold look-ahead filter (its best control keeps the
+    worst next state in the set), which is what a filter deployed beyond the horizon needs. An estimate of
     the grid solver's recursion, certified afterwards by rollouts. In low dimensions,
     :func:`~robustreach.neural.held_fixed_point.held_fixed_point` gives what the fit aims at, on a grid.
     Rollout targets: ``rollout_weight > 0`` (0 = off) adds ``rollout_weight`` times the mean error (``loss``'s
@@ -176,6 +180,7 @@ class ValueTrainingConfig:
     hold_substeps: int = 2
     hold_controls: int = 9
     hold_target_decay: float = 0.0
+    hold_pessimism: float = 0.5
     rollout_weight: float = 0.0
     rollout_starts: int = 512
     rollout_every: int = 200
@@ -226,6 +231,8 @@ class ValueTrainingConfig:
             raise ValueError(f"average_decay must lie in [0, 1), got {self.average_decay}")
         if not 0.0 <= self.average_from < 1.0:
             raise ValueError(f"average_from must lie in [0, 1), got {self.average_from}")
+        if not 0.5 <= self.hold_pessimism < 1.0:
+            raise ValueError(f"hold_pessimism must lie in [0.5, 1), got {self.hold_pessimism}")
         if not 0.0 <= self.hold_target_decay < 1.0:
             raise ValueError(f"hold_target_decay must lie in [0, 1), got {self.hold_target_decay}")
         if self.hold > 0 and (self.heads != "single" or self.sampling == "residual"):

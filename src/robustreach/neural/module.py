@@ -193,6 +193,8 @@ class ValueModule(L.LightningModule):
             r, _ = hji_residual(self.net, batch, u_lo, u_hi)
         if self.config.residual_weight == "failure_slope":
             r = r / slope_weight(batch.l, batch.grad_l)
+        if self._held is not None and self.config.hold_pessimism != 0.5:
+            return self._weighted(r, self.config.hold_pessimism)
         return r.abs().mean() if self.config.loss == "l1" else r.square().mean()
 
     def training_step(self, batch: PointBatch, batch_idx: int) -> Tensor:
@@ -222,9 +224,11 @@ class ValueModule(L.LightningModule):
             self.log("train/rollout_loss", loss, batch_size=1)
         return loss
 
-    def _weighted(self, err: Tensor) -> Tensor:
-        """Mean of ``err``'s ``loss`` norm, asymmetric around 0: above (optimistic) costs 2 p, below 2 (1 - p)."""
-        weight = torch.where(err > 0, 2.0 * self.config.rollout_pessimism, 2.0 * (1.0 - self.config.rollout_pessimism))
+    def _weighted(self, err: Tensor, pessimism: float | None = None) -> Tensor:
+        """Mean of ``err``'s ``loss`` norm, asymmetric around 0: above (optimistic) costs 2 p, below 2 (1 - p)
+        (``p``: ``pessimism``, default ``rollout_pessimism``)."""
+        p = self.config.rollout_pessimism if pessimism is None else pessimism
+        weight = torch.where(err > 0, 2.0 * p, 2.0 * (1.0 - p))
         return (weight * (err.abs() if self.config.loss == "l1" else err.square())).mean()
 
     def rollout_error(self, x: Tensor, tau: Tensor, l: Tensor, target: Tensor, part_target: Tensor | None = None
