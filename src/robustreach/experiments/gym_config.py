@@ -99,7 +99,11 @@ class GymStudyConfig:
             200 episodes where the fixed floor's failed 103 and 0.
         grid_shape: every grid solve's nodes; empty: no grid (above 4-D), the neural held fits are the sets
             (:mod:`.gym_neural`: ours and mean dynamics).
-        holds: discrete-time horizon in env steps (``holds * dt`` seconds).
+        holds: discrete-time horizon in env steps (``holds * dt`` seconds). The cart-pole's default, 150 (6 s):
+            its 75-hold (3 s) set was still shrinking (5.2% of the box, 3.1% at 150 holds) and not invariant under
+            its filter (0.85% of its states had no certified hold), and the filter failed 1 of 200 episodes a
+            policy; at 150 holds no sampled state lacks a certified hold and ours and calibrated fail 0 of 200
+            under both policies (README, session 30; each grid solve's ``late_change`` is in metrics.json).
         substeps, controls_per_axis: the discrete solver's box integration and held-control candidates.
         reserve_every: store the discrete values' snapshots every this many holds (0: none) and give the
             filters reserves where the full horizon certifies no held control (:class:`DiscreteSafetyFilter`;
@@ -137,7 +141,7 @@ class GymStudyConfig:
     calibration_level: float = 0.99
     calibration_floor_rule: str = "width"
     grid_shape: list[int] = field(default_factory=lambda: [31, 31, 31, 31])
-    holds: int = 75
+    holds: int = 150
     substeps: int = 4
     controls_per_axis: int = 9
     reserve_every: int = 0

@@ -59,7 +59,8 @@ def solve_held(model, system, grid: Grid, cfg: GymStudyConfig, dt: float) -> Dis
     sol = solve_discrete(model, system.failure, grid, settings, cfg.holds, save_every=cfg.reserve_every or None,
                          device="cpu")
     return DiscreteGridValue.from_solution(sol, grid, system.describe(), system.controls, system.domain,
-                                           {"model": model.name, "holds": cfg.holds, **calibration_entry(model)})
+                                           {"model": model.name, "holds": cfg.holds, "solve": sol.diagnostics(),
+                                            **calibration_entry(model)})
 
 
 def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
@@ -130,6 +131,10 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     metrics["start_rule"] = ("uniform in the box, kept where V > level and, for a sample-and-hold filter, some "
                              "candidate keeps the worst-case next box above the level")
     metrics["start_states"] = {name: np.asarray(s).tolist() for name, s in starts.items()}
+    # How far each discrete-time grid's set still changed over the last 20% of its holds (late_change: near 0 when
+    # the horizon was long enough); None for a grid reused from a run that did not record it.
+    metrics["grid_solves"] = {name: (v.config or {}).get("solve") for name, v in values.items()
+                              if isinstance(v, DiscreteGridValue)}
     metrics["one_step_violations"] = {name: one_step_violations(f, starts_in_set(f.value_function, 2000, cfg.seed + 5)[0])
                                       for name, f in filters.items() if isinstance(f, DiscreteSafetyFilter)}
     metrics["one_step_rule"] = ("share of 2,000 states uniform in each set from which no candidate held control keeps "
