@@ -190,10 +190,14 @@ class GymStudyConfig:
         return DECLARATIONS[self.env]
 
     def quick(self) -> "GymStudyConfig":
-        """The reduced run (``--quick``): a coarser grid, a shorter neural fit, 50 episodes a policy."""
+        """The reduced run (``--quick``): a coarser grid over at most 75 holds, a shorter neural fit, 50 episodes a
+        policy."""
         v = self.value
         # The no-grid study's certificate rolls out every start (see its profile): 100 starts there.
+        # 75 holds at most on the coarse grid: its conservative recursion (wider cell margins, an ensemble trained
+        # for half the epochs) emptied ours' set by 150 holds (session 30; 3.7% of the box at 75).
         return replace(self, grid_shape=[21] * len(self.grid_shape), episodes=50,
+                       holds=min(self.holds, 75) if self.grid_shape else self.holds,
                        certify_samples=min(self.certify_samples,
                                            500 if self.grid_shape and not self.neural_hold else 100),
                        ensemble=replace(self.ensemble, max_epochs=30),
