@@ -7,7 +7,7 @@ still fits, iterates the same one-hold backup on the grid's nodes
 point: IoU and the share of the fit's set outside it (optimism), for each ``--variant`` side by side
 (``--set``: overrides of the base every fit starts from). ``one_step_violations``: the share of states uniform in the
 fit's set from which the deployed one-hold look-ahead filter finds no candidate keeping the worst next value in the
-set (:func:`robustreach.filter.neural_hold_level.one_step_violations`; 0 for an invariant set).
+set (:func:`robustreach.filter.invariance.one_step_violations`; 0 for an invariant set).
 
 Default problem: the shipped robust pendulum (``checkpoints/pendulum/ensemble.ckpt``, ours alpha = gamma = 3),
 holds of 0.05 s over 0.7 s (14 holds), 9 held controls, a 201^2 grid. ``--variant NAME:KEY=VALUE,...``
@@ -80,9 +80,10 @@ def gym_run_problem(run: Path):
 
 
 def invariance(value, model, dt: float, states: int, seed: int) -> float:
-    """:func:`~robustreach.filter.neural_hold_level.one_step_violations` of ``value``'s set at level 0 on ``states``
+    """:func:`~robustreach.filter.invariance.one_step_violations` of ``value``'s set at level 0 on ``states``
     states uniform in it, under the study's filter setting (9 candidates a control, 4 sub-steps)."""
-    from robustreach.filter.neural_hold_level import held_filter, one_step_violations, starts_in_set
+    from robustreach.filter.invariance import one_step_violations
+    from robustreach.filter.neural_hold_level import held_filter, starts_in_set
 
     value.level = 0.0
     return one_step_violations(held_filter(value, model, dt, 9, 4), starts_in_set(value, states, seed)[0])

@@ -186,7 +186,7 @@ def test_a_time_varying_certificate_reads_the_value_at_the_time_to_go_left():
 
 
 def test_one_step_violations_find_the_short_horizon_set_not_invariant_and_the_converged_one_invariant():
-    from robustreach.filter.neural_hold_level import one_step_violations
+    from robustreach.filter.invariance import one_step_violations
 
     rng = np.random.default_rng(5)
     shares = {}

@@ -31,7 +31,8 @@ from ..files import write_json
 from ..filter import SafetyFilter
 from ..filter.discrete import DiscreteSafetyFilter
 from ..filter.hold_margin import hold_margin
-from ..filter.neural_hold_level import one_step_violations, starts_in_set
+from ..filter.invariance import one_step_violations
+from ..filter.neural_hold_level import starts_in_set
 from ..grid import Grid
 from ..grid.value import GridValue
 from ..grid.discrete import DiscreteSettings, solve_discrete

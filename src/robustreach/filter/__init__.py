@@ -25,8 +25,9 @@ _WHERE = {
     "TimeVaryingSafetyController": ".time_varying",
     "DiscreteSafetyFilter": ".discrete",
     "load_filter": ".loading",
+    "one_step_violations": ".invariance",
 }
-_SUBMODULES = ("inputs", "safety_filter", "time_varying", "discrete", "hold_margin", "loading")
+_SUBMODULES = ("inputs", "safety_filter", "time_varying", "discrete", "hold_margin", "loading", "invariance")
 
 
 def __getattr__(name: str) -> Any:
@@ -45,4 +46,4 @@ def __dir__() -> list[str]:
 
 __all__ = ["SafetyFilter", "FilterDecision", "FilterInputError", "CheckpointError", "InputChecker",
            "closest_feasible_control", "check_system", "TimeVaryingSafetyController",
-           "DiscreteSafetyFilter", "load_filter"]
+           "DiscreteSafetyFilter", "load_filter", "one_step_violations"]

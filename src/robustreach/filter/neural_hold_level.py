@@ -19,6 +19,7 @@ from ..grid.discrete_boxes import candidate_controls
 from ..grid.discrete_certify import HoldCertificate, certify_sample_and_hold
 from ..uncertainty.model import UncertainModel
 from .discrete import DiscreteSafetyFilter
+from .invariance import one_step_violations
 
 
 def starts_in_set(value: Any, count: int, seed: int, batch: int = 100_000,
@@ -46,21 +47,6 @@ def held_filter(value: Any, model: UncertainModel | None, dt: float, controls_pe
     """The one-hold look-ahead filter on a neural value (``model``: the uncertain model it steps)."""
     candidates = candidate_controls(value.controls, controls_per_axis).numpy()
     return DiscreteSafetyFilter(value, outside="safe", dt=dt, candidates=candidates, substeps=substeps, model=model)
-
-
-def one_step_violations(filt: DiscreteSafetyFilter, states: Tensor, batch: int = 2000) -> float | None:
-    """The share of ``states`` (``(N, n)``, in the filter's set) from which no candidate held control keeps the worst
-    next value above the filter's level: where ``{V > level}`` is not invariant under the filter's one-hold
-    look-ahead (0 for an invariant set; None for no states).
-
-    The rollout certificate checks a finite number of holds from tested starts; a filter deployed for longer than
-    that keeps its promise only where its set is invariant, which this measures on the learned model.
-    """
-    x = states.double().numpy()
-    if not len(x):
-        return None
-    best = np.concatenate([filt.step.best(x[i:i + batch])[1] for i in range(0, len(x), batch)])
-    return float(np.mean(~(best > filt.level)))
 
 
 def certify_held_neural(value: Any, model: UncertainModel | None, dt: float, failure: Callable[[Tensor], Tensor],
@@ -104,4 +90,4 @@ def certify_held_neural(value: Any, model: UncertainModel | None, dt: float, fai
     return cert, filt, record
 
 
-__all__ = ["certify_held_neural", "held_filter", "one_step_violations", "starts_in_set"]
+__all__ = ["certify_held_neural", "held_filter", "starts_in_set"]

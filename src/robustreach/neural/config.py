@@ -103,7 +103,7 @@ class ValueTrainingConfig:
     worst next state in the set), which is what a filter deployed beyond the horizon needs. Measured on the quick
     cart-pole run (session 30, 10-hold targets, 3,000 steps): p = 0.75 / 0.9 give IoU with the discrete-time grid
     0.628 / 0.605 with 21.8% / 14.0% of the set outside the grid's (symmetric, session 29: 0.687, 26.3%), but 10.3% /
-    7.2% of the set's states still have no certified hold (:func:`~robustreach.filter.neural_hold_level.
+    7.2% of the set's states still have no certified hold (:func:`~robustreach.filter.invariance.
     one_step_violations`), and the env filter failed 97 / 85 of 100 random-action episodes at level 0. An estimate of
     the grid solver's recursion, certified afterwards by rollouts. In low dimensions,
     :func:`~robustreach.neural.held_fixed_point.held_fixed_point` gives what the fit aims at, on a grid.
