@@ -55,6 +55,12 @@ def test_cli_hold_solve_is_the_library_recursion_and_lies_in_the_continuous_safe
     solve = value.config["solve"]
     assert solve["dt"] == pytest.approx(HOLD) and solve["steps"] == 10 and 0 <= solve["late_change"] <= 1
     assert solve["late_from"] == pytest.approx(0.8) and solve["max_increase"] <= 1e-6
+    # The set's invariance under its own filter, on the checkpoint's 2,000 seeded states uniform in the set.
+    from robustreach.filter.invariance import one_step_violations
+    from robustreach.filter.neural_hold_level import starts_in_set
+
+    again = one_step_violations(DiscreteSafetyFilter(value, outside="safe"), starts_in_set(value, 2000, 0)[0])
+    assert solve["one_step_violations"] == pytest.approx(again) and 0 <= again <= 1
 
 
 def test_hold_count_needs_a_whole_number_of_holds():

@@ -104,6 +104,9 @@ def solve_held_grid(plant, uncertain, g, grid: GridConfig, out: str, resolved_co
     """The sample-and-hold branch of ``solve-grid``: a :class:`~robustreach.grid.discrete_value.DiscreteGridValue`."""
     import warnings
 
+    from ..filter.discrete import DiscreteSafetyFilter
+    from ..filter.invariance import one_step_violations
+    from ..filter.neural_hold_level import starts_in_set
     from ..grid.discrete import DiscreteSettings, hold_count, solve_discrete
     from ..grid.discrete_value import DiscreteGridValue
 
@@ -118,6 +121,10 @@ def solve_held_grid(plant, uncertain, g, grid: GridConfig, out: str, resolved_co
     used = {k: v for k, v in resolved_config.items() if k != "solver"}  # solver.* is continuous time's
     config = {**used, "solve": solution.diagnostics()}
     value = DiscreteGridValue.from_solution(solution, g, plant.describe(), plant.controls, plant.domain, config)
+    # Whether the set is invariant under its own filter (a deployment longer than the horizon needs it).
+    violations = (one_step_violations(DiscreteSafetyFilter(value, outside="safe"), starts_in_set(value, 2000, 0)[0])
+                  if bool((solution.value > 0).any()) else None)  # an empty set: nothing to sample
+    value.config["solve"]["one_step_violations"] = violations
     path = value.save(out)
     if solution.converged:
         stop = "a fixed point: the set holds for ever"
@@ -135,6 +142,10 @@ def solve_held_grid(plant, uncertain, g, grid: GridConfig, out: str, resolved_co
         print(f"settling: the safe set changed by {solution.late_change:.2%} of its size over the last 20% of the "
               f"holds (time-to-go {solution.late_from:.3f} -> {solution.steps * grid.hold:.3f} s)"
               + ("; more holds would shrink it further" if solution.late_change > 0.01 else ""))
+    if violations is not None:
+        print(f"invariance: {violations:.2%} of 2,000 states uniform in the set have no held control that keeps every "
+              "next state of the model in it" + ("; not invariant under its filter: a longer grid.horizon may make it so"
+                                                   if violations > 0 else " (invariant on the model)"))
     if solution.info.get("unenclosed_share"):
         print(f"note: {solution.info['unenclosed_share']:.2%} of (node, control) holds had no verified enclosure "
               "and count as failure (a finer grid or a shorter hold helps)")
