@@ -82,11 +82,11 @@ def gym_run_problem(run: Path):
 def invariance(value, model, dt: float, states: int, seed: int) -> float:
     """:func:`~robustreach.filter.invariance.one_step_violations` of ``value``'s set at level 0 on ``states``
     states uniform in it, under the study's filter setting (9 candidates a control, 4 sub-steps)."""
-    from robustreach.filter.invariance import one_step_violations
-    from robustreach.filter.neural_hold_level import held_filter, starts_in_set
+    from robustreach.filter.invariance import set_invariance
+    from robustreach.filter.neural_hold_level import held_filter
 
     value.level = 0.0
-    return one_step_violations(held_filter(value, model, dt, 9, 4), starts_in_set(value, states, seed)[0])
+    return set_invariance(held_filter(value, model, dt, 9, 4), states, seed)[0]
 
 
 def variants(specs: list[str]) -> dict[str, dict]:

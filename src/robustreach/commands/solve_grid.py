@@ -105,8 +105,7 @@ def solve_held_grid(plant, uncertain, g, grid: GridConfig, out: str, resolved_co
     import warnings
 
     from ..filter.discrete import DiscreteSafetyFilter
-    from ..filter.invariance import one_step_violations
-    from ..filter.neural_hold_level import starts_in_set
+    from ..filter.invariance import set_invariance
     from ..grid.discrete import DiscreteSettings, hold_count, solve_discrete
     from ..grid.discrete_value import DiscreteGridValue
 
@@ -122,7 +121,7 @@ def solve_held_grid(plant, uncertain, g, grid: GridConfig, out: str, resolved_co
     config = {**used, "solve": solution.diagnostics()}
     value = DiscreteGridValue.from_solution(solution, g, plant.describe(), plant.controls, plant.domain, config)
     # Whether the set is invariant under its own filter (a deployment longer than the horizon needs it).
-    violations = (one_step_violations(DiscreteSafetyFilter(value, outside="safe"), starts_in_set(value, 2000, 0)[0])
+    violations = (set_invariance(DiscreteSafetyFilter(value, outside="safe"), 2000, 0)[0]
                   if bool((solution.value > 0).any()) else None)  # an empty set: nothing to sample
     value.config["solve"]["one_step_violations"] = violations
     path = value.save(out)

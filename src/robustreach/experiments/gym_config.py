@@ -174,7 +174,7 @@ class GymStudyConfig:
         if self.neural_hold and self.grid_shape:
             if self.value == _default_value():
                 self.value = _held_value()
-            if self.certify_samples == 2000:
+            if self.certify_samples == type(self).certify_samples:  # still the field's default
                 self.certify_samples = 200
 
     def declaration(self) -> dict:

@@ -31,8 +31,7 @@ from ..files import write_json
 from ..filter import SafetyFilter
 from ..filter.discrete import DiscreteSafetyFilter
 from ..filter.hold_margin import hold_margin
-from ..filter.invariance import one_step_violations
-from ..filter.neural_hold_level import starts_in_set
+from ..filter.invariance import set_invariance
 from ..grid import Grid
 from ..grid.value import GridValue
 from ..grid.discrete import DiscreteSettings, solve_discrete
@@ -136,7 +135,7 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     # the horizon was long enough); None for a grid reused from a run that did not record it.
     metrics["grid_solves"] = {name: (v.config or {}).get("solve") for name, v in values.items()
                               if isinstance(v, DiscreteGridValue)}
-    metrics["one_step_violations"] = {name: one_step_violations(f, starts_in_set(f.value_function, 2000, cfg.seed + 5)[0])
+    metrics["one_step_violations"] = {name: set_invariance(f, 2000, cfg.seed + 5)[0]
                                       for name, f in filters.items() if isinstance(f, DiscreteSafetyFilter)}
     metrics["one_step_rule"] = ("share of 2,000 states uniform in each set from which no candidate held control keeps "
                                 "the model's worst next value above the level (0: the set is invariant under its "

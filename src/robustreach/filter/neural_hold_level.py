@@ -19,27 +19,7 @@ from ..grid.discrete_boxes import candidate_controls
 from ..grid.discrete_certify import HoldCertificate, certify_sample_and_hold
 from ..uncertainty.model import UncertainModel
 from .discrete import DiscreteSafetyFilter
-from .invariance import one_step_violations
-
-
-def starts_in_set(value: Any, count: int, seed: int, batch: int = 100_000,
-                  max_proposals: int = 20_000_000) -> tuple[Tensor, int]:
-    """Up to ``count`` states uniform in ``{V > value.level}`` (uniform box proposals, kept where inside) and
-    the number of proposals drawn.
-
-    A set of 0.1-0.3% of the box (the double pendulum's) leaves 2-6 of 2,000 uniform box states inside,
-    too few for the certificate to say anything; uniform states of the set itself are a uniform sample of
-    what the level has to certify. Stops at ``max_proposals`` with what it found (possibly none).
-    """
-    gen = torch.Generator().manual_seed(seed + 29)
-    lo, hi = (torch.as_tensor(b, dtype=torch.float64) for b in value.solved_box())
-    found, drawn, kept = [], 0, 0
-    while kept < count and drawn < max_proposals:
-        x = lo + (hi - lo) * torch.rand(batch, len(lo), generator=gen, dtype=torch.float64)
-        inside = x[value.value(x.float()).double() > value.level]
-        found.append(inside)
-        drawn, kept = drawn + batch, kept + inside.shape[0]
-    return torch.cat(found)[:count], drawn
+from .invariance import set_invariance, starts_in_set
 
 
 def held_filter(value: Any, model: UncertainModel | None, dt: float, controls_per_axis: int = 9,
@@ -63,7 +43,7 @@ def certify_held_neural(value: Any, model: UncertainModel | None, dt: float, fai
     Sets ``value.level`` to the certificate's level and adds the certificate, with the filter it was checked under
     (``filter_controls_per_axis``, ``filter_substeps``: what :func:`~robustreach.filter.load_filter` rebuilds), to
     ``value.info["sample_and_hold"]`` (kept beside what the fit recorded of the hold). ``record``: the
-    certificate's figures for a report, with ``one_step_violations`` (:func:`one_step_violations` on
+    certificate's figures for a report, with ``one_step_violations`` (:func:`~.invariance.set_invariance` on
     ``invariance_states`` states uniform in the certified set; 0 = not measured): whether the filter, read at ``V(., T)``
     as deployed, can keep the set beyond the certified holds.
     """
@@ -75,8 +55,7 @@ def certify_held_neural(value: Any, model: UncertainModel | None, dt: float, fai
     cert = certify_sample_and_hold(value, model, dt, xs, steps=holds, substeps=substeps, require="failure",
                                    failure=failure, policy=policy, seed=seed, time_varying=time_varying)
     value.level = cert.level
-    inside = starts_in_set(value, invariance_states, seed + 1)[0] if invariance_states > 0 else None
-    violations = one_step_violations(filt, inside) if inside is not None else None
+    violations, found = set_invariance(filt, invariance_states, seed + 1) if invariance_states > 0 else (None, 0)
     value.info["sample_and_hold"] = {**value.info.get("sample_and_hold", {}), "dt": dt,
                                      "certificate": cert.describe(), "certified": cert.certified,
                                      "filter_controls_per_axis": controls_per_axis, "filter_substeps": substeps,
@@ -85,7 +64,7 @@ def certify_held_neural(value: Any, model: UncertainModel | None, dt: float, fai
               "levels": cert.levels, "starts_above": cert.starts_above, "refuted": cert.refuted,
               "certify_starts": int(xs.shape[0]), "certify_proposals": proposals, "holds": holds,
               "time_varying": time_varying, "one_step_violations": violations,
-              "invariance_states": 0 if inside is None else int(inside.shape[0]),
+              "invariance_states": found,
               "controls": int(np.asarray(filt.step.candidates).shape[0])}
     return cert, filt, record
 

@@ -193,7 +193,7 @@ class ValueModule(L.LightningModule):
             r, _ = hji_residual(self.net, batch, u_lo, u_hi)
         if self.config.residual_weight == "failure_slope":
             r = r / slope_weight(batch.l, batch.grad_l)
-        if self._held is not None and self.config.hold_pessimism != 0.5:
+        if self._held is not None:  # 0.5 weighs both signs by 1: the plain norm
             return self._weighted(r, self.config.hold_pessimism)
         return r.abs().mean() if self.config.loss == "l1" else r.square().mean()
 
