@@ -122,7 +122,8 @@ class GymStudyConfig:
         slice_dims: the two states of the sets' slice figure (the others at 0).
         episodes, steps: closed loop per policy and filter (the env's own dt per step).
         policies: nominal policies: ``random`` (uniform), ``push`` (the largest action toward the nearest rail
-            end), ``push_value`` (bang-bang against our value), ``zero``.
+            end), ``push_value`` (bang-bang against our value), ``zero``, ``upper`` / ``lower`` (every control at
+            its bound), ``square`` (switching between the bounds every 10 steps).
         seed: data, ensemble and episodes.
         trainer: how Lightning trains (default: one CPU device).
         reuse: load the ensemble and the grid values of an earlier run in the same output folder made with

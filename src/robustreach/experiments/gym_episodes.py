@@ -8,7 +8,10 @@ policy draws from the episode's own generator once per step, so unfiltered and f
 the same index see the same draws; ``push`` is the largest action toward the nearest end of the slider
 (state 0; the cart-pole's force pushes the cart toward +x), the issue's adversarial nominal policy;
 ``push_value`` is :func:`~robustreach.evaluate.closed_loop.make_policy`'s ``push`` (bang-bang against the
-value: ``argmin_u <grad V, f2 u>``), for the whole batch in one query.
+value: ``argmin_u <grad V, f2 u>``), for the whole batch in one query. Stress policies, for checking a filter
+against nominal controllers it was not tuned on (``scripts/stress_gym_filters.py``): ``upper`` and ``lower`` hold
+every control at its bound, and ``square`` switches between them every :data:`SQUARE_STEPS` steps (a 0.8 s
+period at the cart-pole's 0.04 s), each episode at its own phase.
 """
 from __future__ import annotations
 
@@ -24,11 +27,13 @@ from ..gym import GymPlant
 from ..gym.env import EnvState, make_env
 
 
-POLICIES = ("random", "push", "push_value", "zero")
+POLICIES = ("random", "push", "push_value", "zero", "upper", "lower", "square")
+SQUARE_STEPS = 10  # half a period of the ``square`` policy, in env steps
 
 
 class BatchPolicy:
-    """``random`` or ``push`` for a batch of episodes: ``__call__(rows, x) -> u`` for the running ``rows``."""
+    """One of :data:`POLICIES` for a batch of episodes: ``__call__(rows, x) -> u`` for the running ``rows`` (one call
+    per env step; ``seeds``: one generator seed per episode)."""
 
     def __init__(self, spec: str, value: Any, seeds: Sequence[Sequence[int]]) -> None:
         if spec not in POLICIES:
@@ -40,12 +45,20 @@ class BatchPolicy:
         dom = value.domain
         self.dlo, self.dhi = np.asarray(dom.lo, np.float64), np.asarray(dom.hi, np.float64)
         self.periodic = np.asarray(dom.periodic, bool)
+        self.calls = np.zeros(len(self.rngs), np.int64)  # steps each episode has taken (``square``'s clock)
 
     def __call__(self, rows: np.ndarray, x: np.ndarray) -> np.ndarray:
+        rows = np.asarray(rows)
+        step, self.calls[rows] = self.calls[rows], self.calls[rows] + 1
         if self.spec == "random":
             return np.stack([self.rngs[i].uniform(self.lo, self.hi) for i in rows])
         if self.spec == "zero":
             return np.zeros((len(rows), self.lo.size))
+        if self.spec in ("upper", "lower"):
+            return np.tile(self.hi if self.spec == "upper" else self.lo, (len(rows), 1))
+        if self.spec == "square":
+            high = (step + rows) // SQUARE_STEPS % 2 == 0
+            return np.where(high[:, None], self.hi, self.lo)
         if self.spec == "push":
             return np.where(x[:, :1] >= 0, self.hi, self.lo)
         q = self.value.query_np(np.where(self.periodic, x, np.clip(x, self.dlo, self.dhi)))  # the model ends there
@@ -140,4 +153,4 @@ def _boxes(safety_filter: Any, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray
     return np.where(enclosed[:, None], box.lo.numpy(), -np.inf), np.where(enclosed[:, None], box.hi.numpy(), np.inf)
 
 
-__all__ = ["POLICIES", "BatchPolicy", "run_episodes"]
+__all__ = ["POLICIES", "SQUARE_STEPS", "BatchPolicy", "run_episodes"]
