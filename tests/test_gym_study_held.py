@@ -10,7 +10,8 @@ pytest.importorskip("mujoco")
 from test_gym_study import tiny_gym_config  # noqa: E402
 
 from robustreach.checkpoints import load_value  # noqa: E402
-from robustreach.experiments.gym_config import GymStudyConfig  # noqa: E402
+from robustreach.errors import ConfigError  # noqa: E402
+from robustreach.experiments.gym_config import HELD_NEURAL_HOLDS, GymStudyConfig  # noqa: E402
 from robustreach.experiments.gym_study import run_gym_study  # noqa: E402
 from robustreach.neural.config import ValueTrainingConfig  # noqa: E402
 
@@ -27,11 +28,22 @@ def test_the_held_row_takes_the_held_recipe_unless_the_user_set_one():
     assert dp.value.batch_points == 512 and dp.value.rollout_holds == 0
 
 
+def test_the_held_fit_keeps_its_certifiable_horizon_under_longer_grids_unless_the_user_sets_one():
+    held = GymStudyConfig(neural_hold=True)
+    assert held.holds == 150 and held.fit_holds == HELD_NEURAL_HOLDS == 75  # 150 holds: not certifiable (session 31)
+    assert held.quick().fit_holds == 75 and GymStudyConfig(neural_hold=True, holds=20).fit_holds == 20
+    assert GymStudyConfig(neural_hold=True, neural_holds=150).fit_holds == 150  # the user's choice is kept
+    assert GymStudyConfig().fit_holds == 150  # the continuous-time row has no held horizon to cap
+    assert GymStudyConfig(env="InvertedDoublePendulum-v5", neural_hold=True).fit_holds == 20  # no grid: its own
+    with pytest.raises(ConfigError, match="neural_holds"):
+        GymStudyConfig(neural_holds=-1)
+
+
 def test_the_held_neural_row_is_a_held_fit_with_a_time_varying_certificate(tmp_path):
     metrics = run_gym_study(tiny_gym_config(neural_hold=True), tmp_path, log=lambda *_: None)
     on_disk = json.loads((tmp_path / "metrics.json").read_text())
     record = on_disk["neural"]
-    assert record["time_varying"] is True and record["holds"] == 3
+    assert record["time_varying"] is True and record["holds"] == record["fit_holds"] == 3
     assert record["certificate"].endswith("the policy reading the value at the time-to-go left")
     neural = load_value(tmp_path / "robust_neural.ckpt")
     assert neural.info["sample_and_hold"]["dt"] == pytest.approx(on_disk["dt"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import MISSING, dataclass, field, fields, replace
 
 from ..config import TrainerConfig
+from ..errors import ConfigError
 from ..ensemble.config import EnsembleConfig
 from ..gym.config import GymCollectConfig
 from ..neural.config import ValueTrainingConfig
@@ -54,6 +55,10 @@ def _held_value() -> ValueTrainingConfig:
     return ValueTrainingConfig(steps=3000, batch_points=2048, pool_size=200_000, validation_interval=1000,
                                table_resolution=21, fields_from_table=True, hold_controls=5, hold_substeps=1,
                                value_floor=0.3, rollout_weight=2.0, rollout_every=100, rollout_holds=10)
+
+
+# The held neural fit's horizon on a grid study unless set (``GymStudyConfig.neural_holds``).
+HELD_NEURAL_HOLDS = 75
 
 
 def _double_pendulum_profile() -> dict:
@@ -118,7 +123,12 @@ class GymStudyConfig:
             and makes the quick run 17.9 min instead of 4.9.
         certify_samples: starts of the neural value's sample-and-hold certification (uniform in the fitted set
             ``V > 0`` for a held fit; from the box for the continuous-time one) and of its margin.
-        certify_holds: holds each certification rollout lasts (0: ``holds``; the double pendulum: its 5 s episode).
+        neural_holds: the held neural fit's horizon in holds (0: ``holds``). With ``neural_hold`` on a grid study and
+            left at 0, at most 75: over the grids' 150 holds the held fit was not certifiable (session 31: 130 of 200
+            starts refuted at level 0 and some at every tested level, where the 75-hold fit on the same ensemble
+            was certified at level 0.0628).
+        certify_holds: holds each certification rollout lasts (0: the neural fit's horizon; the double pendulum:
+            its 5 s episode).
         slice_dims: the two states of the sets' slice figure (the others at 0).
         episodes, steps: closed loop per policy and filter (the env's own dt per step).
         policies: nominal policies: ``random`` (uniform), ``push`` (the largest action toward the nearest rail
@@ -152,6 +162,7 @@ class GymStudyConfig:
     neural_hold: bool = False
     value: ValueTrainingConfig = field(default_factory=_default_value)
     certify_samples: int = 2000
+    neural_holds: int = 0
     certify_holds: int = 0
     slice_dims: list[int] = field(default_factory=lambda: [0, 1])
     episodes: int = 200
@@ -177,6 +188,17 @@ class GymStudyConfig:
                 self.value = _held_value()
             if self.certify_samples == type(self).certify_samples:  # still the field's default
                 self.certify_samples = 200
+        if self.neural_holds < 0 or self.certify_holds < 0:
+            raise ConfigError(f"neural_holds and certify_holds must be >= 0 (0: the default), got "
+                              f"{self.neural_holds} and {self.certify_holds}")
+
+    @property
+    def fit_holds(self) -> int:
+        """The neural fit's horizon in holds: ``neural_holds``; where that is 0, ``holds``, at most
+        :data:`HELD_NEURAL_HOLDS` for the held row of a grid study."""
+        if self.neural_holds:
+            return self.neural_holds
+        return min(self.holds, HELD_NEURAL_HOLDS) if self.neural_hold and self.grid_shape else self.holds
 
     def declaration(self) -> dict:
         if isinstance(self.system, str):
@@ -207,4 +229,4 @@ class GymStudyConfig:
                                      table_resolution=min(v.table_resolution, 21)))
 
 
-__all__ = ["GymStudyConfig", "DECLARATIONS", "PROFILES"]
+__all__ = ["GymStudyConfig", "DECLARATIONS", "PROFILES", "HELD_NEURAL_HOLDS"]

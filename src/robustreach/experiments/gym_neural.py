@@ -26,19 +26,19 @@ NEURAL_SETS = {"ours_neural": ("ours", "robust_neural.ckpt", "ours_neural_filter
 
 
 def held_set(model, system, cfg: GymStudyConfig, dt: float, reference=None):
-    """``(value, filter, record)``: one held neural fit of ``model`` over ``cfg.holds`` holds, its level certified
+    """``(value, filter, record)``: one held neural fit of ``model`` over ``cfg.fit_holds`` holds, its level certified
     for ``cfg.certify_holds`` holds (0: the fit's own horizon, where the certificate's policy reads the value at
     the time-to-go left, the strategy a finite-horizon value promises; beyond it, as the double pendulum's 5 s
     episode over a 1 s value, the filter's own look-ahead at the horizon). ``reference``: a value the fit
     validates against (the cart-pole's discrete-time grid)."""
     from ..neural.fit import fit_value
 
-    holds = cfg.certify_holds or cfg.holds
-    neural = fit_value(model, system, cfg.holds * dt, replace(cfg.value, hold=dt), reference=reference,
+    holds = cfg.certify_holds or cfg.fit_holds
+    neural = fit_value(model, system, cfg.fit_holds * dt, replace(cfg.value, hold=dt), reference=reference,
                        trainer_kwargs=device_arguments(cfg.trainer), system=system.describe())
     cert, filt, record = certify_held_neural(neural, model, dt, system.failure, cfg.certify_samples, holds, cfg.seed,
-                                             cfg.controls_per_axis, cfg.substeps, time_varying=holds <= cfg.holds)
-    record = {**record, "train_time_s": neural.info.get("train_time_s"),
+                                             cfg.controls_per_axis, cfg.substeps, time_varying=holds <= cfg.fit_holds)
+    record = {**record, "train_time_s": neural.info.get("train_time_s"), "fit_holds": cfg.fit_holds,
               "filter": "one-hold look-ahead on the neural value (gradient-sign adversary)"}
     return neural, filt, record
 
@@ -55,7 +55,7 @@ def neural_sets(models: dict, system, cfg: GymStudyConfig, dt: float, out: Path,
         neural.save(out / file)
         values[name], filters[filter_name] = neural, filt
         metrics["neural"][name] = {**record, "wall_s": time.perf_counter() - started}
-        log(f"{name}: held neural fit over {cfg.holds} holds; {record['certificate']}")
+        log(f"{name}: held neural fit over {cfg.fit_holds} holds; {record['certificate']}")
         lap(f"{name}_s", started)
     return values, filters
 

@@ -223,9 +223,10 @@ def _grid_sets(models: dict, system, grid: Grid, cfg: GymStudyConfig, dt: float,
                "ours_continuous_filter": SafetyFilter(values["ours_continuous"], outside="safe")}
     if cfg.neural:
         if cfg.neural_hold:
-            neural, filters["ours_neural_filter"], metrics["neural"] = held_set(models["ours"], system, cfg, dt,
-                                                                                reference=values["ours_grid"])
-            log(f"neural: held fit over {cfg.holds} holds; {metrics['neural']['certificate']}")
+            same_horizon = cfg.fit_holds == cfg.holds  # a grid of another horizon would mislead the fit's validation
+            neural, filters["ours_neural_filter"], metrics["neural"] = held_set(
+                models["ours"], system, cfg, dt, reference=values["ours_grid"] if same_horizon else None)
+            log(f"neural: held fit over {cfg.fit_holds} holds; {metrics['neural']['certificate']}")
         else:
             neural, filters["ours_neural_filter"] = _neural(models["ours"], system, cfg, dt, values["ours_continuous"],
                                                             grid, metrics, log)
