@@ -13,6 +13,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from ..evaluate.closed_loop import inside_starts, summarise
+from ..filter.loading import filter_hold
 from .gym_episodes import BatchPolicy, run_episodes
 
 
@@ -41,7 +42,7 @@ def stress_filters(env: str, env_kwargs: dict, state_dim: int, filters: dict[str
                 checks: dict = {}
                 eps = run_episodes(env, env_kwargs, state_dim, pol, failure, steps, xs, resets,
                                    filt if mode == "filtered" else None, checks=checks)
-                s = summarise(eps, float("nan"))
+                s = summarise(eps, filter_hold(filt) or float("nan"))  # nan: a continuous-time filter
                 row[mode] = s["failures"]
                 if mode == "filtered":
                     row["intervention_rate"] = s["intervention_rate"]
