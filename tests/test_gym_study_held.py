@@ -58,3 +58,15 @@ def test_the_held_neural_row_is_a_held_fit_with_a_time_varying_certificate(tmp_p
     shares = [*on_disk["one_step_violations"].values(), record["one_step_violations"]]
     assert all(v is None or 0.0 <= v <= 1.0 for v in shares)
     assert (record["one_step_violations"] is None) == (record["invariance_states"] == 0)
+
+
+def test_the_held_certificates_invariance_is_read_from_either_record_layout_not_measured_again():
+    from robustreach.experiments.gym_neural import certified_invariance
+
+    held_row = {"neural": {"one_step_violations": 0.2, "invariance_states": 2000, "level": 0.1}}
+    assert certified_invariance(held_row) == {"ours_neural_filter": 0.2}
+    no_grid = {"neural": {"ours_neural": {"one_step_violations": 0.1, "invariance_states": 50},
+                          "mean_neural": {"one_step_violations": None, "invariance_states": 0}}}
+    assert certified_invariance(no_grid) == {"ours_neural_filter": 0.1}  # not measured: the study measures it
+    assert certified_invariance({"neural": {"certificate": "continuous time", "level": 0.2}}) == {}
+    assert certified_invariance({}) == {}

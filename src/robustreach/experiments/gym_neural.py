@@ -65,4 +65,14 @@ def share_points(system, count: int, seed: int) -> torch.Tensor:
     return system.domain.sample(count, generator=torch.Generator().manual_seed(seed + 11))
 
 
-__all__ = ["NEURAL_SETS", "held_set", "neural_sets", "share_points"]
+def certified_invariance(metrics: dict) -> dict[str, float | None]:
+    """``{filter name: one-step violations}`` that the held certificates in ``metrics["neural"]`` already measured
+    (the cart-pole's held row: one record for ``ours_neural_filter``; the no-grid study: one a set), so the
+    study's invariance figure does not measure the same filter twice."""
+    neural = metrics.get("neural") or {}
+    records = ({"ours_neural": neural} if "invariance_states" in neural
+               else {k: r for k, r in neural.items() if k in NEURAL_SETS and isinstance(r, dict)})
+    return {NEURAL_SETS[k][2]: r["one_step_violations"] for k, r in records.items() if r.get("invariance_states")}
+
+
+__all__ = ["NEURAL_SETS", "certified_invariance", "held_set", "neural_sets", "share_points"]

@@ -48,7 +48,7 @@ from .common import calibration_entry, device_arguments, load_solve, plain_confi
 from .gym_config import GymStudyConfig
 from .gym_episodes import BatchPolicy, run_episodes
 from .gym_figures import plot_episode_pair, plot_set_slice
-from .gym_neural import held_set, neural_sets, share_points
+from .gym_neural import certified_invariance, held_set, neural_sets, share_points
 
 FILTERS = ("mean_filter", "ours_grid_filter", "ours_neural_filter", "ours_continuous_filter", "calibrated_grid_filter")
 
@@ -135,8 +135,10 @@ def run_gym_study(cfg: GymStudyConfig, out: str | Path, log=print) -> dict:
     # the horizon was long enough); None for a grid reused from a run that did not record it.
     metrics["grid_solves"] = {name: (v.config or {}).get("solve") for name, v in values.items()
                               if isinstance(v, DiscreteGridValue)}
-    metrics["one_step_violations"] = {name: set_invariance(f, 2000, cfg.seed + 5)[0]
-                                      for name, f in filters.items() if isinstance(f, DiscreteSafetyFilter)}
+    measured = certified_invariance(metrics)  # a held neural certificate measured its own filter's set
+    metrics["one_step_violations"] = {
+        name: measured[name] if name in measured else set_invariance(f, 2000, cfg.seed + 5)[0]
+        for name, f in filters.items() if isinstance(f, DiscreteSafetyFilter)}
     metrics["one_step_rule"] = ("share of 2,000 states uniform in each set from which no candidate held control keeps "
                                 "the model's worst next value above the level (0: the set is invariant under its "
                                 "filter on the learned model; a filter deployed beyond the horizon needs that)")
